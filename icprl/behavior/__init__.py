@@ -1,0 +1,1 @@
+"""Behavior policies that make context data: calibrated optimal/uniform mixtures, experts."""

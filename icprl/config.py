@@ -1,0 +1,206 @@
+"""One frozen, typed configuration tree and the three presets.
+
+Every setting of an experiment lives in one :class:`ExperimentConfig`. Models' settings are kept
+apart from training's (``ModelConfig`` vs ``TrainConfig``), and nothing crosses a module boundary as
+a free-form dict: :func:`to_dict` / :func:`from_dict` are only used to serialise (checkpoints, dataset
+manifests, MLflow params) and to hash.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar
+
+Quality = Literal["low", "medium", "high"]
+QUALITIES: tuple[Quality, ...] = ("low", "medium", "high")
+Algo = Literal["dpt", "dp2t", "icpo"]
+ALGOS: tuple[Algo, ...] = ("dpt", "dp2t", "icpo")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    name: str = "darkroom"
+    """Environment family, dispatched by :mod:`icprl.envs.registry` only."""
+    size: int = 10
+    """DarkRoom: side of the square grid."""
+    horizon: int = 100
+    """Steps per episode (context trajectories and deployment alike)."""
+    n_tasks: int = 100
+    """Number of tasks (DarkRoom: goals); the grid has ``size**2`` cells, one goal per cell."""
+    n_test_tasks: int = 20
+    """Held-out tasks, never used for training, tuning or early stopping."""
+    split_seed: int = 0
+    """Seed of the fixed train/test task split, independent of every training seed."""
+    start: Literal["random", "origin"] = "random"
+    """Start state: uniformly random cell (the paper) or (0, 0) (DPT parity)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    seed: int = 0
+    """Seed of data generation; shards derive their own seeds from it."""
+    contexts_per_task: int = 100
+    """Pretraining contexts (one trajectory of ``horizon`` steps each) per training task."""
+    eval_contexts_per_task: int = 4
+    """Deployment contexts per held-out task and quality."""
+    val_fraction: float = 0.1
+    """Fraction of the pretraining tasks kept apart for validation and early stopping."""
+    queries_per_context: int = 26
+    """Query states with optimal-action labels per context, query k seeing an evenly spaced prefix
+    length from 0 to ``horizon``; 0 means ``horizon + 1`` (every prefix)."""
+    target_fractions: tuple[float, float, float] = (0.2, 0.4, 0.8)
+    """Return of the low / medium / high behavior policies as a fraction of the optimum."""
+    bt_temperature: float = 1.0
+    """Bradley-Terry temperature: P(a > a') = sigmoid((A*(s,a) - A*(s,a')) / temperature) (eq. 3)."""
+    calibration_episodes: int = 4000
+    """Episodes simulated per bisection step when calibrating the mixing probability p."""
+    n_shards: int = 4
+    """Units of parallel work (Ray Data blocks) the generation is split into."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """GPT-2 style causal transformer (appendix G)."""
+
+    n_layer: int = 4
+    n_head: int = 2
+    n_embd: int = 32
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 3e-4
+    """Adam learning rate (appendix G)."""
+    weight_decay: float = 1e-4
+    batch_size: int = 64
+    max_steps: int = 2000
+    """Upper bound on optimiser steps; early stopping usually ends training first."""
+    eval_every: int = 100
+    """Validation (on held-apart *pretraining* tasks) every this many steps."""
+    patience: int = 5
+    """Stop after this many validations without improvement; the best checkpoint is kept."""
+    beta: float = 1.0
+    """ICPO inverse temperature beta (eq. 9)."""
+    lam: float = 0.1
+    """ICPO lambda scaling the non-preferred log-probability (eq. 9; appendix L)."""
+    icpo_query_mask: Literal["leave_one_out", "prefix"] = "leave_one_out"
+    """Which context steps an ICPO query state s_h sees: all but step h, or steps before h."""
+    icpo_queries: int = 50
+    """Context steps scored per ICPO training batch (a random subset); 0 scores all of them."""
+    grad_clip: float = 1.0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Chosen once by :func:`icprl.distributed.resolve_device`."""
+    num_workers: int = 1
+    """Ray Train workers per fit; 0 runs Train's in-process local mode."""
+    torch_threads: int = 1
+    """Intra-op threads per training worker (CPU)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes_per_context: int = 4
+    """Deployment episodes from random start states per deployment context."""
+    action_selection: Literal["sample", "greedy"] = "greedy"
+    """Take the argmax of T(a|s, D), or sample from it (appendix H's wording)."""
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    tracking_uri: str = "sqlite:///mlflow.db"
+    """MLflow store or server; the default is MLflow's local SQLite store in the working directory."""
+    experiment: str = "icprl-darkroom-iprl"
+    """One MLflow experiment per study."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    preset: str = "laptop"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    algos: tuple[str, ...] = ALGOS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Pretraining seeds; results are reported over tasks and these seeds."""
+    storage: str = "icprl_store"
+    """Root for datasets, checkpoints and Ray results (a shared path on a cluster)."""
+
+
+def preset(name: str) -> ExperimentConfig:
+    """The named preset: ``smoke`` (tiny, for tests), ``laptop`` (2 CPU cores), ``paper`` (appendix G)."""
+    if name == "smoke":
+        return ExperimentConfig(
+            preset="smoke",
+            data=DataConfig(contexts_per_task=6, eval_contexts_per_task=1, calibration_episodes=500, n_shards=2),
+            model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+            train=TrainConfig(batch_size=16, max_steps=30, eval_every=15, patience=2),
+            eval=EvalConfig(episodes_per_context=1),
+            seeds=(0,),
+        )
+    if name == "laptop":
+        return ExperimentConfig(preset="laptop")
+    if name == "paper":
+        return ExperimentConfig(
+            preset="paper",
+            data=DataConfig(contexts_per_task=1000, eval_contexts_per_task=10, n_shards=16, queries_per_context=0),
+            model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
+            train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10, icpo_queries=0),
+            eval=EvalConfig(episodes_per_context=10),
+            seeds=(0, 1, 2, 3, 4),
+        )
+    raise ValueError(f"unknown preset {name!r}; choose smoke, laptop or paper")
+
+
+T = TypeVar("T")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict of a config dataclass (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(cls: type[T], data: dict[str, Any]) -> T:
+    """Rebuild a (nested) config dataclass; unknown keys raise with their name."""
+    kwargs: dict[str, Any] = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for key, value in data.items():
+        if key not in fields:
+            raise ValueError(f"{cls.__name__} has no field {key!r}")
+        ftype = fields[key].type
+        sub = _CONFIG_CLASSES.get(ftype if isinstance(ftype, str) else getattr(ftype, "__name__", ""))
+        if sub is not None and isinstance(value, dict):
+            kwargs[key] = from_dict(sub, value)
+        elif isinstance(value, list):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
+    """``{"train.beta": "1.0", ...}``: every hyperparameter as one flat string map (MLflow params)."""
+    out: dict[str, str] = {}
+    for key, value in (to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg).items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = json.dumps(value) if isinstance(value, list) else str(value)
+    return out
+
+
+def config_hash(*parts: Any) -> str:
+    """Short content hash of config dataclasses (canonical JSON), used to name datasets."""
+    blob = json.dumps([to_dict(p) if dataclasses.is_dataclass(p) else p for p in parts], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+_CONFIG_CLASSES: dict[str, type] = {
+    c.__name__: c for c in (EnvConfig, DataConfig, ModelConfig, TrainConfig, EvalConfig, TrackingConfig)
+}

@@ -1,0 +1,1 @@
+"""Context datasets: schemas, labelers, pure generators, atomic Parquet I/O, torch loaders."""

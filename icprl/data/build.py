@@ -1,0 +1,114 @@
+"""Planning a context dataset: task split, calibration, shard specs and the manifest (pure).
+
+:func:`icprl.distributed.build_dataset` executes a plan on Ray; :func:`write_local` executes the same
+plan in-process (used by unit tests and as the reference the Ray path must agree with).
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+import icprl
+from icprl.behavior import darkroom as beh
+from icprl.config import QUALITIES, DataConfig, EnvConfig, config_hash, to_dict
+from icprl.data import collect, io, schema
+from icprl.envs import darkroom as dr
+
+
+@dataclass(frozen=True)
+class DatasetPlan:
+    digest: str
+    env: EnvConfig
+    data: DataConfig
+    dims: schema.Dims
+    specs: tuple[collect.ShardSpec, ...]
+    calibration: tuple[beh.Calibration, ...]
+    splits: dict[str, list[int]]
+    """Task ids per split (``train`` / ``val`` are pretraining tasks; ``test`` held out)."""
+    goals: np.ndarray
+    """Goal of every task id, ``(n_tasks, 2)``."""
+
+    def manifest(self, row_counts: dict[str, int], seconds: float) -> dict[str, Any]:
+        return {
+            "schema_version": schema.SCHEMA_VERSION,
+            "hash": self.digest,
+            "env": to_dict(self.env),
+            "data": to_dict(self.data),
+            "dims": to_dict(self.dims),
+            "seeds": {"data": self.data.seed, "split": self.env.split_seed},
+            "splits": self.splits,
+            "goals": self.goals.tolist(),
+            "calibration": {
+                q: c._asdict() | {"optimal_return_train": float(
+                    dr.optimal_return(self.goals[self.splits["train"]], self.env.horizon, self.env.size,
+                                      self.env.start).mean())}
+                for q, c in zip(QUALITIES, self.calibration, strict=True)
+            },
+            "row_counts": row_counts,
+            "generation_seconds": round(seconds, 2),
+            "code_version": icprl.__version__,
+            "python": platform.python_version(),
+            "created_unix": int(time.time()),
+        }
+
+
+def plan(env: EnvConfig, data: DataConfig) -> DatasetPlan:
+    """Split tasks, calibrate the behavior mixtures on the *pretraining* goals, and cut shards."""
+    if env.name != "darkroom":
+        raise ValueError(f"dataset planning for env {env.name!r} is not implemented")
+    train_goals, test_goals = dr.task_split(env.size, env.n_tasks, env.n_test_tasks, env.split_seed)
+    goals = np.concatenate([train_goals, test_goals])
+    n_train = len(train_goals)
+    n_val = max(1, int(round(data.val_fraction * n_train)))
+    ids = np.arange(len(goals))
+    splits = {"train": ids[: n_train - n_val].tolist(), "val": ids[n_train - n_val : n_train].tolist(),
+              "test": ids[n_train:].tolist()}
+    calib = tuple(
+        beh.calibrate(train_goals, t, env.horizon, env.size, env.start, data.calibration_episodes,
+                      seed=data.seed * 7919 + i)
+        for i, t in enumerate(data.target_fractions)
+    )
+    n_queries = data.queries_per_context or env.horizon + 1
+    dims = schema.Dims(horizon=env.horizon, n_queries=n_queries, obs_dim=2, task_dim=2)
+    specs = []
+    for t_i, table in enumerate(schema.TABLES):
+        for s_i, (split, task_ids) in enumerate(splits.items()):
+            chunks = np.array_split(np.asarray(task_ids), min(data.n_shards, len(task_ids)))
+            for c_i, chunk in enumerate(chunks):
+                specs.append(collect.ShardSpec(
+                    table=table, split=split, task_ids=tuple(int(i) for i in chunk),
+                    goals=tuple((int(g[0]), int(g[1])) for g in goals[chunk]),
+                    qualities=QUALITIES, ps=tuple(c.p for c in calib),
+                    contexts_per_quality=data.eval_contexts_per_task if split == "test" else data.contexts_per_task,
+                    seed=(data.seed, t_i, s_i, c_i),
+                ))
+    digest = config_hash(env, data, {"schema_version": schema.SCHEMA_VERSION})
+    return DatasetPlan(digest, env, data, dims, tuple(specs), calib, splits, goals)
+
+
+def run_spec(p: DatasetPlan, spec: collect.ShardSpec):
+    return collect.generate_shard(spec, p.env.horizon, p.env.size, p.env.start, p.data.bt_temperature,
+                                  p.dims.n_queries)
+
+
+def write_local(p: DatasetPlan, root: str | Path) -> Path:
+    """Generate and commit the dataset in this process (no Ray). Reuses a complete one."""
+    final = io.final_dir(root, p.digest)
+    if io.is_complete(final):
+        return final
+    t0 = time.perf_counter()
+    tmp = io.new_tmp_dir(root, p.digest)
+    counts: dict[str, int] = {}
+    for i, spec in enumerate(p.specs):
+        (tmp / spec.table).mkdir(exist_ok=True)
+        tab = run_spec(p, spec)
+        pq.write_table(tab, tmp / spec.table / f"part-{i:05d}.parquet")
+        counts[spec.table] = counts.get(spec.table, 0) + tab.num_rows
+    return io.commit(tmp, final, p.manifest(counts, time.perf_counter() - t0))

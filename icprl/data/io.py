@@ -1,0 +1,141 @@
+"""Dataset directories: atomic Parquet commit, manifest, schema checks, content hash.
+
+Layout: ``<root>/<hash>/manifest.json`` and ``<root>/<hash>/<table>/*.parquet``. A dataset is written
+under ``<root>/.tmp-<hash>-<uuid>/`` and renamed into place after its manifest is written, so a
+directory at its final path with a manifest is complete; a killed run leaves only a ``.tmp-`` folder,
+which is never read and is cleaned up by the next build of the same hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import socket
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+
+from icprl.data import schema
+
+MANIFEST = "manifest.json"
+
+
+class DatasetError(ValueError):
+    """A dataset on disk that does not match what this code expects (names the file and field)."""
+
+
+def final_dir(root: str | Path, digest: str) -> Path:
+    return Path(root) / digest
+
+
+def is_complete(path: Path) -> bool:
+    return (path / MANIFEST).is_file()
+
+
+def new_tmp_dir(root: str | Path, digest: str) -> Path:
+    """A fresh staging folder; removes this host's staging folders whose writer process has died."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    host = socket.gethostname()
+    for stale in root.glob(f".tmp-{digest}-{host}-*"):
+        pid = stale.name.split("-")[-2]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
+    tmp = root / f".tmp-{digest}-{host}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    return tmp
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def commit(tmp: Path, final: Path, manifest: dict[str, Any]) -> Path:
+    """Write the manifest last, then rename the folder into place (atomic on one filesystem)."""
+    part = tmp / (MANIFEST + ".part")
+    part.write_text(json.dumps(manifest, indent=2, sort_keys=True))
+    os.replace(part, tmp / MANIFEST)
+    try:
+        os.rename(tmp, final)
+    except OSError:
+        if not is_complete(final):
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)  # another run committed the same hash first
+    return final
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    file = path / MANIFEST
+    if not file.is_file():
+        raise DatasetError(f"{file}: no manifest; the dataset is incomplete or not an icprl dataset")
+    try:
+        manifest = json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{file}: not valid JSON ({e})") from e
+    version = manifest.get("schema_version")
+    if version != schema.SCHEMA_VERSION:
+        raise DatasetError(
+            f"{file}: field 'schema_version' is {version!r}, this code reads version {schema.SCHEMA_VERSION}"
+        )
+    return manifest
+
+
+def dims_of(manifest: dict[str, Any]) -> schema.Dims:
+    return schema.Dims(**manifest["dims"])
+
+
+def check_file(file: Path, expected: pa.Schema) -> None:
+    """Raise :class:`DatasetError` naming the file and the first column that does not match."""
+    try:
+        got = pq.read_schema(file)
+    except Exception as e:  # noqa: BLE001 - a corrupt file of any kind
+        raise DatasetError(f"{file}: not a readable Parquet file ({e})") from e
+    for f in expected:
+        idx = got.get_field_index(f.name)
+        if idx < 0:
+            raise DatasetError(f"{file}: missing column {f.name!r} (schema version {schema.SCHEMA_VERSION})")
+        if not got.field(idx).type.equals(f.type):
+            raise DatasetError(
+                f"{file}: column {f.name!r} has type {got.field(idx).type}, expected {f.type} "
+                f"(schema version {schema.SCHEMA_VERSION})"
+            )
+
+
+def read_table(path: Path, table: str, split: str | None = None) -> pa.Table:
+    """Read one table of a complete dataset, checking every file against the schema first."""
+    manifest = read_manifest(path)
+    expected = schema.schema(table, dims_of(manifest))
+    files = sorted((path / table).glob("*.parquet"))
+    if not files:
+        raise DatasetError(f"{path / table}: no Parquet files for table {table!r}")
+    for f in files:
+        check_file(f, expected)
+    ds = pads.dataset([str(f) for f in files], format="parquet", schema=expected)
+    filt = pads.field("split") == split if split is not None else None
+    out = ds.to_table(filter=filt).select(expected.names)
+    return out.sort_by([("split", "ascending"), ("task_id", "ascending"), ("context_idx", "ascending")])
+
+
+def content_hash(path: Path, tables: tuple[str, ...] = schema.TABLES) -> str:
+    """sha256 of every table's rows in canonical order, independent of file layout and writer."""
+    h = hashlib.sha256()
+    for t in tables:
+        tab = read_table(path, t).combine_chunks().replace_schema_metadata(None)
+        sink = pa.BufferOutputStream()
+        with pa.ipc.new_stream(sink, tab.schema) as w:
+            w.write_table(tab, max_chunksize=max(1, tab.num_rows))
+        h.update(t.encode())
+        h.update(sink.getvalue().to_pybytes())
+    return h.hexdigest()

@@ -1,0 +1,1 @@
+"""Transformer backbone and heads."""

@@ -1,0 +1,161 @@
+"""The pretraining loop of one policy, as plain Python (Ray Train wraps it in :mod:`icprl.distributed`).
+
+Validation uses held-apart *pretraining* tasks only, with each method's own objective (ICPO never
+sees optimal-action labels, not even for early stopping). The best validation state is kept.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+from torch import nn
+
+from icprl.config import ExperimentConfig, to_dict
+from icprl.data import loader
+from icprl.data.loader import ContextBatch
+from icprl.envs import darkroom as dr
+from icprl.models import transformer as tfm
+from icprl.models.policy import DiscretePolicy, PolicySpec
+from icprl.objectives.dpt import dpt_loss
+from icprl.objectives.icpo import icpo_loss
+
+CHECKPOINT_FILE = "policy.pt"
+CONTEXT_TABLE = {"dpt": "dpt", "dp2t": "iprl", "icpo": "iprl"}
+"""Which dataset table each method pretrains on (DPT: rewards; DP²T and ICPO: preferences)."""
+
+Report = Callable[[dict[str, float], dict[str, Any] | None], None]
+
+
+class TrainOutcome(NamedTuple):
+    checkpoint: dict[str, Any]
+    history: list[dict[str, float]]
+
+
+def policy_spec(cfg: ExperimentConfig, algo: str) -> PolicySpec:
+    if algo not in CONTEXT_TABLE:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(CONTEXT_TABLE)}")
+    return PolicySpec(context_kind=CONTEXT_TABLE[algo], grid_size=cfg.env.size, n_actions=dr.N_ACTIONS,
+                      horizon=cfg.env.horizon)  # type: ignore[arg-type]
+
+
+def objective(policy: nn.Module, core: DiscretePolicy, b: ContextBatch, algo: str, cfg: ExperimentConfig,
+              n_icpo_queries: int = 0) -> torch.Tensor:
+    """The method's pretraining loss on a batch (``policy`` may be a DDP wrapper of ``core``).
+
+    ICPO scores the context's own states as queries; ``n_icpo_queries > 0`` scores a random subset of
+    that many steps (the same for the whole batch) to save compute, 0 scores every step.
+    """
+    tokens = core.context_tokens(b)  # (B, H, D)
+    horizon = tokens.shape[1]
+    if algo in ("dpt", "dp2t"):
+        visible = tfm.prefix_visible(b.query_obs.shape[1], horizon, tokens.device)
+        return dpt_loss(policy(tokens, b.query_obs, visible), b.query_action)
+    if 0 < n_icpo_queries < horizon:
+        steps = torch.randperm(horizon)[:n_icpo_queries].sort().values.to(tokens.device)  # (Q,)
+    else:
+        steps = torch.arange(horizon, device=tokens.device)
+    ctx_idx = torch.arange(horizon, device=tokens.device)[None, :]  # (1, H)
+    if cfg.train.icpo_query_mask == "leave_one_out":
+        visible = ctx_idx != steps[:, None]  # (Q, H): all steps but the query's own
+    else:
+        visible = ctx_idx < steps[:, None]  # (Q, H): the steps before the query's
+    assert b.action_a is not None and b.action_b is not None and b.label is not None
+    act_a, act_b, label = b.action_a[:, steps], b.action_b[:, steps], b.label[:, steps]  # (B, Q)
+    logp = torch.log_softmax(policy(tokens, b.obs[:, steps], visible), dim=-1)  # (B, Q, A)
+    logp_a = logp.gather(-1, act_a[..., None])[..., 0]  # (B, Q)
+    logp_b = logp.gather(-1, act_b[..., None])[..., 0]
+    return icpo_loss(logp_a, logp_b, label, cfg.train.beta, cfg.train.lam, mask=act_a != act_b)
+
+
+@torch.no_grad()
+def evaluate_loss(policy: nn.Module, core: DiscretePolicy, data: ContextBatch, algo: str,
+                  cfg: ExperimentConfig, chunk: int = 256) -> float:
+    policy.eval()
+    total, n = 0.0, 0
+    for i in range(0, len(data), chunk):
+        b = data.index(slice(i, i + chunk))
+        total += float(objective(policy, core, b, algo, cfg)) * len(b)
+        n += len(b)
+    policy.train()
+    return total / n
+
+
+def train_policy(
+    cfg: ExperimentConfig,
+    algo: str,
+    seed: int,
+    dataset: Path,
+    device: torch.device,
+    report: Report,
+    rank: int = 0,
+    wrap: Callable[[nn.Module], nn.Module] | None = None,
+) -> TrainOutcome:
+    """Pretrain one policy with early stopping on the validation tasks; return the best checkpoint."""
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    table = CONTEXT_TABLE[algo]
+    train_data = loader.load(dataset, table, "train")[0].to(device)
+    val_data = loader.load(dataset, table, "val")[0].to(device)
+    spec = policy_spec(cfg, algo)
+    core = DiscretePolicy(spec, cfg.model).to(device)
+    policy = wrap(core) if wrap else core
+    tc = cfg.train
+    opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    gen = torch.Generator().manual_seed(seed * 1000 + rank)
+    best_val, best_step, best_state, bad = float("inf"), 0, copy.deepcopy(core.state_dict()), 0
+    history: list[dict[str, float]] = []
+    running, n_run, step = 0.0, 0, 0
+    for step in range(1, tc.max_steps + 1):
+        idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen).to(device)
+        loss = objective(policy, core, train_data.index(idx), algo, cfg, tc.icpo_queries)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
+        opt.step()
+        running, n_run = running + loss.item(), n_run + 1
+        if step % tc.eval_every == 0 or step == tc.max_steps:
+            val = evaluate_loss(policy, core, val_data, algo, cfg)
+            row = {"step": float(step), "train_loss": running / n_run, "val_loss": val,
+                   "samples": float(step * tc.batch_size), "seconds": time.perf_counter() - t0}
+            history.append(row)
+            running, n_run = 0.0, 0
+            if val < best_val - 1e-6:
+                best_val, best_step, bad = val, step, 0
+                best_state = copy.deepcopy(core.state_dict())
+            else:
+                bad += 1
+            report(row, None)
+            if bad >= tc.patience:
+                break
+    ckpt = {
+        "state_dict": {k: v.cpu() for k, v in best_state.items()},
+        "spec": dataclasses.asdict(spec), "config": to_dict(cfg), "algo": algo, "seed": seed,
+        "best_step": best_step, "best_val_loss": best_val, "steps": step, "history": history,
+        "seconds": time.perf_counter() - t0,
+    }
+    report({"best_val_loss": best_val, "best_step": float(best_step), "steps": float(step)}, ckpt)
+    return TrainOutcome(ckpt, history)
+
+
+def save_checkpoint(ckpt: dict[str, Any], directory: Path) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / CHECKPOINT_FILE
+    torch.save(ckpt, path)
+    return path
+
+
+def load_policy(path: Path, device: torch.device | str = "cpu") -> tuple[DiscretePolicy, dict[str, Any]]:
+    """A policy and its checkpoint dict (which embeds the full experiment config)."""
+    from icprl.config import ModelConfig, from_dict
+
+    file = path / CHECKPOINT_FILE if path.is_dir() else path
+    ckpt = torch.load(file, map_location=device, weights_only=False)
+    policy = DiscretePolicy(PolicySpec(**ckpt["spec"]), from_dict(ModelConfig, ckpt["config"]["model"]))
+    policy.load_state_dict(ckpt["state_dict"])
+    return policy.to(device).eval(), ckpt

@@ -1,0 +1,64 @@
+"""Run the icprl studies end to end: ``python jobs/full_sweep.py --preset smoke|laptop|paper``.
+
+Locally it starts its own Ray; under ``ray job submit`` (or with ``--address``) it joins the cluster.
+Results go to MLflow (``--tracking-uri``, default ``sqlite:///mlflow.db`` in the working directory),
+and the final table is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+from icprl import distributed, study
+from icprl.config import preset
+
+STUDIES = ("darkroom_iprl",)
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="laptop", choices=["smoke", "laptop", "paper"])
+    ap.add_argument("--studies", default=",".join(STUDIES), help=f"comma-separated, from {STUDIES}")
+    ap.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
+    ap.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    ap.add_argument("--tracking-uri", default=None, help="MLflow store or server (default: sqlite:///mlflow.db)")
+    ap.add_argument("--storage", default=None, help="datasets, checkpoints and Ray results (default: icprl_store)")
+    ap.add_argument("--seeds", type=int, default=None, help="number of pretraining seeds (default: the preset's)")
+    ap.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"])
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    cfg = preset(args.preset)
+    if args.tracking_uri:
+        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=args.tracking_uri))
+    if args.storage:
+        cfg = dataclasses.replace(cfg, storage=args.storage)
+    if args.seeds:
+        cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
+    if args.device:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, device=args.device))
+    chosen = [s.strip() for s in args.studies.split(",") if s.strip()]
+    unknown = sorted(set(chosen) - set(STUDIES))
+    if unknown:
+        print(f"unknown studies {unknown}; available: {list(STUDIES)}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    distributed.init_ray(args.address, args.num_cpus)
+    for name in chosen:
+        print(f"=== study {name} (preset {cfg.preset}) ===", flush=True)
+        result = study.run(cfg, progress=lambda m: print(m, flush=True))
+        print(f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, "
+              f"{result.seconds:.0f}s (dataset {result.dataset})")
+        print(study.format_table(result.rows))
+    print(f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
+          f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

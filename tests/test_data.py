@@ -1,0 +1,137 @@
+"""Context datasets: Parquet round trip, schema errors, reuse, atomicity, determinism, the Ray path."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import ray
+
+from icprl import distributed
+from icprl.data import build, io, loader, schema
+from icprl.envs import darkroom as dr
+
+
+def test_pyarrow_alone_reads_every_file(smoke_dataset, smoke_cfg):
+    manifest = json.loads((smoke_dataset / "manifest.json").read_text())
+    h, q = smoke_cfg.env.horizon, manifest["dims"]["n_queries"]
+    for table in schema.TABLES:
+        tab = pq.read_table(smoke_dataset / table)  # plain pyarrow, no icprl or Ray code
+        assert tab.num_rows == manifest["row_counts"][table]
+        obs = schema.column_numpy(tab, "obs")
+        assert obs.shape == (tab.num_rows, h, 2)
+        assert schema.column_numpy(tab, "query_obs").shape == (tab.num_rows, q, 2)
+        assert obs.min() >= 0 and obs.max() <= smoke_cfg.env.size - 1
+
+
+def test_iprl_rows_follow_the_preferred_action(smoke_dataset, smoke_cfg):
+    tab = io.read_table(smoke_dataset, "iprl", "train")
+    obs, nxt = schema.column_numpy(tab, "obs").astype(int), schema.column_numpy(tab, "next_obs").astype(int)
+    a, b = schema.column_numpy(tab, "action_a"), schema.column_numpy(tab, "action_b")
+    y = schema.column_numpy(tab, "label")
+    chosen = np.where(y == 1, a, b)
+    n, h = chosen.shape
+    stepped = dr.step_states(obs.reshape(-1, 2), chosen.reshape(-1).astype(int), smoke_cfg.env.size)
+    np.testing.assert_array_equal(stepped.reshape(n, h, 2), nxt)
+    np.testing.assert_array_equal(obs[:, 1:], nxt[:, :-1])
+    # labels are informative: with A* gaps of 1-2 the preferred action has the higher advantage mostly
+    goals = schema.column_numpy(tab, "task").astype(int)
+    steps_left = np.tile(h - np.arange(h), n)
+    adv = dr.optimal_advantage(obs.reshape(-1, 2), np.repeat(goals, h, 0), steps_left, smoke_cfg.env.size)
+    rows = np.arange(n * h)
+    da = adv[rows, a.reshape(-1)] - adv[rows, b.reshape(-1)]
+    assert (y.reshape(-1)[da > 0] == 1).mean() > 0.7
+    assert (y.reshape(-1)[da < 0] == 0).mean() > 0.7
+    qa = schema.column_numpy(tab, "query_action")
+    qo = schema.column_numpy(tab, "query_obs").astype(int)
+    np.testing.assert_array_equal(qa.reshape(-1), dr.optimal_action(qo.reshape(-1, 2), np.repeat(goals, qa.shape[1], 0)))
+
+
+def test_splits_and_qualities(smoke_dataset, smoke_cfg):
+    m = io.read_manifest(smoke_dataset)
+    assert set(m["splits"]) == {"train", "val", "test"}
+    assert len(m["splits"]["test"]) == smoke_cfg.env.n_test_tasks
+    assert not set(m["splits"]["test"]) & set(m["splits"]["train"] + m["splits"]["val"])
+    for q in ("low", "medium", "high"):
+        assert {"p", "measured_fraction", "target"} <= set(m["calibration"][q])
+    test = io.read_table(smoke_dataset, "dpt", "test")
+    assert sorted(set(test.column("quality").to_pylist())) == ["high", "low", "medium"]
+    batch, meta = loader.load(smoke_dataset, "dpt", "test")
+    assert len(batch) == test.num_rows and batch.action is not None and batch.action_a is None
+
+
+def test_reuse_same_config(tmp_path, smoke_cfg):
+    plan = build.plan(smoke_cfg.env, smoke_cfg.data)
+    first = build.write_local(plan, tmp_path)
+    stamp = (first / "manifest.json").stat().st_mtime_ns
+    again = build.write_local(build.plan(smoke_cfg.env, smoke_cfg.data), tmp_path)
+    assert again == first and (first / "manifest.json").stat().st_mtime_ns == stamp
+    other = dataclasses.replace(smoke_cfg.data, seed=1)
+    assert build.plan(smoke_cfg.env, other).digest != plan.digest
+
+
+def test_same_seed_same_content_hash(tmp_path, smoke_cfg):
+    a = build.write_local(build.plan(smoke_cfg.env, smoke_cfg.data), tmp_path / "a")
+    b = build.write_local(build.plan(smoke_cfg.env, smoke_cfg.data), tmp_path / "b")
+    assert io.content_hash(a) == io.content_hash(b)
+    c = build.write_local(build.plan(smoke_cfg.env, dataclasses.replace(smoke_cfg.data, seed=5)), tmp_path / "c")
+    assert io.content_hash(c) != io.content_hash(a)
+
+
+def test_wrong_schema_names_file_and_column(tmp_path, smoke_dataset):
+    ds = tmp_path / "ds"
+    shutil.copytree(smoke_dataset, ds)
+    victim = sorted((ds / "iprl").glob("*.parquet"))[0]
+    tab = pq.read_table(victim)
+    bad = tab.set_column(tab.schema.get_field_index("label"), "label",
+                         pa.array([[0.5] * 3] * tab.num_rows, type=pa.list_(pa.float64())))
+    pq.write_table(bad, victim)
+    with pytest.raises(io.DatasetError, match=rf"{victim.name}.*column 'label'"):
+        io.read_table(ds, "iprl")
+    pq.write_table(tab.drop_columns(["query_obs"]), victim)
+    with pytest.raises(io.DatasetError, match=rf"{victim.name}.*missing column 'query_obs'"):
+        io.read_table(ds, "iprl")
+
+
+def test_wrong_version_names_manifest_field(tmp_path, smoke_dataset):
+    ds = tmp_path / "ds"
+    shutil.copytree(smoke_dataset, ds)
+    m = json.loads((ds / "manifest.json").read_text())
+    m["schema_version"] = 999
+    (ds / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(io.DatasetError, match=r"manifest.json.*'schema_version' is 999"):
+        io.read_table(ds, "dpt")
+
+
+def test_incomplete_directory_is_never_read(tmp_path, smoke_cfg):
+    plan = build.plan(smoke_cfg.env, smoke_cfg.data)
+    tmp = io.new_tmp_dir(tmp_path, plan.digest)  # a writer that died before its commit
+    (tmp / "iprl").mkdir()
+    assert not io.is_complete(io.final_dir(tmp_path, plan.digest))
+    with pytest.raises(io.DatasetError, match="no manifest"):
+        io.read_table(tmp, "iprl")
+    out = build.write_local(plan, tmp_path)
+    assert io.is_complete(out) and out.name == plan.digest
+    # a staging folder of a live writer (this process) is left alone
+    assert tmp.exists()
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    distributed.init_ray(num_cpus=2)
+    yield
+    ray.shutdown()
+
+
+def test_ray_data_path_matches_local_path(tmp_path, smoke_cfg, smoke_dataset, local_ray):
+    plan = build.plan(smoke_cfg.env, smoke_cfg.data)
+    out = distributed.build_dataset(plan, tmp_path, workers=2)
+    assert io.read_manifest(out)["row_counts"] == io.read_manifest(smoke_dataset)["row_counts"]
+    assert io.content_hash(out) == io.content_hash(smoke_dataset)
+    assert distributed.build_dataset(plan, tmp_path) == out  # reused, not rebuilt
+    assert not list(tmp_path.glob(".tmp-*"))

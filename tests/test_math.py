@@ -1,0 +1,79 @@
+"""Closed-form checks of the labelers, the losses and the statistics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from icprl.data import labels
+from icprl.objectives.dpt import dpt_loss
+from icprl.objectives.icpo import icpo_gaussian_loss, icpo_loss
+from icprl.stats import mean_ci95
+
+
+def sig(x):
+    return 1 / (1 + math.exp(-x))
+
+
+def test_bradley_terry_probability_and_frequency():
+    p = labels.bt_probability(np.array([0.0, -1.0, -2.0]), np.array([-2.0, -1.0, 0.0]), temperature=1.0)
+    np.testing.assert_allclose(p, [sig(2), 0.5, sig(-2)])
+    p2 = labels.bt_probability(np.array([0.0]), np.array([-2.0]), temperature=2.0)
+    np.testing.assert_allclose(p2, [sig(1)])
+    y = labels.bt_labels(np.zeros(200_000), np.full(200_000, -2.0), 1.0, np.random.default_rng(0))
+    assert y.dtype == np.int8
+    assert abs(y.mean() - sig(2)) < 0.005
+    with pytest.raises(ValueError, match="temperature"):
+        labels.bt_probability(np.zeros(1), np.zeros(1), 0.0)
+
+
+def test_dpt_loss_hand_computed():
+    logits = torch.tensor([[[0.0, 0.0, math.log(2.0)], [1.0, 0.0, 0.0]]])  # (B=1, Q=2, A=3)
+    target = torch.tensor([[2, 1]])
+    want = -(math.log(2 / 4) + math.log(1 / (math.e + 2))) / 2
+    assert dpt_loss(logits, target).item() == pytest.approx(want, rel=1e-6)
+    with pytest.raises(ValueError):
+        dpt_loss(logits, torch.tensor([2, 1]))
+
+
+def test_icpo_loss_hand_computed():
+    # two steps: a preferred (y=1) then b preferred (y=0); third step masked (same actions)
+    logp_a = torch.log(torch.tensor([[0.5, 0.2, 0.3]]))
+    logp_b = torch.log(torch.tensor([[0.1, 0.6, 0.3]]))
+    label = torch.tensor([[1, 0, 1]], dtype=torch.int8)
+    mask = torch.tensor([[True, True, False]])
+    beta, lam = 2.0, 0.5
+    step1 = -math.log(sig(beta * (math.log(0.5) - lam * math.log(0.1))))
+    step2 = -math.log(sig(beta * (math.log(0.6) - lam * math.log(0.2))))
+    got = icpo_loss(logp_a, logp_b, label, beta, lam, mask).item()
+    assert got == pytest.approx((step1 + step2) / 2, rel=1e-6)
+    unmasked = icpo_loss(logp_a, logp_b, label, beta, lam).item()
+    step3 = -math.log(sig(beta * (1 - lam) * math.log(0.3)))
+    assert unmasked == pytest.approx((step1 + step2 + step3) / 3, rel=1e-6)
+
+
+def test_icpo_loss_gradient_raises_preferred_action():
+    logits = torch.zeros(1, 1, 5, requires_grad=True)
+    logp = torch.log_softmax(logits, -1)
+    loss = icpo_loss(logp[..., 0], logp[..., 1], torch.ones(1, 1), beta=1.0, lam=0.1)
+    loss.backward()
+    assert logits.grad[0, 0, 0] < 0 < logits.grad[0, 0, 1]  # descent raises a+, lowers a-
+
+
+def test_icpo_gaussian_loss_hand_computed():
+    mean = torch.tensor([[[0.0, 0.0]]])
+    pos, neg = torch.tensor([[[1.0, 0.0]]]), torch.tensor([[[0.0, 2.0]]])
+    beta, gamma = 1.0, 0.5
+    want = -math.log(sig(beta / (2 * gamma) * (4.0 - 1.0)))
+    assert icpo_gaussian_loss(mean, pos, neg, beta, gamma).item() == pytest.approx(want, rel=1e-6)
+
+
+def test_mean_ci95():
+    s = mean_ci95(np.array([1.0, 2.0, 3.0, 4.0]))
+    # t_{0.975, 3} = 3.182446, sd = 1.290994
+    assert s.mean == 2.5 and s.n == 4
+    assert s.ci95 == pytest.approx(3.182446 * 1.290994 / 2, rel=1e-5)
+    assert mean_ci95(np.array([7.0])).ci95 == 0.0

@@ -1,0 +1,79 @@
+"""The transformer: masks, batched queries against one-at-a-time, the deployment cache, training."""
+
+from __future__ import annotations
+
+import torch
+
+from icprl import train
+from icprl.config import ModelConfig
+from icprl.data import loader
+from icprl.models import transformer as tfm
+from icprl.models.policy import DiscretePolicy, PolicySpec
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    return tfm.ContextQueryTransformer(ModelConfig(n_layer=2, n_head=2, n_embd=16), 7, 3, max_context=10).eval()
+
+
+def test_attention_mask_layout():
+    vis = tfm.prefix_visible(3, 4)
+    assert vis.tolist() == [[False] * 4, [True, True, False, False], [True] * 4]
+    m = tfm.attention_mask(vis)
+    assert m.shape == (7, 7)
+    assert m[:4, :4].tolist() == torch.ones(4, 4, dtype=torch.bool).tril().tolist()
+    assert not m[:4, 4:].any()  # context never sees queries
+    assert m[4:, 4:].tolist() == torch.eye(3, dtype=torch.bool).tolist()
+
+
+def test_batched_queries_equal_one_at_a_time():
+    m = _model()
+    ctx, q = torch.randn(2, 10, 7), torch.randn(2, 5, 3)
+    vis = torch.rand(5, 10) > 0.4
+    together = m(ctx, q, vis)
+    for j in range(5):
+        alone = m(ctx, q[:, j : j + 1], vis[j : j + 1])
+        torch.testing.assert_close(together[:, j : j + 1], alone, atol=1e-5, rtol=1e-5)
+
+
+def test_prefix_query_ignores_later_context():
+    m = _model()
+    ctx, q = torch.randn(1, 10, 7), torch.randn(1, 1, 3)
+    vis = torch.arange(10)[None] < 4
+    ctx2 = ctx.clone()
+    ctx2[:, 6:] = torch.randn(1, 4, 7)
+    torch.testing.assert_close(m(ctx, q, vis), m(ctx2, q, vis))
+    assert not torch.allclose(m(ctx, q, tfm.full_visible(1, 10)), m(ctx2, q, tfm.full_visible(1, 10)))
+
+
+def test_cached_context_equals_full_forward():
+    m = _model(1)
+    ctx, q = torch.randn(3, 10, 7), torch.randn(3, 2, 3)
+    full = m(ctx, q, tfm.full_visible(2, 10))
+    cached = m.query_cached(m.encode_context(ctx), q)
+    torch.testing.assert_close(full, cached, atol=1e-5, rtol=1e-5)
+
+
+def test_training_reduces_loss_and_checkpoint_embeds_config(tmp_path, smoke_cfg, smoke_dataset):
+    reports = []
+    out = train.train_policy(smoke_cfg, "icpo", 0, smoke_dataset, torch.device("cpu"),
+                             lambda m, c: reports.append((m, c)))
+    hist = out.history
+    assert hist and hist[-1]["step"] >= smoke_cfg.train.eval_every
+    assert hist[0]["train_loss"] > hist[-1]["train_loss"] or hist[0]["val_loss"] > out.checkpoint["best_val_loss"]
+    assert reports[-1][1] is out.checkpoint and all(c is None for _, c in reports[:-1])
+    train.save_checkpoint(out.checkpoint, tmp_path)
+    policy, ck = train.load_policy(tmp_path)
+    assert ck["config"]["model"] == {"n_layer": 1, "n_head": 2, "n_embd": 16, "dropout": 0.0}
+    assert ck["config"]["train"]["beta"] == smoke_cfg.train.beta
+    batch, _ = loader.load(smoke_dataset, "iprl", "val")
+    core = DiscretePolicy(PolicySpec(**ck["spec"]), smoke_cfg.model)
+    core.load_state_dict(out.checkpoint["state_dict"])
+    val = train.evaluate_loss(core, core, batch, "icpo", smoke_cfg)
+    assert abs(val - ck["best_val_loss"]) < 1e-5
+
+
+def test_same_seed_same_training(smoke_cfg, smoke_dataset):
+    runs = [train.train_policy(smoke_cfg, "dp2t", 3, smoke_dataset, torch.device("cpu"), lambda m, c: None)
+            for _ in range(2)]
+    assert runs[0].history == [{**r, "seconds": runs[0].history[i]["seconds"]} for i, r in enumerate(runs[1].history)]

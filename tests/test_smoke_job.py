@@ -1,0 +1,59 @@
+"""The smoke job end to end, as a user runs it: a real local Ray, real Parquet, a real MLflow store."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_full_sweep_smoke(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "jobs" / "full_sweep.py"), "--preset", "smoke", "--num-cpus", "2",
+         "--storage", str(tmp_path / "store"), "--tracking-uri", uri],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "| darkroom | iprl | icpo | high |" in proc.stdout  # the results table is printed
+    assert "train: finished" in proc.stdout and "eval:" in proc.stdout  # progress display
+
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("icprl-darkroom-iprl")
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    assert all(r.info.status == "FINISHED" for r in runs)
+    parents = [r for r in runs if r.data.tags.get("kind") == "study"]
+    assert len(parents) == 1
+    parent = parents[0]
+    evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
+    assert {r.data.tags["algo"] for r in evals} == {"dpt", "dp2t", "icpo"}
+    assert {r.data.tags["quality"] for r in evals} == {"low", "medium", "high"}
+    for r in evals:
+        assert r.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        assert {"env", "setting", "algo", "quality", "seed"} <= set(r.data.tags)
+        assert r.data.tags["env"] == "darkroom" and r.data.tags["setting"] == "iprl"
+        for m in ("return_mean", "return_ci95", "behavior_return_mean", "optimal_return_mean"):
+            assert m in r.data.metrics
+        assert 0 <= r.data.metrics["return_mean"] <= r.data.metrics["optimal_return_mean"] + 1e-6
+        assert r.data.params["train.beta"] == "1.0" and r.data.params["train.lam"] == "0.1"
+        assert "model.n_embd" in r.data.params and "data.bt_temperature" in r.data.params
+    parent_files = {f.path for f in client.list_artifacts(parent.info.run_id)}
+    assert {"results.md", "results.csv", "returns_by_quality.png"} <= parent_files
+    trains = [r for r in runs if r.data.tags.get("kind") == "train"]
+    assert len(trains) == 3
+    ckpt_files = {f.path for f in client.list_artifacts(trains[0].info.run_id, "checkpoint")}
+    assert "checkpoint/policy.pt" in ckpt_files
+    assert client.get_metric_history(trains[0].info.run_id, "val_loss")
+
+    # a second run reuses the dataset instead of regenerating it
+    datasets = list((tmp_path / "store" / "datasets").iterdir())
+    assert len([d for d in datasets if not d.name.startswith(".")]) == 1
