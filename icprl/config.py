@@ -87,8 +87,9 @@ class TrainConfig:
     """ICPO inverse temperature beta (eq. 9)."""
     lam: float = 0.1
     """ICPO lambda scaling the non-preferred log-probability (eq. 9; appendix L)."""
-    icpo_query_mask: Literal["leave_one_out", "prefix"] = "leave_one_out"
-    """Which context steps an ICPO query state s_h sees: all but step h, or steps before h."""
+    icpo_query_mask: Literal["leave_one_out", "prefix"] = "prefix"
+    """Which context steps an ICPO query state s_h sees: the steps before h (default), or all but h.
+    ``leave_one_out`` leaks the label: step h+1's token holds s_{h+1}, the result of the preferred action."""
     icpo_queries: int = 50
     """Context steps scored per ICPO training batch (a random subset); 0 scores all of them."""
     grad_clip: float = 1.0

@@ -37,7 +37,7 @@ def deploy_offline(
     out = np.zeros(len(rows), np.float64)
     for lo in range(0, len(rows), chunk):
         sel = rows[lo : lo + chunk]
-        tokens = policy.context_tokens(contexts.index(torch.from_numpy(sel)).to(torch.device(device)))
+        tokens = policy.context_tokens(contexts.select(torch.from_numpy(sel)).to(torch.device(device)))
         g = goals[sel]
         s = dr.start_states(len(sel), size, start, rng)
         cache = policy.encode_context(tokens)  # the context is fixed: encode it once

@@ -62,10 +62,11 @@ def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -
         def generate(batch: pa.Table, specs=specs) -> pa.Table:
             return pa.concat_tables([build.run_spec(plan, specs[i]) for i in batch.column("shard").to_pylist()])
 
-        ds = ray.data.from_items([{"shard": i} for i in range(len(specs))], override_num_blocks=len(specs))
-        ds = ds.map_batches(generate, batch_size=1, batch_format="pyarrow", num_cpus=1,
-                            compute=ray.data.TaskPoolStrategy(size=workers))
-        ds.write_parquet(str(tmp / table))
+        shards = ray.data.from_items([{"shard": i} for i in range(len(specs))], override_num_blocks=len(specs))
+        rows = shards.map_batches(
+            generate, batch_size=1, batch_format="pyarrow", num_cpus=1, compute=ray.data.TaskPoolStrategy(size=workers)
+        )
+        rows.write_parquet(str(tmp / table))
         counts[table] = sum(pq.ParquetFile(f).metadata.num_rows for f in (tmp / table).glob("*.parquet"))
     return io.commit(tmp, final, plan.manifest(counts, time.perf_counter() - t0))
 
@@ -87,8 +88,11 @@ def _train_loop(config: dict[str, Any]) -> None:
 
     def report(metrics: dict[str, float], ckpt: dict[str, Any] | None) -> None:
         if rank == 0 and "val_loss" in metrics:
-            print(f"{tag} step {int(metrics['step'])} train {metrics['train_loss']:.4f} "
-                  f"val {metrics['val_loss']:.4f} ({metrics['seconds']:.0f}s)", flush=True)
+            print(
+                f"{tag} step {int(metrics['step'])} train {metrics['train_loss']:.4f} "
+                f"val {metrics['val_loss']:.4f} ({metrics['seconds']:.0f}s)",
+                flush=True,
+            )
         if ckpt is None:
             ray.train.report(metrics)
             return
@@ -108,12 +112,15 @@ def fit_policy(cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, devic
 
     trainer = TorchTrainer(
         _train_loop,
-        train_loop_config={"cfg": to_dict(cfg), "algo": algo, "seed": seed, "dataset": str(dataset),
-                           "device": device},
-        scaling_config=ScalingConfig(num_workers=cfg.train.num_workers, use_gpu=device == "cuda",
-                                     resources_per_worker={"CPU": 1}),
-        run_config=RunConfig(name=run_name, storage_path=str(Path(cfg.storage, "ray_results").resolve()),
-                             failure_config=FailureConfig(max_failures=1)),
+        train_loop_config={"cfg": to_dict(cfg), "algo": algo, "seed": seed, "dataset": str(dataset), "device": device},
+        scaling_config=ScalingConfig(
+            num_workers=cfg.train.num_workers, use_gpu=device == "cuda", resources_per_worker={"CPU": 1}
+        ),
+        run_config=RunConfig(
+            name=run_name,
+            storage_path=str(Path(cfg.storage, "ray_results").resolve()),
+            failure_config=FailureConfig(max_failures=1),
+        ),
     )
     result = trainer.fit()
     if result.checkpoint is None:

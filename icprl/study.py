@@ -20,7 +20,7 @@ from icprl import deploy, distributed, plots, train
 from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, ExperimentConfig, config_hash, flatten, to_dict
 from icprl.data import build, io, loader
-from icprl.envs import darkroom as dr
+from icprl.envs import registry
 from icprl.stats import Summary, mean_ci95
 from icprl.tracking import Tracker
 
@@ -63,11 +63,23 @@ def evaluate_checkpoint(checkpoint: Path, dataset: Path, cfg: ExperimentConfig, 
     batch, meta = loader.load(dataset, train.CONTEXT_TABLE[ckpt["algo"]], "test")
     goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[meta.task_id]
     t0 = time.perf_counter()
-    returns = deploy.deploy_offline(policy, batch, goals, cfg.eval.episodes_per_context, cfg.env.start,
-                                    cfg.eval.action_selection, seed=10_000 + seed)
-    return {"returns": returns, "task_id": meta.task_id, "quality": meta.quality,
-            "context_return": meta.context_return, "seconds": time.perf_counter() - t0,
-            "episodes": returns.size}
+    returns = deploy.deploy_offline(
+        policy,
+        batch,
+        goals,
+        cfg.eval.episodes_per_context,
+        cfg.env.start,
+        cfg.eval.action_selection,
+        seed=10_000 + seed,
+    )
+    return {
+        "returns": returns,
+        "task_id": meta.task_id,
+        "quality": meta.quality,
+        "context_return": meta.context_return,
+        "seconds": time.perf_counter() - t0,
+        "episodes": returns.size,
+    }
 
 
 def per_task(values: np.ndarray, task_id: np.ndarray) -> np.ndarray:
@@ -76,18 +88,19 @@ def per_task(values: np.ndarray, task_id: np.ndarray) -> np.ndarray:
     return np.array([flat[task_id == t].mean() for t in np.unique(task_id)])
 
 
-def reference_returns(manifest: dict[str, Any], cfg: ExperimentConfig, episodes_per_task: int = 200
-                      ) -> tuple[dict[str, Summary], Summary]:
+def reference_returns(
+    manifest: dict[str, Any], cfg: ExperimentConfig, episodes_per_task: int = 200
+) -> tuple[dict[str, Summary], Summary]:
     """Behavior (calibrated mixture) and optimal returns on the held-out goals."""
     goals = np.asarray(manifest["goals"], dtype=np.int64)[manifest["splits"]["test"]]
-    behavior = {}
+    behavior: dict[str, Summary] = {}
     for q in QUALITIES:
         p = manifest["calibration"][q]["p"]
         rng = np.random.default_rng(cfg.data.seed + 17)
         g = np.repeat(goals, episodes_per_task, axis=0)
         ro = beh.rollout_mixed(g, np.full(len(g), p), cfg.env.horizon, cfg.env.size, cfg.env.start, rng)
         behavior[q] = mean_ci95(ro.rewards.sum(1).reshape(len(goals), episodes_per_task).mean(1))
-    optimum = mean_ci95(dr.optimal_return(goals, cfg.env.horizon, cfg.env.size, cfg.env.start))
+    optimum = mean_ci95(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
     return behavior, optimum
 
 
@@ -101,8 +114,10 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> StudyResult:
     progress(f"{stamp()} data: calibrating behavior policies and planning the dataset")
     plan = build.plan(cfg.env, cfg.data)
     for q, c in zip(QUALITIES, plan.calibration, strict=True):
-        progress(f"{stamp()}   {q:6s}: p = {c.p:.4f}, measured return {c.measured_fraction:.3f} of optimum "
-                 f"(target {c.target})")
+        progress(
+            f"{stamp()}   {q:6s}: p = {c.p:.4f}, measured return {c.measured_fraction:.3f} of optimum "
+            f"(target {c.target})"
+        )
     dataset = distributed.build_dataset(plan, storage / "datasets", workers=max(1, _cpus() - 0))
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} data: {dataset} ({manifest['row_counts']} rows, hash {plan.digest})")
@@ -144,8 +159,9 @@ def _train_and_evaluate(cfg, jobs, dataset, device, progress, stamp):
             running[ref], used = ("eval", job, 1), used + 1
         while pending_fits and used + fit_cost <= slots:
             job = pending_fits.pop(0)
-            ref = distributed.fit_policy_task.remote(cfg_d, job[0], job[1], str(dataset), device,
-                                                     f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}")
+            ref = distributed.fit_policy_task.remote(
+                cfg_d, job[0], job[1], str(dataset), device, f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"
+            )
             running[ref], used = ("fit", job, fit_cost), used + fit_cost
             progress(f"{stamp()} train: started {job[0]} seed {job[1]}")
         done, _ = ray.wait(list(running), num_returns=1)
@@ -157,8 +173,10 @@ def _train_and_evaluate(cfg, jobs, dataset, device, progress, stamp):
             progress(f"{stamp()} train: finished {job[0]} seed {job[1]} ({len(checkpoints)}/{len(jobs)})")
         else:
             evals[job] = ray.get(done[0])
-            progress(f"{stamp()} eval: {job[0]} seed {job[1]} deployed {evals[job]['episodes']} episodes in "
-                     f"{evals[job]['seconds']:.1f}s ({len(evals)}/{len(jobs)})")
+            progress(
+                f"{stamp()} eval: {job[0]} seed {job[1]} deployed {evals[job]['episodes']} episodes in "
+                f"{evals[job]['seconds']:.1f}s ({len(evals)}/{len(jobs)})"
+            )
     return checkpoints, evals
 
 
@@ -175,19 +193,25 @@ def _summarise(cfg, evals, behavior, optimum):
                 units.append(tasks)
                 ctx.append(e["context_return"][m].mean())
             s = mean_ci95(np.concatenate(units))
-            rows.append(Row(ENV, SETTING, algo, q, s.mean, s.ci95, s.n, behavior[q].mean, float(np.mean(ctx)),
-                            optimum.mean))
+            rows.append(
+                Row(ENV, SETTING, algo, q, s.mean, s.ci95, s.n, behavior[q].mean, float(np.mean(ctx)), optimum.mean)
+            )
     return rows, per_seed
 
 
 def format_table(rows: list[Row] | tuple[Row, ...]) -> str:
     """Markdown table of the results (printed in the terminal and logged as an artifact)."""
-    lines = ["| env | setting | algo | quality | return (mean ± 95% CI) | n | fraction of optimum "
-             "| behavior | context | optimum |", "|" + "---|" * 10]
+    lines = [
+        "| env | setting | algo | quality | return (mean ± 95% CI) | n | fraction of optimum "
+        "| behavior | context | optimum |",
+        "|" + "---|" * 10,
+    ]
     for r in rows:
-        lines.append(f"| {r.env} | {r.setting} | {r.algo} | {r.quality} | {r.return_mean:.2f} ± {r.return_ci95:.2f} "
-                     f"| {r.n} | {r.fraction:.3f} | {r.behavior_return_mean:.2f} | {r.context_return_mean:.2f} "
-                     f"| {r.optimal_return_mean:.2f} |")
+        lines.append(
+            f"| {r.env} | {r.setting} | {r.algo} | {r.quality} | {r.return_mean:.2f} ± {r.return_ci95:.2f} "
+            f"| {r.n} | {r.fraction:.3f} | {r.behavior_return_mean:.2f} | {r.context_return_mean:.2f} "
+            f"| {r.optimal_return_mean:.2f} |"
+        )
     return "\n".join(lines)
 
 
@@ -202,45 +226,111 @@ def _log(cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, o
         tr.artifact(parent, out / "manifest.json", "dataset")
         train_ids = {}
         for (algo, seed), ck in checkpoints.items():
-            rid = tr.start(f"train-{algo}-s{seed}", {**base, "kind": "train", "algo": algo, "seed": str(seed)},
-                           {**params, "algo": algo, "seed": str(seed)}, parent=parent)
+            rid = tr.start(
+                f"train-{algo}-s{seed}",
+                {**base, "kind": "train", "algo": algo, "seed": str(seed)},
+                {**params, "algo": algo, "seed": str(seed)},
+                parent=parent,
+            )
             ckpt = train.load_policy(Path(ck))[1]
             tr.history(rid, ckpt["history"])
-            tr.metrics(rid, {"best_val_loss": ckpt["best_val_loss"], "best_step": ckpt["best_step"],
-                             "train_seconds": ckpt["seconds"]})
+            tr.metrics(
+                rid,
+                {
+                    "best_val_loss": ckpt["best_val_loss"],
+                    "best_step": ckpt["best_step"],
+                    "train_seconds": ckpt["seconds"],
+                },
+            )
             tr.artifact(rid, Path(ck), "checkpoint")
             tr.finish(rid)
             train_ids[(algo, seed)] = rid
         for (algo, seed, q), (s, ctx_ret) in per_seed.items():
-            tags = {**base, "kind": "eval", "algo": algo, "quality": q, "seed": str(seed),
-                    "train_run_id": train_ids[(algo, seed)]}
+            tags = {
+                **base,
+                "kind": "eval",
+                "algo": algo,
+                "quality": q,
+                "seed": str(seed),
+                "train_run_id": train_ids[(algo, seed)],
+            }
             rid = tr.start(f"eval-{algo}-{q}-s{seed}", tags, {**params, "algo": algo, "seed": str(seed)}, parent)
-            tr.metrics(rid, {"return_mean": s.mean, "return_ci95": s.ci95, "n_tasks": s.n,
-                             "behavior_return_mean": behavior[q].mean, "optimal_return_mean": optimum.mean,
-                             "context_return_mean": ctx_ret,
-                             "deploy_episodes_per_s": evals[(algo, seed)]["episodes"] / evals[(algo, seed)]["seconds"]})
+            tr.metrics(
+                rid,
+                {
+                    "return_mean": s.mean,
+                    "return_ci95": s.ci95,
+                    "n_tasks": s.n,
+                    "behavior_return_mean": behavior[q].mean,
+                    "optimal_return_mean": optimum.mean,
+                    "context_return_mean": ctx_ret,
+                    "deploy_episodes_per_s": evals[(algo, seed)]["episodes"] / evals[(algo, seed)]["seconds"],
+                },
+            )
             tr.finish(rid)
         for r in rows:
-            rid = tr.start(f"summary-{r.algo}-{r.quality}",
-                           {**base, "kind": "summary", "algo": r.algo, "quality": r.quality, "seed": "all"},
-                           {**params, "algo": r.algo, "seed": "all"}, parent)
-            tr.metrics(rid, {"return_mean": r.return_mean, "return_ci95": r.return_ci95, "n_units": r.n,
-                             "behavior_return_mean": r.behavior_return_mean,
-                             "optimal_return_mean": r.optimal_return_mean,
-                             "context_return_mean": r.context_return_mean, "fraction_of_optimum": r.fraction})
+            rid = tr.start(
+                f"summary-{r.algo}-{r.quality}",
+                {**base, "kind": "summary", "algo": r.algo, "quality": r.quality, "seed": "all"},
+                {**params, "algo": r.algo, "seed": "all"},
+                parent,
+            )
+            tr.metrics(
+                rid,
+                {
+                    "return_mean": r.return_mean,
+                    "return_ci95": r.return_ci95,
+                    "n_units": r.n,
+                    "behavior_return_mean": r.behavior_return_mean,
+                    "optimal_return_mean": r.optimal_return_mean,
+                    "context_return_mean": r.context_return_mean,
+                    "fraction_of_optimum": r.fraction,
+                },
+            )
             tr.finish(rid)
         table = format_table(rows)
         (out / "results.md").write_text(table + "\n")
         with open(out / "results.csv", "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["env", "setting", "algo", "quality", "return_mean", "return_ci95", "n",
-                        "behavior_return_mean", "context_return_mean", "optimal_return_mean"])
+            w.writerow(
+                [
+                    "env",
+                    "setting",
+                    "algo",
+                    "quality",
+                    "return_mean",
+                    "return_ci95",
+                    "n",
+                    "behavior_return_mean",
+                    "context_return_mean",
+                    "optimal_return_mean",
+                ]
+            )
             for r in rows:
-                w.writerow([r.env, r.setting, r.algo, r.quality, r.return_mean, r.return_ci95, r.n,
-                            r.behavior_return_mean, r.context_return_mean, r.optimal_return_mean])
+                w.writerow(
+                    [
+                        r.env,
+                        r.setting,
+                        r.algo,
+                        r.quality,
+                        r.return_mean,
+                        r.return_ci95,
+                        r.n,
+                        r.behavior_return_mean,
+                        r.context_return_mean,
+                        r.optimal_return_mean,
+                    ]
+                )
         results = {(r.algo, r.quality): Summary(r.return_mean, r.return_ci95, r.n) for r in rows}
-        plots.returns_by_quality(out / "returns_by_quality.png", f"DarkRoom I-PRL ({cfg.preset})", QUALITIES,
-                                 cfg.algos, results, {q: behavior[q].mean for q in QUALITIES}, optimum.mean)
+        plots.returns_by_quality(
+            out / "returns_by_quality.png",
+            f"DarkRoom I-PRL ({cfg.preset})",
+            QUALITIES,
+            cfg.algos,
+            results,
+            {q: behavior[q].mean for q in QUALITIES},
+            optimum.mean,
+        )
         for name in ("results.md", "results.csv", "returns_by_quality.png"):
             tr.artifact(parent, out / name)
         tr.metrics(parent, {f"return_mean.{r.algo}.{r.quality}": r.return_mean for r in rows})

@@ -26,8 +26,9 @@ class Tracker:
         self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(cfg.experiment)
         self.uri = cfg.tracking_uri
 
-    def start(self, name: str, tags: Mapping[str, str], params: Mapping[str, str] | None = None,
-              parent: str | None = None) -> str:
+    def start(
+        self, name: str, tags: Mapping[str, str], params: Mapping[str, str] | None = None, parent: str | None = None
+    ) -> str:
         all_tags = {"mlflow.runName": name, **tags}
         if parent:
             all_tags["mlflow.parentRunId"] = parent

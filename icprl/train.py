@@ -11,7 +11,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import torch
 from torch import nn
@@ -19,14 +19,14 @@ from torch import nn
 from icprl.config import ExperimentConfig, to_dict
 from icprl.data import loader
 from icprl.data.loader import ContextBatch
-from icprl.envs import darkroom as dr
+from icprl.envs import registry
 from icprl.models import transformer as tfm
 from icprl.models.policy import DiscretePolicy, PolicySpec
 from icprl.objectives.dpt import dpt_loss
 from icprl.objectives.icpo import icpo_loss
 
 CHECKPOINT_FILE = "policy.pt"
-CONTEXT_TABLE = {"dpt": "dpt", "dp2t": "iprl", "icpo": "iprl"}
+CONTEXT_TABLE: dict[str, Literal["iprl", "dpt"]] = {"dpt": "dpt", "dp2t": "iprl", "icpo": "iprl"}
 """Which dataset table each method pretrains on (DPT: rewards; DP²T and ICPO: preferences)."""
 
 Report = Callable[[dict[str, float], dict[str, Any] | None], None]
@@ -40,12 +40,17 @@ class TrainOutcome(NamedTuple):
 def policy_spec(cfg: ExperimentConfig, algo: str) -> PolicySpec:
     if algo not in CONTEXT_TABLE:
         raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(CONTEXT_TABLE)}")
-    return PolicySpec(context_kind=CONTEXT_TABLE[algo], grid_size=cfg.env.size, n_actions=dr.N_ACTIONS,
-                      horizon=cfg.env.horizon)  # type: ignore[arg-type]
+    return PolicySpec(
+        context_kind=CONTEXT_TABLE[algo],
+        grid_size=cfg.env.size,
+        n_actions=registry.get(cfg.env.name).n_actions,
+        horizon=cfg.env.horizon,
+    )
 
 
-def objective(policy: nn.Module, core: DiscretePolicy, b: ContextBatch, algo: str, cfg: ExperimentConfig,
-              n_icpo_queries: int = 0) -> torch.Tensor:
+def objective(
+    policy: nn.Module, core: DiscretePolicy, b: ContextBatch, algo: str, cfg: ExperimentConfig, n_icpo_queries: int = 0
+) -> torch.Tensor:
     """The method's pretraining loss on a batch (``policy`` may be a DDP wrapper of ``core``).
 
     ICPO scores the context's own states as queries; ``n_icpo_queries > 0`` scores a random subset of
@@ -74,12 +79,13 @@ def objective(policy: nn.Module, core: DiscretePolicy, b: ContextBatch, algo: st
 
 
 @torch.no_grad()
-def evaluate_loss(policy: nn.Module, core: DiscretePolicy, data: ContextBatch, algo: str,
-                  cfg: ExperimentConfig, chunk: int = 256) -> float:
+def evaluate_loss(
+    policy: nn.Module, core: DiscretePolicy, data: ContextBatch, algo: str, cfg: ExperimentConfig, chunk: int = 256
+) -> float:
     policy.eval()
     total, n = 0.0, 0
     for i in range(0, len(data), chunk):
-        b = data.index(slice(i, i + chunk))
+        b = data.select(slice(i, i + chunk))
         total += float(objective(policy, core, b, algo, cfg)) * len(b)
         n += len(b)
     policy.train()
@@ -113,7 +119,7 @@ def train_policy(
     running, n_run, step = 0.0, 0, 0
     for step in range(1, tc.max_steps + 1):
         idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen).to(device)
-        loss = objective(policy, core, train_data.index(idx), algo, cfg, tc.icpo_queries)
+        loss = objective(policy, core, train_data.select(idx), algo, cfg, tc.icpo_queries)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
@@ -121,8 +127,13 @@ def train_policy(
         running, n_run = running + loss.item(), n_run + 1
         if step % tc.eval_every == 0 or step == tc.max_steps:
             val = evaluate_loss(policy, core, val_data, algo, cfg)
-            row = {"step": float(step), "train_loss": running / n_run, "val_loss": val,
-                   "samples": float(step * tc.batch_size), "seconds": time.perf_counter() - t0}
+            row = {
+                "step": float(step),
+                "train_loss": running / n_run,
+                "val_loss": val,
+                "samples": float(step * tc.batch_size),
+                "seconds": time.perf_counter() - t0,
+            }
             history.append(row)
             running, n_run = 0.0, 0
             if val < best_val - 1e-6:
@@ -135,8 +146,14 @@ def train_policy(
                 break
     ckpt = {
         "state_dict": {k: v.cpu() for k, v in best_state.items()},
-        "spec": dataclasses.asdict(spec), "config": to_dict(cfg), "algo": algo, "seed": seed,
-        "best_step": best_step, "best_val_loss": best_val, "steps": step, "history": history,
+        "spec": dataclasses.asdict(spec),
+        "config": to_dict(cfg),
+        "algo": algo,
+        "seed": seed,
+        "best_step": best_step,
+        "best_val_loss": best_val,
+        "steps": step,
+        "history": history,
         "seconds": time.perf_counter() - t0,
     }
     report({"best_val_loss": best_val, "best_step": float(best_step), "steps": float(step)}, ckpt)

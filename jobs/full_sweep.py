@@ -52,11 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     for name in chosen:
         print(f"=== study {name} (preset {cfg.preset}) ===", flush=True)
         result = study.run(cfg, progress=lambda m: print(m, flush=True))
-        print(f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, "
-              f"{result.seconds:.0f}s (dataset {result.dataset})")
+        print(
+            f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, "
+            f"{result.seconds:.0f}s (dataset {result.dataset})"
+        )
         print(study.format_table(result.rows))
-    print(f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
-          f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}")
+    print(
+        f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
+        f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}"
+    )
     return 0
 
 

@@ -24,6 +24,7 @@ def test_mixture_extremes():
     goals = np.array([[3, 3], [7, 1]])
     opt = dr.optimal_return(goals, 100, 10, "random").mean()
     assert beh.mixture_return(goals, 1.0, 100, 10, "random", 400, seed=0) == np.float64(
-        beh.mixture_return(goals, 1.0, 100, 10, "random", 400, seed=0))
+        beh.mixture_return(goals, 1.0, 100, 10, "random", 400, seed=0)
+    )
     assert abs(beh.mixture_return(goals, 1.0, 100, 10, "random", 4000, seed=0) - opt) < 1.0
     assert beh.mixture_return(goals, 0.0, 100, 10, "random", 400, seed=0) < 0.1 * opt

@@ -49,7 +49,9 @@ def test_advantage_values_and_optimal_return():
     assert set(np.unique(adv)) <= {0.0, -1.0, -2.0}
     # optimal return from a random start = mean over cells of 101 - max(d, 1)
     d = np.abs(cells - [4, 6]).sum(1)
-    assert dr.optimal_return(np.array([[4, 6]]), 100, size, "random")[0] == pytest.approx(np.mean(101 - np.maximum(d, 1)))
+    assert dr.optimal_return(np.array([[4, 6]]), 100, size, "random")[0] == pytest.approx(
+        np.mean(101 - np.maximum(d, 1))
+    )
     assert dr.optimal_return(np.array([[4, 6]]), 100, size, "origin")[0] == 101 - 10
 
 

@@ -49,7 +49,9 @@ def test_iprl_rows_follow_the_preferred_action(smoke_dataset, smoke_cfg):
     assert (y.reshape(-1)[da < 0] == 0).mean() > 0.7
     qa = schema.column_numpy(tab, "query_action")
     qo = schema.column_numpy(tab, "query_obs").astype(int)
-    np.testing.assert_array_equal(qa.reshape(-1), dr.optimal_action(qo.reshape(-1, 2), np.repeat(goals, qa.shape[1], 0)))
+    np.testing.assert_array_equal(
+        qa.reshape(-1), dr.optimal_action(qo.reshape(-1, 2), np.repeat(goals, qa.shape[1], 0))
+    )
 
 
 def test_splits_and_qualities(smoke_dataset, smoke_cfg):
@@ -88,8 +90,9 @@ def test_wrong_schema_names_file_and_column(tmp_path, smoke_dataset):
     shutil.copytree(smoke_dataset, ds)
     victim = sorted((ds / "iprl").glob("*.parquet"))[0]
     tab = pq.read_table(victim)
-    bad = tab.set_column(tab.schema.get_field_index("label"), "label",
-                         pa.array([[0.5] * 3] * tab.num_rows, type=pa.list_(pa.float64())))
+    bad = tab.set_column(
+        tab.schema.get_field_index("label"), "label", pa.array([[0.5] * 3] * tab.num_rows, type=pa.list_(pa.float64()))
+    )
     pq.write_table(bad, victim)
     with pytest.raises(io.DatasetError, match=rf"{victim.name}.*column 'label'"):
         io.read_table(ds, "iprl")

@@ -56,8 +56,9 @@ def test_cached_context_equals_full_forward():
 
 def test_training_reduces_loss_and_checkpoint_embeds_config(tmp_path, smoke_cfg, smoke_dataset):
     reports = []
-    out = train.train_policy(smoke_cfg, "icpo", 0, smoke_dataset, torch.device("cpu"),
-                             lambda m, c: reports.append((m, c)))
+    out = train.train_policy(
+        smoke_cfg, "icpo", 0, smoke_dataset, torch.device("cpu"), lambda m, c: reports.append((m, c))
+    )
     hist = out.history
     assert hist and hist[-1]["step"] >= smoke_cfg.train.eval_every
     assert hist[0]["train_loss"] > hist[-1]["train_loss"] or hist[0]["val_loss"] > out.checkpoint["best_val_loss"]
@@ -74,6 +75,8 @@ def test_training_reduces_loss_and_checkpoint_embeds_config(tmp_path, smoke_cfg,
 
 
 def test_same_seed_same_training(smoke_cfg, smoke_dataset):
-    runs = [train.train_policy(smoke_cfg, "dp2t", 3, smoke_dataset, torch.device("cpu"), lambda m, c: None)
-            for _ in range(2)]
+    runs = [
+        train.train_policy(smoke_cfg, "dp2t", 3, smoke_dataset, torch.device("cpu"), lambda m, c: None)
+        for _ in range(2)
+    ]
     assert runs[0].history == [{**r, "seconds": runs[0].history[i]["seconds"]} for i, r in enumerate(runs[1].history)]

@@ -19,9 +19,23 @@ def test_full_sweep_smoke(tmp_path):
     env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
     env.pop("RAY_ADDRESS", None)
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "jobs" / "full_sweep.py"), "--preset", "smoke", "--num-cpus", "2",
-         "--storage", str(tmp_path / "store"), "--tracking-uri", uri],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400,
+        [
+            sys.executable,
+            str(ROOT / "jobs" / "full_sweep.py"),
+            "--preset",
+            "smoke",
+            "--num-cpus",
+            "2",
+            "--storage",
+            str(tmp_path / "store"),
+            "--tracking-uri",
+            uri,
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=400,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "| darkroom | iprl | icpo | high |" in proc.stdout  # the results table is printed

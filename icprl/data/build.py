@@ -19,7 +19,7 @@ import icprl
 from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, DataConfig, EnvConfig, config_hash, to_dict
 from icprl.data import collect, io, schema
-from icprl.envs import darkroom as dr
+from icprl.envs import registry
 
 
 @dataclass(frozen=True)
@@ -46,9 +46,12 @@ class DatasetPlan:
             "splits": self.splits,
             "goals": self.goals.tolist(),
             "calibration": {
-                q: c._asdict() | {"optimal_return_train": float(
-                    dr.optimal_return(self.goals[self.splits["train"]], self.env.horizon, self.env.size,
-                                      self.env.start).mean())}
+                q: c._asdict()
+                | {
+                    "optimal_return_train": float(
+                        registry.get(self.env.name).optimal_return(self.goals[self.splits["train"]], self.env).mean()
+                    )
+                }
                 for q, c in zip(QUALITIES, self.calibration, strict=True)
             },
             "row_counts": row_counts,
@@ -61,18 +64,23 @@ class DatasetPlan:
 
 def plan(env: EnvConfig, data: DataConfig) -> DatasetPlan:
     """Split tasks, calibrate the behavior mixtures on the *pretraining* goals, and cut shards."""
-    if env.name != "darkroom":
-        raise ValueError(f"dataset planning for env {env.name!r} is not implemented")
-    train_goals, test_goals = dr.task_split(env.size, env.n_tasks, env.n_test_tasks, env.split_seed)
+    family = registry.get(env.name)
+    if family.name != "darkroom":
+        raise ValueError(f"context datasets for env {env.name!r} are not implemented yet")
+    train_goals, test_goals = family.split(env)
     goals = np.concatenate([train_goals, test_goals])
     n_train = len(train_goals)
     n_val = max(1, int(round(data.val_fraction * n_train)))
     ids = np.arange(len(goals))
-    splits = {"train": ids[: n_train - n_val].tolist(), "val": ids[n_train - n_val : n_train].tolist(),
-              "test": ids[n_train:].tolist()}
+    splits = {
+        "train": ids[: n_train - n_val].tolist(),
+        "val": ids[n_train - n_val : n_train].tolist(),
+        "test": ids[n_train:].tolist(),
+    }
     calib = tuple(
-        beh.calibrate(train_goals, t, env.horizon, env.size, env.start, data.calibration_episodes,
-                      seed=data.seed * 7919 + i)
+        beh.calibrate(
+            train_goals, t, env.horizon, env.size, env.start, data.calibration_episodes, seed=data.seed * 7919 + i
+        )
         for i, t in enumerate(data.target_fractions)
     )
     n_queries = data.queries_per_context or env.horizon + 1
@@ -82,20 +90,24 @@ def plan(env: EnvConfig, data: DataConfig) -> DatasetPlan:
         for s_i, (split, task_ids) in enumerate(splits.items()):
             chunks = np.array_split(np.asarray(task_ids), min(data.n_shards, len(task_ids)))
             for c_i, chunk in enumerate(chunks):
-                specs.append(collect.ShardSpec(
-                    table=table, split=split, task_ids=tuple(int(i) for i in chunk),
-                    goals=tuple((int(g[0]), int(g[1])) for g in goals[chunk]),
-                    qualities=QUALITIES, ps=tuple(c.p for c in calib),
-                    contexts_per_quality=data.eval_contexts_per_task if split == "test" else data.contexts_per_task,
-                    seed=(data.seed, t_i, s_i, c_i),
-                ))
+                specs.append(
+                    collect.ShardSpec(
+                        table=table,
+                        split=split,
+                        task_ids=tuple(int(i) for i in chunk),
+                        goals=tuple((int(g[0]), int(g[1])) for g in goals[chunk]),
+                        qualities=QUALITIES,
+                        ps=tuple(c.p for c in calib),
+                        contexts_per_quality=data.eval_contexts_per_task if split == "test" else data.contexts_per_task,
+                        seed=(data.seed, t_i, s_i, c_i),
+                    )
+                )
     digest = config_hash(env, data, {"schema_version": schema.SCHEMA_VERSION})
     return DatasetPlan(digest, env, data, dims, tuple(specs), calib, splits, goals)
 
 
 def run_spec(p: DatasetPlan, spec: collect.ShardSpec):
-    return collect.generate_shard(spec, p.env.horizon, p.env.size, p.env.start, p.data.bt_temperature,
-                                  p.dims.n_queries)
+    return collect.generate_shard(spec, p.env.horizon, p.env.size, p.env.start, p.data.bt_temperature, p.dims.n_queries)
 
 
 def write_local(p: DatasetPlan, root: str | Path) -> Path:

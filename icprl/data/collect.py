@@ -39,7 +39,12 @@ class ShardSpec:
 
 
 def iprl_rollout(
-    goals: np.ndarray, p: np.ndarray, horizon: int, size: int, start: str, temperature: float,
+    goals: np.ndarray,
+    p: np.ndarray,
+    horizon: int,
+    size: int,
+    start: str,
+    temperature: float,
     rng: np.random.Generator,
 ) -> dict[str, np.ndarray]:
     """N I-PRL contexts at once; returns obs/next_obs ``(N, H, 2)``, action_a/b, label ``(N, H)``."""
@@ -60,8 +65,7 @@ def iprl_rollout(
         ret += dr.rewards(nxt, goals)
         s = nxt
     next_obs = np.concatenate([obs[:, 1:], s[:, None]], axis=1)
-    return {"obs": obs, "next_obs": next_obs, "action_a": act_a, "action_b": act_b, "label": lab,
-            "context_return": ret}
+    return {"obs": obs, "next_obs": next_obs, "action_a": act_a, "action_b": act_b, "label": lab, "context_return": ret}
 
 
 def dpt_rollout(
@@ -69,8 +73,13 @@ def dpt_rollout(
 ) -> dict[str, np.ndarray]:
     """N reward-annotated behavior trajectories of the mixture (the DPT context)."""
     ro = beh.rollout_mixed(goals, p, horizon, size, start, rng)
-    return {"obs": ro.states, "next_obs": ro.next_states, "action": ro.actions, "reward": ro.rewards,
-            "context_return": ro.rewards.sum(1)}
+    return {
+        "obs": ro.states,
+        "next_obs": ro.next_states,
+        "action": ro.actions,
+        "reward": ro.rewards,
+        "context_return": ro.rewards.sum(1),
+    }
 
 
 def queries(goals: np.ndarray, n_queries: int, size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -81,8 +90,9 @@ def queries(goals: np.ndarray, n_queries: int, size: int, rng: np.random.Generat
     return {"query_obs": q, "query_action": a}
 
 
-def generate_shard(spec: ShardSpec, horizon: int, size: int, start: str, temperature: float,
-                   n_queries: int) -> pa.Table:
+def generate_shard(
+    spec: ShardSpec, horizon: int, size: int, start: str, temperature: float, n_queries: int
+) -> pa.Table:
     """All rows of one shard as an Arrow table of the ``spec.table`` schema."""
     rng = np.random.default_rng(np.random.SeedSequence(list(spec.seed)))
     n_q = len(spec.qualities)
@@ -101,9 +111,14 @@ def generate_shard(spec: ShardSpec, horizon: int, size: int, start: str, tempera
         cols = dpt_rollout(goals, p, horizon, size, start, rng)
     cols.update(queries(goals, n_queries, size, rng))
     n = len(goals)
-    cols.update(split=np.full(n, spec.split), task_id=task_ids, task=goals.astype(np.float32),
-                context_idx=ctx.astype(np.int32), quality=np.asarray(spec.qualities)[q_idx],
-                p=p.astype(np.float32))
+    cols.update(
+        split=np.full(n, spec.split),
+        task_id=task_ids,
+        task=goals.astype(np.float32),
+        context_idx=ctx.astype(np.int32),
+        quality=np.asarray(spec.qualities)[q_idx],
+        p=p.astype(np.float32),
+    )
     cols["obs"], cols["next_obs"] = cols["obs"].astype(np.float32), cols["next_obs"].astype(np.float32)
     cols["query_obs"] = cols["query_obs"].astype(np.float32)
     dims = schema.Dims(horizon=horizon, n_queries=n_queries, obs_dim=2, task_dim=2)

@@ -16,9 +16,7 @@ def bt_probability(score_a: np.ndarray, score_b: np.ndarray, temperature: float 
     return 1.0 / (1.0 + np.exp(-z))
 
 
-def bt_labels(
-    score_a: np.ndarray, score_b: np.ndarray, temperature: float, rng: np.random.Generator
-) -> np.ndarray:
+def bt_labels(score_a: np.ndarray, score_b: np.ndarray, temperature: float, rng: np.random.Generator) -> np.ndarray:
     """Draw y ~ Bernoulli(P(a > b)); y = 1 means a is preferred. Returns int8 of the input's shape."""
     p = bt_probability(score_a, score_b, temperature)
     return (rng.random(p.shape) < p).astype(np.int8)

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -29,11 +29,14 @@ class ContextBatch(NamedTuple):
     def __len__(self) -> int:
         return self.obs.shape[0]
 
-    def index(self, idx: torch.Tensor | slice) -> ContextBatch:
-        return ContextBatch(*(None if t is None else t[idx] for t in self))
+    def select(self, idx: torch.Tensor | slice) -> ContextBatch:
+        """The contexts at ``idx`` (rows of every field)."""
+        fields: list[Any] = [None if t is None else t[idx] for t in self]
+        return ContextBatch(*fields)
 
     def to(self, device: torch.device) -> ContextBatch:
-        return ContextBatch(*(None if t is None else t.to(device) for t in self))
+        fields: list[Any] = [None if t is None else t.to(device) for t in self]
+        return ContextBatch(*fields)
 
 
 class ContextMeta(NamedTuple):
@@ -57,7 +60,7 @@ def load(path: Path, table: str, split: str) -> tuple[ContextBatch, ContextMeta]
         raise io.DatasetError(f"{path / table}: no rows for split {split!r}")
 
     def col(name: str, dtype: torch.dtype) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(schema.column_numpy(tab, name))).to(dtype)
+        return torch.from_numpy(np.array(schema.column_numpy(tab, name))).to(dtype)
 
     discrete = io.dims_of(io.read_manifest(path)).act_dim == 0
     act = torch.long if discrete else torch.float32
@@ -65,11 +68,15 @@ def load(path: Path, table: str, split: str) -> tuple[ContextBatch, ContextMeta]
     for name in _FIELDS[table]:
         extra[name] = col(name, torch.float32 if name in ("reward", "label") else act)
     batch = ContextBatch(
-        obs=col("obs", torch.float32), next_obs=col("next_obs", torch.float32),
-        query_obs=col("query_obs", torch.float32), query_action=col("query_action", act), **extra,
+        obs=col("obs", torch.float32),
+        next_obs=col("next_obs", torch.float32),
+        query_obs=col("query_obs", torch.float32),
+        query_action=col("query_action", act),
+        **extra,
     )
     meta = ContextMeta(
-        task_id=schema.column_numpy(tab, "task_id"), quality=schema.column_numpy(tab, "quality").astype(str),
+        task_id=schema.column_numpy(tab, "task_id"),
+        quality=schema.column_numpy(tab, "quality").astype(str),
         context_return=schema.column_numpy(tab, "context_return"),
     )
     return batch, meta

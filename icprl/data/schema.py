@@ -6,6 +6,7 @@ alone) gets the shapes back without Ray's tensor extension type. One row is one 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,7 +63,7 @@ def schema(table: str, d: Dims) -> pa.Schema:
     return pa.schema(common + extra)
 
 
-def to_arrow(columns: dict[str, np.ndarray | list], sch: pa.Schema) -> pa.Table:
+def to_arrow(columns: Mapping[str, np.ndarray], sch: pa.Schema) -> pa.Table:
     """Build a table of ``sch`` from numpy arrays shaped like the nested fixed-size lists."""
     arrays = []
     for f in sch:

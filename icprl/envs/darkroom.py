@@ -47,9 +47,7 @@ def optimal_q(states: np.ndarray, goals: np.ndarray, steps_left: np.ndarray | in
     return r + optimal_value(nxt, goals[:, None, :], (k - 1)[:, None])
 
 
-def optimal_advantage(
-    states: np.ndarray, goals: np.ndarray, steps_left: np.ndarray | int, size: int
-) -> np.ndarray:
+def optimal_advantage(states: np.ndarray, goals: np.ndarray, steps_left: np.ndarray | int, size: int) -> np.ndarray:
     """A*_k(s, a) = Q*_k(s, a) - V*_k(s), ``(N, 5)``; values lie in {0, -1, -2}."""
     return optimal_q(states, goals, steps_left, size) - optimal_value(states, goals, steps_left)[:, None]
 

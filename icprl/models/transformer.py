@@ -49,7 +49,9 @@ class Block(nn.Module):
         self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
         self.ln2 = nn.LayerNorm(cfg.n_embd)
         self.mlp = nn.Sequential(
-            nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.GELU(), nn.Linear(4 * cfg.n_embd, cfg.n_embd),
+            nn.Linear(cfg.n_embd, 4 * cfg.n_embd),
+            nn.GELU(),
+            nn.Linear(4 * cfg.n_embd, cfg.n_embd),
             nn.Dropout(cfg.dropout),
         )
 
@@ -65,20 +67,27 @@ class Block(nn.Module):
         x = x + self.proj(y)
         return x + self.mlp(self.ln2(x))
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None, is_causal: bool = False,
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        x: torch.Tensor,
+        mask: torch.Tensor | None,
+        is_causal: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns the block's output and its keys and values ``(B, n_head, T, E / n_head)``."""
         q, k, v = self._heads(x)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, is_causal=is_causal, dropout_p=self.dropout if self.training else 0.0
+        )
         return self._finish(x, y), k, v
 
     def forward_queries(self, x: torch.Tensor, k_ctx: torch.Tensor, v_ctx: torch.Tensor) -> torch.Tensor:
         """Query tokens ``(B, Q, E)`` against cached context keys/values; each sees all context and itself."""
         q, k, v = self._heads(x)
         n_q, c = x.shape[1], k_ctx.shape[2]
-        mask = torch.cat([torch.ones(n_q, c, dtype=torch.bool, device=x.device),
-                          torch.eye(n_q, dtype=torch.bool, device=x.device)], dim=1)  # (Q, C + Q)
+        mask = torch.cat(
+            [torch.ones(n_q, c, dtype=torch.bool, device=x.device), torch.eye(n_q, dtype=torch.bool, device=x.device)],
+            dim=1,
+        )  # (Q, C + Q)
         y = F.scaled_dot_product_attention(q, torch.cat([k_ctx, k], 2), torch.cat([v_ctx, v], 2), attn_mask=mask)
         return self._finish(x, y)
 
@@ -94,7 +103,7 @@ class ContextQueryTransformer(nn.Module):
         self.query_in = nn.Linear(query_dim, cfg.n_embd)
         self.pos = nn.Embedding(max_context + 1, cfg.n_embd)  # last index: the query position
         self.drop = nn.Dropout(cfg.dropout)
-        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.blocks: list[Block] = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))  # type: ignore[assignment]
         self.ln_f = nn.LayerNorm(cfg.n_embd)
         self.apply(_init)
 
