@@ -110,11 +110,39 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class BanditConfig:
+    """The dueling-bandit study (appendix K.1): problems, data, and its own model and training."""
+
+    n_arms: int = 20
+    dim: int = 10
+    horizon: int = 200
+    n_train: int = 20_000
+    """Pretraining problems, one uniform context each (the paper: 100k)."""
+    n_val: int = 1000
+    """Pretraining problems kept apart for validation and early stopping."""
+    n_test: int = 200
+    """Held-out problems; each gets one context of every kind (uniform, Dirichlet, DTS)."""
+    feature_seed: int = 0
+    """Seed of the arm features shared by every problem."""
+    problem_seed: int = 0
+    """Seed of the problem draws (pretraining and held-out come from separate streams)."""
+    data_seed: int = 0
+    dts_alpha: float = 0.51
+    """DTS exploration parameter alpha (Wu & Liu, 2016)."""
+    n_shards: int = 4
+    dpt_queries: int = 26
+    """DPT oracle: optimal-arm queries per context at evenly spaced prefixes."""
+    algos: tuple[str, ...] = ("icpo", "dpt")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1500, patience=4))
+
+
+@dataclass(frozen=True)
 class TrackingConfig:
     tracking_uri: str = "sqlite:///mlflow.db"
     """MLflow store or server; the default is MLflow's local SQLite store in the working directory."""
-    experiment: str = "icprl-darkroom-iprl"
-    """One MLflow experiment per study."""
+    experiment_prefix: str = "icprl"
+    """One MLflow experiment per study: ``<prefix>-darkroom-iprl``, ``<prefix>-dueling-bandit``."""
 
 
 @dataclass(frozen=True)
@@ -126,6 +154,7 @@ class ExperimentConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    bandit: BanditConfig = field(default_factory=BanditConfig)
     algos: tuple[str, ...] = ALGOS
     seeds: tuple[int, ...] = (0, 1, 2)
     """Pretraining seeds; results are reported over tasks and these seeds."""
@@ -142,10 +171,20 @@ def preset(name: str) -> ExperimentConfig:
             model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
             train=TrainConfig(batch_size=16, max_steps=30, eval_every=15, patience=2),
             eval=EvalConfig(episodes_per_context=1),
+            bandit=BanditConfig(
+                n_train=300,
+                n_val=30,
+                n_test=20,
+                n_shards=2,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20),
+            ),
             seeds=(0,),
         )
     if name == "laptop":
-        return ExperimentConfig(preset="laptop")
+        # lr 1e-3 (not the paper's 3e-4, meant for 256-wide models) and the step budget were chosen on
+        # the validation (pretraining) tasks' losses and returns, never on the held-out goals.
+        return ExperimentConfig(preset="laptop", train=TrainConfig(lr=1e-3, max_steps=1200, patience=4))
     if name == "paper":
         return ExperimentConfig(
             preset="paper",
@@ -153,6 +192,15 @@ def preset(name: str) -> ExperimentConfig:
             model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
             train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10, icpo_queries=0),
             eval=EvalConfig(episodes_per_context=10),
+            bandit=BanditConfig(
+                n_train=100_000,
+                n_val=2000,
+                n_test=500,
+                n_shards=16,
+                dpt_queries=201,
+                model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
+                train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10, icpo_queries=0),
+            ),
             seeds=(0, 1, 2, 3, 4),
         )
     raise ValueError(f"unknown preset {name!r}; choose smoke, laptop or paper")
@@ -203,5 +251,5 @@ def config_hash(*parts: Any) -> str:
 
 
 _CONFIG_CLASSES: dict[str, type] = {
-    c.__name__: c for c in (EnvConfig, DataConfig, ModelConfig, TrainConfig, EvalConfig, TrackingConfig)
+    c.__name__: c for c in (EnvConfig, DataConfig, ModelConfig, TrainConfig, EvalConfig, TrackingConfig, BanditConfig)
 }

@@ -1,7 +1,7 @@
 """Ray at the edges: dataset generation through Ray Data, pretraining on Ray Train, evaluation tasks.
 
 Every function here wraps a plain-Python stage (``icprl.data.build``, ``icprl.train``,
-``icprl.deploy``) and adds only scheduling, resources and storage.
+``icprl.deploy``, ``icprl.bandit_study``) and adds only scheduling, resources and storage.
 """
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,9 @@ import torch
 
 from icprl.config import ExperimentConfig, from_dict, to_dict
 from icprl.data import build, io, schema
+
+Job = tuple[str, int]
+"""(algorithm, pretraining seed)."""
 
 
 def resolve_device(preference: str) -> str:
@@ -44,23 +48,31 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
         ray.init(num_cpus=num_cpus, runtime_env=env, include_dashboard=False, log_to_driver=True)
 
 
-# --------------------------------------------------------------------------------------------- data
-def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -> Path:
-    """Generate the planned dataset with Ray Data (one block per shard) and commit it atomically.
+def cluster_cpus() -> int:
+    return max(1, int(ray.cluster_resources().get("CPU", 1)))
 
-    A complete dataset of the same hash is reused as is.
-    """
-    final = io.final_dir(root, plan.digest)
+
+# --------------------------------------------------------------------------------------------- data
+def build_tables(
+    digest: str,
+    root: str | Path,
+    tables: dict[str, list[Any]],
+    make_table: Callable[[Any], pa.Table],
+    manifest: Callable[[dict[str, int], float], dict[str, Any]],
+    workers: int = 2,
+) -> Path:
+    """Generate each table's shards with Ray Data (one block per shard), write them as Parquet and
+    commit the dataset atomically. A complete dataset of the same hash is reused as is."""
+    final = io.final_dir(root, digest)
     if io.is_complete(final):
         return final
     t0 = time.perf_counter()
-    tmp = io.new_tmp_dir(root, plan.digest)
+    tmp = io.new_tmp_dir(root, digest)
     counts: dict[str, int] = {}
-    for table in schema.TABLES:
-        specs = [s for s in plan.specs if s.table == table]
+    for table, specs in tables.items():
 
-        def generate(batch: pa.Table, specs=specs) -> pa.Table:
-            return pa.concat_tables([build.run_spec(plan, specs[i]) for i in batch.column("shard").to_pylist()])
+        def generate(batch: pa.Table, specs: list[Any] = specs) -> pa.Table:
+            return pa.concat_tables([make_table(specs[i]) for i in batch.column("shard").to_pylist()])
 
         shards = ray.data.from_items([{"shard": i} for i in range(len(specs))], override_num_blocks=len(specs))
         rows = shards.map_batches(
@@ -68,7 +80,13 @@ def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -
         )
         rows.write_parquet(str(tmp / table))
         counts[table] = sum(pq.ParquetFile(f).metadata.num_rows for f in (tmp / table).glob("*.parquet"))
-    return io.commit(tmp, final, plan.manifest(counts, time.perf_counter() - t0))
+    return io.commit(tmp, final, manifest(counts, time.perf_counter() - t0))
+
+
+def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -> Path:
+    """The DarkRoom context dataset of ``plan`` (tables ``iprl`` and ``dpt``)."""
+    tables = {t: [s for s in plan.specs if s.table == t] for t in schema.TABLES}
+    return build_tables(plan.digest, root, tables, lambda spec: build.run_spec(plan, spec), plan.manifest, workers)
 
 
 # ------------------------------------------------------------------------------------------- train
@@ -84,7 +102,7 @@ def _train_loop(config: dict[str, Any]) -> None:
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     device = ray.train.torch.get_device() if config["device"] == "cuda" else torch.device("cpu")
-    tag = f"[{config['algo']} seed {config['seed']}]"
+    tag = f"[{config['study']} {config['algo']} seed {config['seed']}]"
 
     def report(metrics: dict[str, float], ckpt: dict[str, Any] | None) -> None:
         if rank == 0 and "val_loss" in metrics:
@@ -102,20 +120,30 @@ def _train_loop(config: dict[str, Any]) -> None:
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d) if rank == 0 else None)
 
     wrap = ray.train.torch.prepare_model if world > 1 else None
-    train.train_policy(cfg, config["algo"], config["seed"], Path(config["dataset"]), device, report, rank, wrap)
+    train.train_policy(
+        cfg, config["algo"], config["seed"], Path(config["dataset"]), device, report, rank, wrap, config["study"]
+    )
 
 
-def fit_policy(cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: str, run_name: str) -> Path:
+def fit_policy(
+    cfg: ExperimentConfig, study: str, algo: str, seed: int, dataset: Path, device: str, workers: int, run_name: str
+) -> Path:
     """One TorchTrainer fit; returns the directory of its best (last reported) checkpoint."""
     from ray.train import FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
+    loop_config = {
+        "cfg": to_dict(cfg),
+        "study": study,
+        "algo": algo,
+        "seed": seed,
+        "dataset": str(dataset),
+        "device": device,
+    }
     trainer = TorchTrainer(
         _train_loop,
-        train_loop_config={"cfg": to_dict(cfg), "algo": algo, "seed": seed, "dataset": str(dataset), "device": device},
-        scaling_config=ScalingConfig(
-            num_workers=cfg.train.num_workers, use_gpu=device == "cuda", resources_per_worker={"CPU": 1}
-        ),
+        train_loop_config=loop_config,
+        scaling_config=ScalingConfig(num_workers=workers, use_gpu=device == "cuda", resources_per_worker={"CPU": 1}),
         run_config=RunConfig(
             name=run_name,
             storage_path=str(Path(cfg.storage, "ray_results").resolve()),
@@ -129,17 +157,59 @@ def fit_policy(cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, devic
 
 
 @ray.remote(num_cpus=0)
-def fit_policy_task(cfg_dict: dict[str, Any], algo: str, seed: int, dataset: str, device: str, run_name: str) -> str:
+def fit_policy_task(cfg_dict: dict[str, Any], *args: Any) -> str:
     """A zero-CPU driver task around one fit, so several fits can run side by side."""
-    return str(fit_policy(from_dict(ExperimentConfig, cfg_dict), algo, seed, Path(dataset), device, run_name))
+    return str(fit_policy(from_dict(ExperimentConfig, cfg_dict), *args))
 
 
-# -------------------------------------------------------------------------------------------- eval
 @ray.remote(num_cpus=1)
-def evaluate_task(checkpoint: str, dataset: str, cfg_dict: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Evaluation actor work: deploy one checkpoint on every held-out context (batched over tasks)."""
-    from icprl import study
-
+def call_remote(fn: Callable[..., Any], *args: Any) -> Any:
+    """Evaluation work on one CPU (one torch thread): deployment, baselines."""
     torch.set_num_threads(1)
-    cfg = from_dict(ExperimentConfig, cfg_dict)
-    return study.evaluate_checkpoint(Path(checkpoint), Path(dataset), cfg, seed)
+    return fn(*args)
+
+
+def fit_and_evaluate(
+    cfg_dict: dict[str, Any],
+    jobs: list[Job],
+    dataset: Path,
+    device: str,
+    study: str,
+    workers: int,
+    launch_eval: Callable[[Job, str], ray.ObjectRef],
+    run_name: Callable[[Job], str],
+    progress: Callable[[str], None],
+    stamp: Callable[[], str],
+) -> tuple[dict[Job, str], dict[Job, Any]]:
+    """Run one fit per job (a zero-CPU task around a TorchTrainer) and, as each ends, its evaluation
+    (``launch_eval(job, checkpoint)``, one CPU), never asking for more CPUs than the cluster has, so
+    Train workers and evaluation never wait on each other (no deadlock on 2 cores)."""
+    slots = cluster_cpus()
+    fit_cost = max(1, workers)
+    if fit_cost > slots:
+        raise ValueError(f"{workers} Train workers per fit exceed the cluster's {slots} CPUs")
+    pending, evals_todo = list(jobs), list[Job]()
+    running: dict[ray.ObjectRef, tuple[str, Job, int]] = {}
+    checkpoints: dict[Job, str] = {}
+    evals: dict[Job, Any] = {}
+    used = 0
+    while pending or evals_todo or running:
+        while evals_todo and used + 1 <= slots:
+            job = evals_todo.pop(0)
+            running[launch_eval(job, checkpoints[job])], used = ("eval", job, 1), used + 1
+        while pending and used + fit_cost <= slots:
+            job = pending.pop(0)
+            ref = fit_policy_task.remote(cfg_dict, study, job[0], job[1], str(dataset), device, workers, run_name(job))
+            running[ref], used = ("fit", job, fit_cost), used + fit_cost
+            progress(f"{stamp()} train: started {study} {job[0]} seed {job[1]}")
+        done, _ = ray.wait(list(running), num_returns=1)
+        kind, job, cost = running.pop(done[0])
+        used -= cost
+        if kind == "fit":
+            checkpoints[job] = ray.get(done[0])
+            evals_todo.append(job)
+            progress(f"{stamp()} train: finished {study} {job[0]} seed {job[1]} ({len(checkpoints)}/{len(jobs)})")
+        else:
+            evals[job] = ray.get(done[0])
+            progress(f"{stamp()} eval: {study} {job[0]} seed {job[1]} done ({len(evals)}/{len(jobs)})")
+    return checkpoints, evals

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -38,6 +39,38 @@ def returns_by_quality(
         ax.set_title(f"{q} quality context")
     axes[0].set_ylabel("return (mean, 95% CI)")
     axes[-1].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def regret_curves(
+    path: Path,
+    title: str,
+    kinds: Sequence[str],
+    curves: dict[tuple[str, str], tuple[Any, Any]],
+) -> Path:
+    """Figure 7 style: one panel per context kind, weak regret by h per method with a 95% CI band."""
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(kinds), figsize=(4.5 * len(kinds), 3.6), sharey=True)
+    axes = list(axes) if len(kinds) > 1 else [axes]
+    styles = {"icpo": "#55a868", "dpt": "#4c72b0", "dts": "#c44e52", "behavior": "k"}
+    for ax, kind in zip(axes, kinds, strict=True):
+        for (algo, k), (mean, ci) in sorted(curves.items()):
+            if k != kind:
+                continue
+            m, c = np.asarray(mean), np.asarray(ci)
+            h = np.arange(1, len(m) + 1)
+            ls = "--" if algo == "behavior" else "-"
+            ax.plot(h, m, ls, color=styles.get(algo), label=LABELS.get(algo, algo.upper()), lw=1.4)
+            ax.fill_between(h, m - c, m + c, color=styles.get(algo), alpha=0.15)
+        ax.set_title(f"{kind} context")
+        ax.set_xlabel("h (comparisons in context)")
+    axes[0].set_ylabel("weak regret (mean, 95% CI)")
+    axes[-1].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

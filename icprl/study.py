@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import ray
 
 from icprl import deploy, distributed, plots, train
 from icprl.behavior import darkroom as beh
@@ -24,7 +23,7 @@ from icprl.envs import registry
 from icprl.stats import Summary, mean_ci95
 from icprl.tracking import Tracker
 
-ENV, SETTING = "darkroom", "iprl"
+ENV, SETTING, STUDY = "darkroom", "iprl", "darkroom_iprl"
 Progress = Callable[[str], None]
 
 
@@ -118,12 +117,26 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> StudyResult:
             f"{stamp()}   {q:6s}: p = {c.p:.4f}, measured return {c.measured_fraction:.3f} of optimum "
             f"(target {c.target})"
         )
-    dataset = distributed.build_dataset(plan, storage / "datasets", workers=max(1, _cpus() - 0))
+    dataset = distributed.build_dataset(plan, storage / "datasets", workers=distributed.cluster_cpus())
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} data: {dataset} ({manifest['row_counts']} rows, hash {plan.digest})")
 
     jobs = [(a, s) for a in cfg.algos for s in cfg.seeds]
-    checkpoints, evals = _train_and_evaluate(cfg, jobs, dataset, device, progress, stamp)
+    tag = config_hash(cfg)
+    checkpoints, evals = distributed.fit_and_evaluate(
+        to_dict(cfg),
+        jobs,
+        dataset,
+        device,
+        STUDY,
+        cfg.train.num_workers,
+        lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
+        lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}",
+        progress,
+        stamp,
+    )
+    for job, e in evals.items():
+        progress(f"    {job[0]} seed {job[1]}: {e['episodes']} deployment episodes in {e['seconds']:.1f}s")
 
     behavior, optimum = reference_returns(manifest, cfg)
     rows, per_seed = _summarise(cfg, evals, behavior, optimum)
@@ -131,53 +144,6 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> StudyResult:
     parent = _log(cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out, dataset)
     progress(f"{stamp()} done: MLflow parent run {parent} in {cfg.tracking.tracking_uri}")
     return StudyResult(tuple(rows), parent, dataset, time.perf_counter() - t0, out)
-
-
-def _cpus() -> int:
-    return max(1, int(ray.cluster_resources().get("CPU", 1)))
-
-
-def _train_and_evaluate(cfg, jobs, dataset, device, progress, stamp):
-    """Run fits (zero-CPU driver tasks, each a TorchTrainer) and evaluation tasks under a CPU budget
-    so that Train workers and evaluation never wait on each other (no deadlock on 2 cores)."""
-    slots = _cpus()
-    fit_cost = max(1, cfg.train.num_workers)
-    if fit_cost > slots:
-        raise ValueError(f"train.num_workers={cfg.train.num_workers} exceeds the cluster's {slots} CPUs")
-    cfg_d = to_dict(cfg)
-    tag = config_hash(cfg)
-    pending_fits = list(jobs)
-    running: dict[ray.ObjectRef, tuple[str, tuple[str, int], int]] = {}
-    checkpoints: dict[tuple[str, int], str] = {}
-    evals: dict[tuple[str, int], dict[str, Any]] = {}
-    pending_evals: list[tuple[str, int]] = []
-    used = 0
-    while pending_fits or pending_evals or running:
-        while pending_evals and used + 1 <= slots:
-            job = pending_evals.pop(0)
-            ref = distributed.evaluate_task.remote(checkpoints[job], str(dataset), cfg_d, job[1])
-            running[ref], used = ("eval", job, 1), used + 1
-        while pending_fits and used + fit_cost <= slots:
-            job = pending_fits.pop(0)
-            ref = distributed.fit_policy_task.remote(
-                cfg_d, job[0], job[1], str(dataset), device, f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"
-            )
-            running[ref], used = ("fit", job, fit_cost), used + fit_cost
-            progress(f"{stamp()} train: started {job[0]} seed {job[1]}")
-        done, _ = ray.wait(list(running), num_returns=1)
-        kind, job, cost = running.pop(done[0])
-        used -= cost
-        if kind == "fit":
-            checkpoints[job] = ray.get(done[0])
-            pending_evals.append(job)
-            progress(f"{stamp()} train: finished {job[0]} seed {job[1]} ({len(checkpoints)}/{len(jobs)})")
-        else:
-            evals[job] = ray.get(done[0])
-            progress(
-                f"{stamp()} eval: {job[0]} seed {job[1]} deployed {evals[job]['episodes']} episodes in "
-                f"{evals[job]['seconds']:.1f}s ({len(evals)}/{len(jobs)})"
-            )
-    return checkpoints, evals
 
 
 def _summarise(cfg, evals, behavior, optimum):
@@ -217,7 +183,7 @@ def format_table(rows: list[Row] | tuple[Row, ...]) -> str:
 
 def _log(cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out: Path, dataset: Path) -> str:
     """All MLflow logging, from the driver only: parent run, train runs, eval runs, summaries."""
-    tr = Tracker(cfg.tracking)
+    tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-darkroom-iprl")
     params = flatten(cfg)
     base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": manifest["hash"]}
     parent = tr.start(f"{ENV}-{SETTING}-{cfg.preset}", {**base, "kind": "study"}, params)

@@ -20,10 +20,10 @@ _BATCH = 100
 
 
 class Tracker:
-    def __init__(self, cfg: TrackingConfig):
+    def __init__(self, cfg: TrackingConfig, experiment: str):
         self.client = MlflowClient(tracking_uri=cfg.tracking_uri)
-        exp = self.client.get_experiment_by_name(cfg.experiment)
-        self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(cfg.experiment)
+        exp = self.client.get_experiment_by_name(experiment)
+        self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(experiment)
         self.uri = cfg.tracking_uri
 
     def start(

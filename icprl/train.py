@@ -16,9 +16,9 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import nn
 
-from icprl.config import ExperimentConfig, to_dict
+from icprl.config import ExperimentConfig, TrainConfig, to_dict
 from icprl.data import loader
-from icprl.data.loader import ContextBatch
+from icprl.data.loader import ContextBatch, select_rows, to_device
 from icprl.envs import registry
 from icprl.models import transformer as tfm
 from icprl.models.policy import DiscretePolicy, PolicySpec
@@ -78,15 +78,65 @@ def objective(
     return icpo_loss(logp_a, logp_b, label, cfg.train.beta, cfg.train.lam, mask=act_a != act_b)
 
 
+class Problem(NamedTuple):
+    """What a study hands the generic training loop."""
+
+    study: str
+    core: nn.Module
+    spec: dict[str, Any]
+    """Enough to rebuild ``core`` (with the config) in :func:`load_policy`."""
+    train_data: Any
+    val_data: Any
+    loss: Callable[[nn.Module, Any, bool], torch.Tensor]
+    """``loss(policy, batch, training)``; ``policy`` may be a DDP wrapper of ``core``."""
+    tc: TrainConfig
+
+
+def darkroom_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    table = CONTEXT_TABLE[algo]
+    spec = policy_spec(cfg, algo)
+    core = DiscretePolicy(spec, cfg.model).to(device)
+
+    def loss(policy: nn.Module, b: ContextBatch, training: bool) -> torch.Tensor:
+        return objective(policy, core, b, algo, cfg, cfg.train.icpo_queries if training else 0)
+
+    train_data = loader.load(dataset, table, "train")[0].to(device)
+    val_data = loader.load(dataset, table, "val")[0].to(device)
+    return Problem("darkroom_iprl", core, dataclasses.asdict(spec), train_data, val_data, loss, cfg.train)
+
+
+def bandit_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    from icprl import bandit_study as bs
+    from icprl.models.bandit import BanditPolicy
+
+    bc = cfg.bandit
+    if algo not in ("icpo", "dpt"):
+        raise ValueError(f"dueling bandits train icpo or dpt, not {algo!r}")
+    core = BanditPolicy(bc.n_arms, bc.horizon, bc.model).to(device)
+
+    def loss(policy: nn.Module, b: Any, training: bool) -> torch.Tensor:
+        return bs.objective(policy, core, b, algo, bc.train, bc.dpt_queries, bc.train.icpo_queries if training else 0)
+
+    spec = {"n_arms": bc.n_arms, "horizon": bc.horizon}
+    train_data = to_device(bs.load(dataset, "train")[0], device)
+    val_data = to_device(bs.load(dataset, "val")[0], device)
+    return Problem(bs.STUDY, core, spec, train_data, val_data, loss, bc.train)
+
+
+PROBLEMS: dict[str, Callable[[ExperimentConfig, str, Path, torch.device], Problem]] = {
+    "darkroom_iprl": darkroom_problem,
+    "dueling_bandit": bandit_problem,
+}
+
+
 @torch.no_grad()
-def evaluate_loss(
-    policy: nn.Module, core: DiscretePolicy, data: ContextBatch, algo: str, cfg: ExperimentConfig, chunk: int = 256
-) -> float:
+def evaluate_loss(policy: nn.Module, problem: Problem, data: Any, chunk: int = 256) -> float:
+    """Mean loss over ``data`` in chunks (every query scored), in eval mode."""
     policy.eval()
     total, n = 0.0, 0
     for i in range(0, len(data), chunk):
-        b = data.select(slice(i, i + chunk))
-        total += float(objective(policy, core, b, algo, cfg)) * len(b)
+        b = select_rows(data, slice(i, i + chunk))
+        total += float(problem.loss(policy, b, False)) * len(b)
         n += len(b)
     policy.train()
     return total / n
@@ -101,17 +151,16 @@ def train_policy(
     report: Report,
     rank: int = 0,
     wrap: Callable[[nn.Module], nn.Module] | None = None,
+    study: str = "darkroom_iprl",
 ) -> TrainOutcome:
     """Pretrain one policy with early stopping on the validation tasks; return the best checkpoint."""
     t0 = time.perf_counter()
     torch.manual_seed(seed)
-    table = CONTEXT_TABLE[algo]
-    train_data = loader.load(dataset, table, "train")[0].to(device)
-    val_data = loader.load(dataset, table, "val")[0].to(device)
-    spec = policy_spec(cfg, algo)
-    core = DiscretePolicy(spec, cfg.model).to(device)
+    if study not in PROBLEMS:
+        raise ValueError(f"unknown study {study!r}; expected one of {sorted(PROBLEMS)}")
+    problem = PROBLEMS[study](cfg, algo, dataset, device)
+    core, tc, train_data = problem.core, problem.tc, problem.train_data
     policy = wrap(core) if wrap else core
-    tc = cfg.train
     opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(seed * 1000 + rank)
     best_val, best_step, best_state, bad = float("inf"), 0, copy.deepcopy(core.state_dict()), 0
@@ -119,14 +168,14 @@ def train_policy(
     running, n_run, step = 0.0, 0, 0
     for step in range(1, tc.max_steps + 1):
         idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen).to(device)
-        loss = objective(policy, core, train_data.select(idx), algo, cfg, tc.icpo_queries)
+        loss = problem.loss(policy, select_rows(train_data, idx), True)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
         opt.step()
         running, n_run = running + loss.item(), n_run + 1
         if step % tc.eval_every == 0 or step == tc.max_steps:
-            val = evaluate_loss(policy, core, val_data, algo, cfg)
+            val = evaluate_loss(policy, problem, problem.val_data)
             row = {
                 "step": float(step),
                 "train_loss": running / n_run,
@@ -146,7 +195,8 @@ def train_policy(
                 break
     ckpt = {
         "state_dict": {k: v.cpu() for k, v in best_state.items()},
-        "spec": dataclasses.asdict(spec),
+        "study": problem.study,
+        "spec": problem.spec,
         "config": to_dict(cfg),
         "algo": algo,
         "seed": seed,
@@ -167,12 +217,18 @@ def save_checkpoint(ckpt: dict[str, Any], directory: Path) -> Path:
     return path
 
 
-def load_policy(path: Path, device: torch.device | str = "cpu") -> tuple[DiscretePolicy, dict[str, Any]]:
+def load_policy(path: Path, device: torch.device | str = "cpu") -> tuple[Any, dict[str, Any]]:
     """A policy and its checkpoint dict (which embeds the full experiment config)."""
     from icprl.config import ModelConfig, from_dict
 
     file = path / CHECKPOINT_FILE if path.is_dir() else path
     ckpt = torch.load(file, map_location=device, weights_only=False)
-    policy = DiscretePolicy(PolicySpec(**ckpt["spec"]), from_dict(ModelConfig, ckpt["config"]["model"]))
+    policy: nn.Module
+    if ckpt.get("study") == "dueling_bandit":
+        from icprl.models.bandit import BanditPolicy
+
+        policy = BanditPolicy(**ckpt["spec"], cfg=from_dict(ModelConfig, ckpt["config"]["bandit"]["model"]))
+    else:
+        policy = DiscretePolicy(PolicySpec(**ckpt["spec"]), from_dict(ModelConfig, ckpt["config"]["model"]))
     policy.load_state_dict(ckpt["state_dict"])
     return policy.to(device).eval(), ckpt

@@ -12,10 +12,10 @@ import dataclasses
 import sys
 import time
 
-from icprl import distributed, study
-from icprl.config import preset
+from icprl import bandit_study, distributed, study
+from icprl.config import ExperimentConfig, preset
 
-STUDIES = ("darkroom_iprl",)
+STUDIES = ("darkroom_iprl", "dueling_bandit")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -41,7 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
     if args.device:
-        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, device=args.device))
+        cfg = dataclasses.replace(
+            cfg,
+            train=dataclasses.replace(cfg.train, device=args.device),
+            bandit=dataclasses.replace(cfg.bandit, train=dataclasses.replace(cfg.bandit.train, device=args.device)),
+        )
     chosen = [s.strip() for s in args.studies.split(",") if s.strip()]
     unknown = sorted(set(chosen) - set(STUDIES))
     if unknown:
@@ -51,17 +55,30 @@ def main(argv: list[str] | None = None) -> int:
     distributed.init_ray(args.address, args.num_cpus)
     for name in chosen:
         print(f"=== study {name} (preset {cfg.preset}) ===", flush=True)
-        result = study.run(cfg, progress=lambda m: print(m, flush=True))
-        print(
-            f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, "
-            f"{result.seconds:.0f}s (dataset {result.dataset})"
-        )
-        print(study.format_table(result.rows))
+        print(run_study(name, cfg), flush=True)
     print(
         f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
         f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}"
     )
     return 0
+
+
+def run_study(name: str, cfg: ExperimentConfig) -> str:
+    """Run one study; return its results as printable text."""
+    progress = lambda m: print(m, flush=True)  # noqa: E731
+    if name == "darkroom_iprl":
+        result = study.run(cfg, progress)
+        table = study.format_table(result.rows)
+    else:
+        res = bandit_study.run(cfg, progress)
+        result, table = (
+            res,
+            "weak regret at h (mean ± 95% CI over problems x seeds)\n" + bandit_study.format_table(res.curves),
+        )
+    return (
+        f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
+        f"(dataset {result.dataset})\n{table}"
+    )
 
 
 if __name__ == "__main__":

@@ -6,9 +6,7 @@ import torch
 
 from icprl import train
 from icprl.config import ModelConfig
-from icprl.data import loader
 from icprl.models import transformer as tfm
-from icprl.models.policy import DiscretePolicy, PolicySpec
 
 
 def _model(seed=0):
@@ -67,10 +65,9 @@ def test_training_reduces_loss_and_checkpoint_embeds_config(tmp_path, smoke_cfg,
     policy, ck = train.load_policy(tmp_path)
     assert ck["config"]["model"] == {"n_layer": 1, "n_head": 2, "n_embd": 16, "dropout": 0.0}
     assert ck["config"]["train"]["beta"] == smoke_cfg.train.beta
-    batch, _ = loader.load(smoke_dataset, "iprl", "val")
-    core = DiscretePolicy(PolicySpec(**ck["spec"]), smoke_cfg.model)
-    core.load_state_dict(out.checkpoint["state_dict"])
-    val = train.evaluate_loss(core, core, batch, "icpo", smoke_cfg)
+    problem = train.darkroom_problem(smoke_cfg, "icpo", smoke_dataset, torch.device("cpu"))
+    problem.core.load_state_dict(policy.state_dict())
+    val = train.evaluate_loss(problem.core, problem, problem.val_data)
     assert abs(val - ck["best_val_loss"]) < 1e-5
 
 

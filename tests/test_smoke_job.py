@@ -68,6 +68,23 @@ def test_full_sweep_smoke(tmp_path):
     assert "checkpoint/policy.pt" in ckpt_files
     assert client.get_metric_history(trains[0].info.run_id, "val_loss")
 
-    # a second run reuses the dataset instead of regenerating it
+    # the dueling-bandit study: ICPO and the DPT oracle against DTS on three context kinds
+    assert "| icpo | dts |" in proc.stdout and "| dts | dirichlet |" in proc.stdout
+    exp = client.get_experiment_by_name("icprl-dueling-bandit")
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    assert all(r.info.status == "FINISHED" for r in runs)
+    parent = next(r for r in runs if r.data.tags.get("kind") == "study")
+    evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
+    assert {r.data.tags["algo"] for r in evals} == {"icpo", "dpt", "dts"}
+    assert {r.data.tags["context"] for r in evals} == {"uniform", "dirichlet", "dts"}
+    for r in evals:
+        assert r.data.tags["env"] == "dueling_bandit" and r.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        curve = client.get_metric_history(r.info.run_id, "weak_regret")
+        assert sorted(m.step for m in curve) == list(range(1, 201))
+    assert {"weak_regret.png", "weak_regret.csv", "results.md"} <= {
+        f.path for f in client.list_artifacts(parent.info.run_id)
+    }
+
+    # one dataset folder per study, complete, with no staging folder left behind
     datasets = list((tmp_path / "store" / "datasets").iterdir())
-    assert len([d for d in datasets if not d.name.startswith(".")]) == 1
+    assert len(datasets) == 2 and all((d / "manifest.json").is_file() for d in datasets)

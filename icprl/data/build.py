@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 import icprl
@@ -110,17 +112,31 @@ def run_spec(p: DatasetPlan, spec: collect.ShardSpec):
     return collect.generate_shard(spec, p.env.horizon, p.env.size, p.env.start, p.data.bt_temperature, p.dims.n_queries)
 
 
-def write_local(p: DatasetPlan, root: str | Path) -> Path:
-    """Generate and commit the dataset in this process (no Ray). Reuses a complete one."""
-    final = io.final_dir(root, p.digest)
+def write_tables_local(
+    digest: str,
+    root: str | Path,
+    tables: dict[str, list[Any]],
+    make_table: Callable[[Any], pa.Table],
+    manifest: Callable[[dict[str, int], float], dict[str, Any]],
+) -> Path:
+    """Generate and commit a dataset in this process (no Ray): one Parquet file per shard. Reuses a
+    complete dataset of the same hash. :func:`icprl.distributed.build_tables` is the Ray version."""
+    final = io.final_dir(root, digest)
     if io.is_complete(final):
         return final
     t0 = time.perf_counter()
-    tmp = io.new_tmp_dir(root, p.digest)
+    tmp = io.new_tmp_dir(root, digest)
     counts: dict[str, int] = {}
-    for i, spec in enumerate(p.specs):
-        (tmp / spec.table).mkdir(exist_ok=True)
-        tab = run_spec(p, spec)
-        pq.write_table(tab, tmp / spec.table / f"part-{i:05d}.parquet")
-        counts[spec.table] = counts.get(spec.table, 0) + tab.num_rows
-    return io.commit(tmp, final, p.manifest(counts, time.perf_counter() - t0))
+    for table, specs in tables.items():
+        (tmp / table).mkdir()
+        for i, spec in enumerate(specs):
+            tab = make_table(spec)
+            pq.write_table(tab, tmp / table / f"part-{i:05d}.parquet")
+            counts[table] = counts.get(table, 0) + tab.num_rows
+    return io.commit(tmp, final, manifest(counts, time.perf_counter() - t0))
+
+
+def write_local(p: DatasetPlan, root: str | Path) -> Path:
+    """The DarkRoom dataset of ``p``, generated in this process."""
+    tables = {t: [s for s in p.specs if s.table == t] for t in schema.TABLES}
+    return write_tables_local(p.digest, root, tables, lambda spec: run_spec(p, spec), p.manifest)

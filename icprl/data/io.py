@@ -113,10 +113,11 @@ def check_file(file: Path, expected: pa.Schema) -> None:
             )
 
 
-def read_table(path: Path, table: str, split: str | None = None) -> pa.Table:
-    """Read one table of a complete dataset, checking every file against the schema first."""
+def read_table(path: Path, table: str, split: str | None = None, expected: pa.Schema | None = None) -> pa.Table:
+    """Read one table of a complete dataset, checking every file against the schema first
+    (``expected`` defaults to the DarkRoom table of the manifest's dims)."""
     manifest = read_manifest(path)
-    expected = schema.schema(table, dims_of(manifest))
+    expected = expected if expected is not None else schema.schema(table, dims_of(manifest))
     files = sorted((path / table).glob("*.parquet"))
     if not files:
         raise DatasetError(f"{path / table}: no Parquet files for table {table!r}")
@@ -128,11 +129,11 @@ def read_table(path: Path, table: str, split: str | None = None) -> pa.Table:
     return out.sort_by([("split", "ascending"), ("task_id", "ascending"), ("context_idx", "ascending")])
 
 
-def content_hash(path: Path, tables: tuple[str, ...] = schema.TABLES) -> str:
+def content_hash(path: Path, tables: tuple[str, ...] = schema.TABLES, expected: pa.Schema | None = None) -> str:
     """sha256 of every table's rows in canonical order, independent of file layout and writer."""
     h = hashlib.sha256()
     for t in tables:
-        tab = read_table(path, t).combine_chunks().replace_schema_metadata(None)
+        tab = read_table(path, t, expected=expected).combine_chunks().replace_schema_metadata(None)
         sink = pa.BufferOutputStream()
         with pa.ipc.new_stream(sink, tab.schema) as w:
             w.write_table(tab, max_chunksize=max(1, tab.num_rows))

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -31,12 +31,24 @@ class ContextBatch(NamedTuple):
 
     def select(self, idx: torch.Tensor | slice) -> ContextBatch:
         """The contexts at ``idx`` (rows of every field)."""
-        fields: list[Any] = [None if t is None else t[idx] for t in self]
-        return ContextBatch(*fields)
+        return select_rows(self, idx)
 
     def to(self, device: torch.device) -> ContextBatch:
-        fields: list[Any] = [None if t is None else t.to(device) for t in self]
-        return ContextBatch(*fields)
+        return to_device(self, device)
+
+
+B = TypeVar("B", bound=tuple)
+
+
+def select_rows(batch: B, idx: torch.Tensor | slice) -> B:
+    """Rows ``idx`` of every tensor field of a NamedTuple batch (None fields stay None)."""
+    fields: list[Any] = [None if t is None else t[idx] for t in batch]
+    return type(batch)(*fields)
+
+
+def to_device(batch: B, device: torch.device) -> B:
+    fields: list[Any] = [None if t is None else t.to(device) for t in batch]
+    return type(batch)(*fields)
 
 
 class ContextMeta(NamedTuple):

@@ -1,0 +1,1 @@
+"""Baselines: Double Thompson Sampling for dueling bandits."""

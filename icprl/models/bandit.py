@@ -1,0 +1,31 @@
+"""The dueling-bandit policy T(a | D): comparisons only, no query state (appendix K.1)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from icprl.config import ModelConfig
+from icprl.models.transformer import ContextQueryTransformer
+
+
+class BanditPolicy(nn.Module):
+    """Context token per comparison ``[1hot(a), 1hot(a'), y]``; every query token is the same learned
+    embedding (there is no state), so query k differs from query j only in the prefix it may see."""
+
+    def __init__(self, n_arms: int, horizon: int, cfg: ModelConfig):
+        super().__init__()
+        self.n_arms, self.horizon = n_arms, horizon
+        self.net = ContextQueryTransformer(cfg, 2 * n_arms + 1, 1, max_context=horizon)
+        self.head = nn.Linear(cfg.n_embd, n_arms)
+
+    def context_tokens(self, first: torch.Tensor, second: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        """``(B, H, 2K + 1)`` from arms ``(B, H)`` long and labels ``(B, H)``."""
+        k = self.n_arms
+        return torch.cat([F.one_hot(first, k).float(), F.one_hot(second, k).float(), label[..., None].float()], -1)
+
+    def forward(self, tokens: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+        """Logits ``(B, Q, K)``, one query per row of ``visible`` ``(Q, H)``."""
+        query = tokens.new_zeros(tokens.shape[0], visible.shape[0], 1)  # (B, Q, 1)
+        return self.head(self.net(tokens, query, visible))
