@@ -281,12 +281,12 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> BanditResult:
         b, thetas, phi = load(dataset, "test", kind)
         per_unit[("behavior", kind)] = [behavior_regret(b, thetas, phi)]
     curves = summarise(per_unit)
-    parent = _log(cfg, curves, checkpoints, evals, dts, dataset)
+    parent = _log(cfg, curves, checkpoints, evals, dts, dataset, time.perf_counter() - t0)
     progress(f"{stamp()} bandit done: MLflow parent run {parent}")
     return BanditResult(tuple(curves), parent, dataset, time.perf_counter() - t0)
 
 
-def _log(cfg: ExperimentConfig, curves: list[Curve], checkpoints, evals, dts, dataset: Path) -> str:
+def _log(cfg: ExperimentConfig, curves: list[Curve], checkpoints, evals, dts, dataset: Path, seconds: float) -> str:
     from icprl import train
 
     tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-dueling-bandit")
@@ -295,20 +295,7 @@ def _log(cfg: ExperimentConfig, curves: list[Curve], checkpoints, evals, dts, da
     parent = tr.start(f"{ENV}-{cfg.preset}", {**base, "kind": "study"}, params)
     out = Path(tempfile.mkdtemp(prefix="icprl-bandit-"))
     try:
-        train_ids = {}
-        for (algo, seed), ck in checkpoints.items():
-            rid = tr.start(
-                f"train-{algo}-s{seed}",
-                {**base, "kind": "train", "algo": algo, "seed": str(seed)},
-                {**params, "algo": algo, "seed": str(seed)},
-                parent=parent,
-            )
-            ckpt = train.load_policy(Path(ck))[1]
-            tr.history(rid, ckpt["history"])
-            tr.metrics(rid, {"best_val_loss": ckpt["best_val_loss"], "train_seconds": ckpt["seconds"]})
-            tr.artifact(rid, Path(ck), "checkpoint")
-            tr.finish(rid)
-            train_ids[(algo, seed)] = rid
+        train_ids = tr.train_runs(parent, base, params, checkpoints, lambda ck: train.load_policy(ck)[1])
         runs = [((a, s), res) for (a, s), res in evals.items()] + [(("dts", s), res) for s, res in dts.items()]
         for (algo, seed), res in runs:
             for kind, reg in res.items():
@@ -350,6 +337,7 @@ def _log(cfg: ExperimentConfig, curves: list[Curve], checkpoints, evals, dts, da
             bdata.KINDS,
             {(c.algo, c.kind): (c.mean, c.ci95) for c in curves},
         )
+        tr.metrics(parent, {"study_seconds": seconds})
         for name in ("results.md", "weak_regret.csv", "weak_regret.png", "manifest.json"):
             tr.artifact(parent, out / name)
         tr.finish(parent)

@@ -184,7 +184,14 @@ def preset(name: str) -> ExperimentConfig:
     if name == "laptop":
         # lr 1e-3 (not the paper's 3e-4, meant for 256-wide models) and the step budget were chosen on
         # the validation (pretraining) tasks' losses and returns, never on the held-out goals.
-        return ExperimentConfig(preset="laptop", train=TrainConfig(lr=1e-3, max_steps=1200, patience=4))
+        return ExperimentConfig(
+            preset="laptop",
+            train=TrainConfig(lr=1e-3, max_steps=1200, patience=4),
+            bandit=BanditConfig(
+                algos=("icpo",),
+                train=TrainConfig(lr=1e-3, batch_size=32, max_steps=2000, eval_every=200, patience=3),
+            ),
+        )
     if name == "paper":
         return ExperimentConfig(
             preset="paper",

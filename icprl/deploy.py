@@ -33,23 +33,27 @@ def deploy_offline(
     size, horizon = policy.spec.grid_size, policy.spec.horizon
     rng = np.random.default_rng(seed)
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    rows = np.repeat(np.arange(len(contexts)), episodes)  # (B,) context of each episode
-    out = np.zeros(len(rows), np.float64)
-    for lo in range(0, len(rows), chunk):
-        sel = rows[lo : lo + chunk]
-        tokens = policy.context_tokens(contexts.select(torch.from_numpy(sel)).to(torch.device(device)))
-        g = goals[sel]
-        s = dr.start_states(len(sel), size, start, rng)
-        cache = policy.encode_context(tokens)  # the context is fixed: encode it once
-        ret = np.zeros(len(sel))
+    dev = torch.device(device)
+    per_chunk = max(1, chunk // episodes)  # contexts per chunk; each context's episodes run together
+    out = np.zeros((len(contexts), episodes), np.float64)
+    for lo in range(0, len(contexts), per_chunk):
+        ids = torch.arange(lo, min(lo + per_chunk, len(contexts)))
+        tokens = policy.context_tokens(contexts.select(ids).to(dev))  # (c, H, D)
+        # the context is fixed: encode each once, then share its keys/values with its episodes
+        cache = [
+            (k.repeat_interleave(episodes, 0), v.repeat_interleave(episodes, 0))
+            for k, v in policy.encode_context(tokens)
+        ]
+        env = dr.VecDarkRoom(np.repeat(goals[ids.numpy()], episodes, axis=0), size)
+        env.reset(dr.start_states(len(ids) * episodes, size, start, rng))
+        ret = np.zeros(len(ids) * episodes)
         for _ in range(horizon):
-            q = torch.as_tensor(s, dtype=torch.float32, device=tokens.device)[:, None, :]  # (b, 1, 2)
+            q = torch.as_tensor(env.states, dtype=torch.float32, device=dev)[:, None, :]  # (b, 1, 2)
             logits = policy.logits_cached(cache, q)[:, 0].float().cpu()  # (b, A)
             if selection == "greedy":
                 a = logits.argmax(-1)
             else:
                 a = torch.multinomial(torch.softmax(logits, -1), 1, generator=gen)[:, 0]
-            s = dr.step_states(s, a.numpy(), size)
-            ret += dr.rewards(s, g)
-        out[lo : lo + chunk] = ret
-    return out.reshape(len(contexts), episodes)
+            ret += env.step(a.numpy())
+        out[lo : lo + len(ids)] = ret.reshape(len(ids), episodes)
+    return out

@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from icprl.stats import Summary  # noqa: E402
 
-LABELS = {"dpt": "DPT (reward oracle)", "dp2t": "DP²T", "icpo": "ICPO"}
+LABELS = {"dpt": "DPT (reward oracle)", "dp2t": "DP²T", "icpo": "ICPO", "dts": "DTS", "behavior": "behavior"}
 
 
 def returns_by_quality(

@@ -141,7 +141,9 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> StudyResult:
     behavior, optimum = reference_returns(manifest, cfg)
     rows, per_seed = _summarise(cfg, evals, behavior, optimum)
     out = Path(tempfile.mkdtemp(prefix="icprl-study-"))
-    parent = _log(cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out, dataset)
+    parent = _log(
+        cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out, dataset, time.perf_counter() - t0
+    )
     progress(f"{stamp()} done: MLflow parent run {parent} in {cfg.tracking.tracking_uri}")
     return StudyResult(tuple(rows), parent, dataset, time.perf_counter() - t0, out)
 
@@ -181,7 +183,9 @@ def format_table(rows: list[Row] | tuple[Row, ...]) -> str:
     return "\n".join(lines)
 
 
-def _log(cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out: Path, dataset: Path) -> str:
+def _log(
+    cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out: Path, dataset: Path, seconds: float
+) -> str:
     """All MLflow logging, from the driver only: parent run, train runs, eval runs, summaries."""
     tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-darkroom-iprl")
     params = flatten(cfg)
@@ -190,27 +194,7 @@ def _log(cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, o
     try:
         (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
         tr.artifact(parent, out / "manifest.json", "dataset")
-        train_ids = {}
-        for (algo, seed), ck in checkpoints.items():
-            rid = tr.start(
-                f"train-{algo}-s{seed}",
-                {**base, "kind": "train", "algo": algo, "seed": str(seed)},
-                {**params, "algo": algo, "seed": str(seed)},
-                parent=parent,
-            )
-            ckpt = train.load_policy(Path(ck))[1]
-            tr.history(rid, ckpt["history"])
-            tr.metrics(
-                rid,
-                {
-                    "best_val_loss": ckpt["best_val_loss"],
-                    "best_step": ckpt["best_step"],
-                    "train_seconds": ckpt["seconds"],
-                },
-            )
-            tr.artifact(rid, Path(ck), "checkpoint")
-            tr.finish(rid)
-            train_ids[(algo, seed)] = rid
+        train_ids = tr.train_runs(parent, base, params, checkpoints, lambda ck: train.load_policy(ck)[1])
         for (algo, seed, q), (s, ctx_ret) in per_seed.items():
             tags = {
                 **base,
@@ -300,6 +284,7 @@ def _log(cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, o
         for name in ("results.md", "results.csv", "returns_by_quality.png"):
             tr.artifact(parent, out / name)
         tr.metrics(parent, {f"return_mean.{r.algo}.{r.quality}": r.return_mean for r in rows})
+        tr.metrics(parent, {"study_seconds": seconds})
         tr.finish(parent)
     except BaseException:
         tr.finish(parent, "FAILED")

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
@@ -65,3 +66,35 @@ class Tracker:
 
     def finish(self, run_id: str, status: str = "FINISHED") -> None:
         self.client.set_terminated(run_id, status=status)
+
+    def train_runs(
+        self,
+        parent: str,
+        tags: Mapping[str, str],
+        params: Mapping[str, str],
+        checkpoints: Mapping[tuple[str, int], str],
+        load: Callable[[Path], Mapping[str, Any]],
+    ) -> dict[tuple[str, int], str]:
+        """One child run per (algo, seed) fit: loss curves, best-step metrics, the checkpoint folder."""
+        ids = {}
+        for (algo, seed), ck in checkpoints.items():
+            rid = self.start(
+                f"train-{algo}-s{seed}",
+                {**tags, "kind": "train", "algo": algo, "seed": str(seed)},
+                {**params, "algo": algo, "seed": str(seed)},
+                parent=parent,
+            )
+            ckpt = load(Path(ck))
+            self.history(rid, ckpt["history"])
+            self.metrics(
+                rid,
+                {
+                    "best_val_loss": ckpt["best_val_loss"],
+                    "best_step": ckpt["best_step"],
+                    "train_seconds": ckpt["seconds"],
+                },
+            )
+            self.artifact(rid, Path(ck), "checkpoint")
+            self.finish(rid)
+            ids[(algo, seed)] = rid
+        return ids

@@ -96,3 +96,17 @@ def test_optimal_policy_achieves_closed_form_return():
         s = dr.step_states(s, dr.optimal_action(s, goals), 10)
         ret += dr.rewards(s, goals)
     np.testing.assert_allclose(ret, v)
+
+
+def test_vec_darkroom_matches_reference_dynamics():
+    rng = np.random.default_rng(3)
+    goals = rng.integers(0, 10, (300, 2))
+    s = rng.integers(0, 10, (300, 2))
+    env = dr.VecDarkRoom(goals, 10)
+    env.reset(s)
+    for _ in range(50):
+        a = rng.integers(0, 5, 300)
+        r = env.step(a)
+        s = dr.step_states(s, a, 10)
+        np.testing.assert_array_equal(env.states, s)
+        np.testing.assert_array_equal(r, dr.rewards(s, goals))

@@ -97,6 +97,41 @@ def one_hot_states(states: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([eye[states[..., 0]], eye[states[..., 1]]], axis=-1)
 
 
+def transition_table(size: int) -> np.ndarray:
+    """Next flat cell ``x * size + y`` for every (cell, action), flattened: ``(size * size * 5,)``."""
+    cells = all_cells(size)  # (S, 2), row-major: flat index = x * size + y
+    nxt = step_states(np.repeat(cells, N_ACTIONS, axis=0), np.tile(np.arange(N_ACTIONS), len(cells)), size)
+    return (nxt[:, 0] * size + nxt[:, 1]).astype(np.intp)
+
+
+class VecDarkRoom:
+    """N DarkRoom episodes stepped together (deployment and benchmarks).
+
+    Cells are flat indices ``x * size + y``; a step is one gather in a precomputed transition table
+    and one comparison with the goals, with no per-episode Python.
+    """
+
+    def __init__(self, goals: np.ndarray, size: int):
+        self.size = size
+        self.table = transition_table(size)
+        self.goal = (goals[:, 0] * size + goals[:, 1]).astype(np.intp)  # (N,)
+        self.cells = np.zeros(len(goals), np.intp)
+
+    def reset(self, states: np.ndarray) -> None:
+        """Start every episode at ``states`` ``(N, 2)``."""
+        self.cells = (states[:, 0] * self.size + states[:, 1]).astype(np.intp)
+
+    def step(self, actions: np.ndarray) -> np.ndarray:
+        """Apply actions ``(N,)``; returns the rewards ``(N,)`` float32."""
+        self.cells = self.table[self.cells * N_ACTIONS + actions]
+        return (self.cells == self.goal).astype(np.float32)
+
+    @property
+    def states(self) -> np.ndarray:
+        """Current cells as ``(N, 2)`` (x, y)."""
+        return np.stack([self.cells // self.size, self.cells % self.size], axis=-1)
+
+
 class DarkRoomEnv(gym.Env):
     """Single-episode Gymnasium view of DarkRoom, registered as ``icprl/DarkRoom-v0``.
 
