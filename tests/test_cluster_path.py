@@ -1,0 +1,189 @@
+"""The cluster path as a user takes it: a real Ray head (`ray start --head` on loopback), the smoke
+study submitted with `ray job submit`, logging to a real `mlflow server`, read back over REST."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get(url: str, timeout: float = 10.0) -> dict:
+    with urllib.request.urlopen(url, timeout=timeout) as r:
+        return json.loads(r.read().decode())
+
+
+def _post(url: str, body: dict) -> dict:
+    req = urllib.request.Request(url, json.dumps(body).encode(), {"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return json.loads(r.read().decode())
+
+
+def _wait(url: str, seconds: float) -> None:
+    deadline = time.time() + seconds
+    while True:
+        try:
+            urllib.request.urlopen(url, timeout=2)
+            return
+        except Exception:
+            if time.time() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+    e.pop("RAY_ADDRESS", None)
+    return e
+
+
+@pytest.fixture(scope="module")
+def mlflow_server(tmp_path_factory, env):
+    root = tmp_path_factory.mktemp("mlflow")
+    port = _free_port()
+    log = open(root / "server.log", "w")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--workers",
+            "1",
+            "--backend-store-uri",
+            f"sqlite:///{root / 'mlflow.db'}",
+            "--artifacts-destination",
+            str(root / "artifacts"),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
+    uri = f"http://127.0.0.1:{port}"
+    try:
+        _wait(f"{uri}/health", 90)
+        yield uri
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory, env):
+    port, dash = _free_port(), _free_port()
+    ray = shutil.which("ray") or str(Path(sys.executable).parent / "ray")
+    subprocess.run(
+        [
+            ray,
+            "start",
+            "--head",
+            "--node-ip-address",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--num-cpus",
+            "2",
+            "--include-dashboard=true",
+            "--dashboard-host",
+            "127.0.0.1",
+            "--dashboard-port",
+            str(dash),
+            "--disable-usage-stats",
+        ],
+        check=True,
+        env=env,
+        capture_output=True,
+        timeout=120,
+    )
+    address = f"http://127.0.0.1:{dash}"
+    try:
+        _wait(f"{address}/api/version", 60)
+        yield address, ray
+    finally:
+        subprocess.run([ray, "stop", "--force"], env=env, capture_output=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def submitted(ray_head, mlflow_server, tmp_path_factory, env):
+    """The smoke DarkRoom study, submitted to the head as a job, logging to the MLflow server."""
+    address, ray = ray_head
+    store = tmp_path_factory.mktemp("store")
+    proc = subprocess.run(
+        [
+            ray,
+            "job",
+            "submit",
+            "--address",
+            address,
+            "--working-dir",
+            str(ROOT),
+            "--",
+            "python",
+            "jobs/full_sweep.py",
+            "--preset",
+            "smoke",
+            "--studies",
+            "darkroom_iprl",
+            "--storage",
+            str(store),
+            "--tracking-uri",
+            mlflow_server,
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    return proc, mlflow_server
+
+
+def test_ray_job_submit_smoke_sweep_succeeds(submitted):
+    proc, _ = submitted
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "succeeded" in proc.stdout + proc.stderr
+    assert "| darkroom | iprl | icpo | high |" in proc.stdout
+
+
+def test_mlflow_server_holds_parent_child_runs_and_artifacts(submitted):
+    proc, uri = submitted
+    assert proc.returncode == 0
+    api = f"{uri}/api/2.0/mlflow"
+    exp = _get(f"{api}/experiments/get-by-name?experiment_name=icprl-darkroom-iprl")["experiment"]
+    runs = _post(f"{api}/runs/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 500})["runs"]
+    tags = [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
+    parents = [r for r, t in zip(runs, tags, strict=True) if t.get("kind") == "study"]
+    assert len(parents) == 1
+    parent_id = parents[0]["info"]["run_id"]
+    children = [t for t in tags if t.get("mlflow.parentRunId") == parent_id]
+    assert {t["kind"] for t in children} == {"train", "eval", "summary"}
+    assert {t["algo"] for t in children if t["kind"] == "eval"} == {"dpt", "dp2t", "icpo"}
+    files = _get(f"{api}/artifacts/list?" + urllib.parse.urlencode({"run_id": parent_id}))["files"]
+    assert {"results.md", "results.csv", "returns_by_quality.png"} <= {f["path"] for f in files}
+    with urllib.request.urlopen(
+        f"{uri}/get-artifact?" + urllib.parse.urlencode({"path": "results.md", "run_uuid": parent_id}), timeout=10
+    ) as r:
+        assert "| darkroom | iprl | dpt | low |" in r.read().decode()
