@@ -235,7 +235,7 @@ def format_table(curves: list[Curve] | tuple[Curve, ...]) -> str:
     return "\n".join(lines)
 
 
-def run(cfg: ExperimentConfig, progress: Progress = print) -> BanditResult:
+def run(cfg: ExperimentConfig, progress: Progress = print, resume: bool = False) -> BanditResult:
     from icprl import distributed
 
     t0 = time.perf_counter()
@@ -255,6 +255,8 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> BanditResult:
     cfg_d = to_dict(cfg)
     jobs = [(a, s) for a in bc.algos for s in cfg.seeds]
     tag = config_hash(cfg.bandit, list(cfg.seeds))
+    run_name = lambda job: f"{ENV}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
+    reuse = (lambda job: distributed.finished_checkpoint(storage, run_name(job))) if resume else None  # noqa: E731
     checkpoints, evals = distributed.fit_and_evaluate(
         cfg_d,
         jobs,
@@ -263,9 +265,10 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> BanditResult:
         STUDY,
         bc.train.num_workers,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, job[1]),
-        lambda job: f"{ENV}-{job[0]}-s{job[1]}-{tag}",
+        run_name,
         progress,
         stamp,
+        reuse,
     )
     dts_refs = {s: distributed.call_remote.remote(evaluate_dts, dataset, bc.dts_alpha, s) for s in cfg.seeds}
     dts = {s: ray.get(r) for s, r in dts_refs.items()}

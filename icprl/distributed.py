@@ -157,6 +157,24 @@ def fit_policy(
     return Path(result.checkpoint.path)
 
 
+def finished_checkpoint(storage: str | Path, run_name: str) -> str | None:
+    """The checkpoint a completed fit of ``run_name`` left in storage, or None.
+
+    Training reports a checkpoint only once, at its end, so any readable one is a finished fit's.
+    """
+    from icprl import train
+
+    for ck in sorted(
+        Path(storage, "ray_results", run_name).glob(f"checkpoint_*/{train.CHECKPOINT_FILE}"), reverse=True
+    ):
+        try:
+            torch.load(ck, map_location="cpu", weights_only=False)
+        except Exception:  # noqa: BLE001 - a half-copied file of a killed run
+            continue
+        return str(ck.parent)
+    return None
+
+
 @ray.remote(num_cpus=0)
 def fit_policy_task(cfg_dict: dict[str, Any], *args: Any) -> str:
     """A zero-CPU driver task around one fit, so several fits can run side by side."""
@@ -181,10 +199,13 @@ def fit_and_evaluate(
     run_name: Callable[[Job], str],
     progress: Callable[[str], None],
     stamp: Callable[[], str],
+    reuse: Callable[[Job], str | None] | None = None,
 ) -> tuple[dict[Job, str], dict[Job, Any]]:
     """Run one fit per job (a zero-CPU task around a TorchTrainer) and, as each ends, its evaluation
     (``launch_eval(job, checkpoint)``, one CPU), never asking for more CPUs than the cluster has, so
-    Train workers and evaluation never wait on each other (no deadlock on 2 cores)."""
+    Train workers and evaluation never wait on each other (no deadlock on 2 cores).
+
+    ``reuse(job)`` may name a finished checkpoint (``--resume``): that job is not trained again."""
     slots = cluster_cpus()
     fit_cost = max(1, workers)
     if fit_cost > slots:
@@ -193,6 +214,13 @@ def fit_and_evaluate(
     running: dict[ray.ObjectRef, tuple[str, Job, int]] = {}
     checkpoints: dict[Job, str] = {}
     evals: dict[Job, Any] = {}
+    for job in list(pending):
+        found = reuse(job) if reuse else None
+        if found:
+            pending.remove(job)
+            checkpoints[job] = found
+            evals_todo.append(job)
+            progress(f"{stamp()} train: reused {study} {job[0]} seed {job[1]} from {found}")
     used = 0
     while pending or evals_todo or running:
         while evals_todo and used + 1 <= slots:

@@ -103,7 +103,7 @@ def reference_returns(
     return behavior, optimum
 
 
-def run(cfg: ExperimentConfig, progress: Progress = print) -> StudyResult:
+def run(cfg: ExperimentConfig, progress: Progress = print, resume: bool = False) -> StudyResult:
     """Run the whole study on the connected Ray cluster and log it to MLflow."""
     t0 = time.perf_counter()
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
@@ -123,6 +123,8 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> StudyResult:
 
     jobs = [(a, s) for a in cfg.algos for s in cfg.seeds]
     tag = config_hash(cfg)
+    run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
+    reuse = (lambda job: distributed.finished_checkpoint(storage, run_name(job))) if resume else None  # noqa: E731
     checkpoints, evals = distributed.fit_and_evaluate(
         to_dict(cfg),
         jobs,
@@ -131,9 +133,10 @@ def run(cfg: ExperimentConfig, progress: Progress = print) -> StudyResult:
         STUDY,
         cfg.train.num_workers,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
-        lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}",
+        run_name,
         progress,
         stamp,
+        reuse,
     )
     for job, e in evals.items():
         progress(f"    {job[0]} seed {job[1]}: {e['episodes']} deployment episodes in {e['seconds']:.1f}s")

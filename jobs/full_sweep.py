@@ -28,6 +28,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--storage", default=None, help="datasets, checkpoints and Ray results (default: icprl_store)")
     ap.add_argument("--seeds", type=int, default=None, help="number of pretraining seeds (default: the preset's)")
     ap.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"])
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse the checkpoints of fits a killed run finished (datasets are always reused)",
+    )
     return ap.parse_args(argv)
 
 
@@ -55,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     distributed.init_ray(args.address, args.num_cpus)
     for name in chosen:
         print(f"=== study {name} (preset {cfg.preset}) ===", flush=True)
-        print(run_study(name, cfg), flush=True)
+        print(run_study(name, cfg, args.resume), flush=True)
     print(
         f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
         f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}"
@@ -63,14 +68,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def run_study(name: str, cfg: ExperimentConfig) -> str:
+def run_study(name: str, cfg: ExperimentConfig, resume: bool = False) -> str:
     """Run one study; return its results as printable text."""
     progress = lambda m: print(m, flush=True)  # noqa: E731
     if name == "darkroom_iprl":
-        result = study.run(cfg, progress)
+        result = study.run(cfg, progress, resume)
         table = study.format_table(result.rows)
     else:
-        res = bandit_study.run(cfg, progress)
+        res = bandit_study.run(cfg, progress, resume)
         result, table = (
             res,
             "weak regret at h (mean ± 95% CI over problems x seeds)\n" + bandit_study.format_table(res.curves),
