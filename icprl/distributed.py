@@ -6,6 +6,7 @@ Every function here wraps a plain-Python stage (``icprl.data.build``, ``icprl.tr
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 import time
@@ -26,13 +27,16 @@ Job = tuple[str, int]
 
 
 def resolve_device(preference: str) -> str:
-    """Pick the device once, from config: ``auto`` takes CUDA when this machine has it."""
-    if preference == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if preference == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("train.device is 'cuda' but torch sees no CUDA device")
-    if preference not in ("cpu", "cuda"):
+    """Pick the training device once, from config, for the Train workers (not for this driver).
+
+    ``auto`` takes CUDA when the connected Ray cluster has GPUs now, or this machine does. On a
+    cluster whose GPU workers scale from zero, say ``cuda``: the fits then wait for GPU nodes.
+    """
+    if preference not in ("auto", "cpu", "cuda"):
         raise ValueError(f"train.device must be auto, cpu or cuda, got {preference!r}")
+    if preference == "auto":
+        cluster_gpus = ray.cluster_resources().get("GPU", 0) if ray.is_initialized() else 0
+        return "cuda" if cluster_gpus > 0 or torch.cuda.is_available() else "cpu"
     return preference
 
 
@@ -100,6 +104,7 @@ def _train_loop(config: dict[str, Any]) -> None:
 
     cfg = from_dict(ExperimentConfig, config["cfg"])
     torch.set_num_threads(cfg.train.torch_threads)
+    logging.getLogger("ray.train").setLevel(logging.WARNING)  # our own progress lines say enough
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     device = ray.train.torch.get_device() if config["device"] == "cuda" else torch.device("cpu")

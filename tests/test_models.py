@@ -77,3 +77,15 @@ def test_same_seed_same_training(smoke_cfg, smoke_dataset):
         for _ in range(2)
     ]
     assert runs[0].history == [{**r, "seconds": runs[0].history[i]["seconds"]} for i, r in enumerate(runs[1].history)]
+
+
+def test_device_is_chosen_once_from_config():
+    from icprl import distributed
+
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert distributed.resolve_device("auto") == expected
+    assert distributed.resolve_device("cpu") == "cpu"
+    import pytest
+
+    with pytest.raises(ValueError, match="train.device"):
+        distributed.resolve_device("tpu")
