@@ -4,7 +4,6 @@ study submitted with `ray job submit`, logging to a real `mlflow server`, read b
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import socket
 import subprocess
@@ -15,6 +14,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from conftest import job_env
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -51,9 +51,7 @@ def _wait(url: str, seconds: float) -> None:
 
 @pytest.fixture(scope="module")
 def env():
-    e = {**os.environ, "RAY_AUTH_MODE": "disabled"}
-    e.pop("RAY_ADDRESS", None)
-    return e
+    return job_env()
 
 
 @pytest.fixture(scope="module")

@@ -5,35 +5,18 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
+from conftest import job_env, sweep_command
 from mlflow.tracking import MlflowClient
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
 def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
-    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
-    env.pop("RAY_ADDRESS", None)
+    env = job_env()
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cmd = [
-        sys.executable,
-        str(ROOT / "jobs" / "full_sweep.py"),
-        "--preset",
-        "smoke",
-        "--studies",
-        "darkroom_iprl",
-        "--num-cpus",
-        "2",
-        "--storage",
-        str(tmp_path / "store"),
-        "--tracking-uri",
-        uri,
-    ]
+    cmd = sweep_command(tmp_path, uri, "--studies", "darkroom_iprl")
     first = subprocess.Popen(
         cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
     )

@@ -2,37 +2,20 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from conftest import job_env, sweep_command
 from mlflow.tracking import MlflowClient
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
 def test_full_sweep_smoke(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
-    env.pop("RAY_ADDRESS", None)
     proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "jobs" / "full_sweep.py"),
-            "--preset",
-            "smoke",
-            "--num-cpus",
-            "2",
-            "--storage",
-            str(tmp_path / "store"),
-            "--tracking-uri",
-            uri,
-        ],
+        sweep_command(tmp_path, uri),
         cwd=tmp_path,
-        env=env,
+        env=job_env(),
         capture_output=True,
         text=True,
         timeout=400,
