@@ -235,7 +235,9 @@ def format_table(curves: list[Curve] | tuple[Curve, ...]) -> str:
     return "\n".join(lines)
 
 
-def run(cfg: ExperimentConfig, progress: Progress = print, resume: bool = False) -> BanditResult:
+def run(
+    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
+) -> BanditResult:
     from icprl import distributed
 
     t0 = time.perf_counter()
@@ -284,17 +286,26 @@ def run(cfg: ExperimentConfig, progress: Progress = print, resume: bool = False)
         b, thetas, phi = load(dataset, "test", kind)
         per_unit[("behavior", kind)] = [behavior_regret(b, thetas, phi)]
     curves = summarise(per_unit)
-    parent = _log(cfg, curves, checkpoints, evals, dts, dataset, time.perf_counter() - t0)
+    parent = _log(cfg, curves, checkpoints, evals, dts, dataset, time.perf_counter() - t0, tags or {})
     progress(f"{stamp()} bandit done: MLflow parent run {parent}")
     return BanditResult(tuple(curves), parent, dataset, time.perf_counter() - t0)
 
 
-def _log(cfg: ExperimentConfig, curves: list[Curve], checkpoints, evals, dts, dataset: Path, seconds: float) -> str:
+def _log(
+    cfg: ExperimentConfig,
+    curves: list[Curve],
+    checkpoints,
+    evals,
+    dts,
+    dataset: Path,
+    seconds: float,
+    extra_tags: dict[str, str],
+) -> str:
     from icprl import train
 
     tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-dueling-bandit")
     params = flatten(cfg)
-    base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": dataset.name}
+    base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": dataset.name, **extra_tags}
     parent = tr.start(f"{ENV}-{cfg.preset}", {**base, "kind": "study"}, params)
     out = Path(tempfile.mkdtemp(prefix="icprl-bandit-"))
     try:

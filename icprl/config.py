@@ -260,3 +260,27 @@ def config_hash(*parts: Any) -> str:
 _CONFIG_CLASSES: dict[str, type] = {
     c.__name__: c for c in (EnvConfig, DataConfig, ModelConfig, TrainConfig, EvalConfig, TrackingConfig, BanditConfig)
 }
+
+
+def override(cfg: ExperimentConfig, changes: dict[str, Any]) -> ExperimentConfig:
+    """A copy of ``cfg`` with dotted-path fields replaced, e.g. ``{"train.lam": 5.0, "algos": ["icpo"]}``.
+
+    An unknown path, or a value of another type than the field's, raises naming the path.
+    """
+    tree = to_dict(cfg)
+    for path, value in changes.items():
+        *sections, leaf = path.split(".")
+        node = tree
+        for key in sections:
+            if not isinstance(node.get(key), dict):
+                raise ValueError(f"config has no section {key!r} (in {path!r})")
+            node = node[key]
+        if leaf not in node or isinstance(node[leaf], dict):
+            raise ValueError(f"config has no field {path!r}")
+        old = node[leaf]
+        if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not type(old):
+            raise ValueError(f"config field {path!r} is a {type(old).__name__}, got {value!r}")
+        node[leaf] = value
+    return from_dict(ExperimentConfig, tree)

@@ -103,7 +103,9 @@ def reference_returns(
     return behavior, optimum
 
 
-def run(cfg: ExperimentConfig, progress: Progress = print, resume: bool = False) -> StudyResult:
+def run(
+    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
+) -> StudyResult:
     """Run the whole study on the connected Ray cluster and log it to MLflow."""
     t0 = time.perf_counter()
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
@@ -145,7 +147,18 @@ def run(cfg: ExperimentConfig, progress: Progress = print, resume: bool = False)
     rows, per_seed = _summarise(cfg, evals, behavior, optimum)
     out = Path(tempfile.mkdtemp(prefix="icprl-study-"))
     parent = _log(
-        cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out, dataset, time.perf_counter() - t0
+        cfg,
+        rows,
+        per_seed,
+        checkpoints,
+        evals,
+        manifest,
+        behavior,
+        optimum,
+        out,
+        dataset,
+        time.perf_counter() - t0,
+        tags or {},
     )
     progress(f"{stamp()} done: MLflow parent run {parent} in {cfg.tracking.tracking_uri}")
     return StudyResult(tuple(rows), parent, dataset, time.perf_counter() - t0, out)
@@ -187,12 +200,23 @@ def format_table(rows: list[Row] | tuple[Row, ...]) -> str:
 
 
 def _log(
-    cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out: Path, dataset: Path, seconds: float
+    cfg,
+    rows,
+    per_seed,
+    checkpoints,
+    evals,
+    manifest,
+    behavior,
+    optimum,
+    out: Path,
+    dataset: Path,
+    seconds: float,
+    extra_tags: dict[str, str],
 ) -> str:
     """All MLflow logging, from the driver only: parent run, train runs, eval runs, summaries."""
     tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-darkroom-iprl")
     params = flatten(cfg)
-    base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": manifest["hash"]}
+    base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": manifest["hash"], **extra_tags}
     parent = tr.start(f"{ENV}-{SETTING}-{cfg.preset}", {**base, "kind": "study"}, params)
     try:
         (out / "manifest.json").write_text(json.dumps(manifest, indent=2))

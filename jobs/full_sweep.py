@@ -12,7 +12,7 @@ import dataclasses
 import sys
 import time
 
-from icprl import bandit_study, distributed, study
+from icprl import bandit_study, distributed, spaces, study
 from icprl.config import ExperimentConfig, preset
 
 STUDIES = ("darkroom_iprl", "dueling_bandit")
@@ -28,6 +28,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--storage", default=None, help="datasets, checkpoints and Ray results (default: icprl_store)")
     ap.add_argument("--seeds", type=int, default=None, help="number of pretraining seeds (default: the preset's)")
     ap.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"])
+    ap.add_argument(
+        "--space",
+        action="append",
+        default=[],
+        help="a tune_spaces/*.json file; its study runs the file's algorithms (repeatable)",
+    )
+    ap.add_argument("--ablation", default=None, help="run this grid of each --space file (e.g. lambda_nonpreferred)")
     ap.add_argument(
         "--resume",
         action="store_true",
@@ -58,9 +65,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     t0 = time.perf_counter()
     distributed.init_ray(args.address, args.num_cpus)
+    files = {spaces.load(f)["study"]: f for f in args.space}
     for name in chosen:
-        print(f"=== study {name} (preset {cfg.preset}) ===", flush=True)
-        print(run_study(name, cfg, args.resume), flush=True)
+        runs = spaces.variants(cfg, files[name], args.ablation) if name in files else [("default", cfg)]
+        for label, variant in runs:
+            print(f"=== study {name} (preset {cfg.preset}, variant {label}) ===", flush=True)
+            tags = {"variant": label, "ablation": args.ablation or "none"}
+            print(run_study(name, variant, args.resume, tags), flush=True)
     print(
         f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
         f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}"
@@ -68,14 +79,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def run_study(name: str, cfg: ExperimentConfig, resume: bool = False) -> str:
+def run_study(name: str, cfg: ExperimentConfig, resume: bool = False, tags: dict[str, str] | None = None) -> str:
     """Run one study; return its results as printable text."""
     progress = lambda m: print(m, flush=True)  # noqa: E731
     if name == "darkroom_iprl":
-        result = study.run(cfg, progress, resume)
+        result = study.run(cfg, progress, resume, tags)
         table = study.format_table(result.rows)
     else:
-        res = bandit_study.run(cfg, progress, resume)
+        res = bandit_study.run(cfg, progress, resume, tags)
         result, table = (
             res,
             "weak regret at h (mean ± 95% CI over problems x seeds)\n" + bandit_study.format_table(res.curves),
