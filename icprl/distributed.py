@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -68,24 +67,27 @@ def build_tables(
 ) -> Path:
     """Generate each table's shards with Ray Data (one block per shard), write them as Parquet and
     commit the dataset atomically. A complete dataset of the same hash is reused as is."""
-    final = io.final_dir(root, digest)
-    if io.is_complete(final):
-        return final
-    t0 = time.perf_counter()
-    tmp = io.new_tmp_dir(root, digest)
-    counts: dict[str, int] = {}
-    for table, specs in tables.items():
 
-        def generate(batch: pa.Table, specs: list[Any] = specs) -> pa.Table:
-            return pa.concat_tables([make_table(specs[i]) for i in batch.column("shard").to_pylist()])
+    def write(tmp: Path) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for table, specs in tables.items():
 
-        shards = ray.data.from_items([{"shard": i} for i in range(len(specs))], override_num_blocks=len(specs))
-        rows = shards.map_batches(
-            generate, batch_size=1, batch_format="pyarrow", num_cpus=1, compute=ray.data.TaskPoolStrategy(size=workers)
-        )
-        rows.write_parquet(str(tmp / table))
-        counts[table] = sum(pq.ParquetFile(f).metadata.num_rows for f in (tmp / table).glob("*.parquet"))
-    return io.commit(tmp, final, manifest(counts, time.perf_counter() - t0))
+            def generate(batch: pa.Table, specs: list[Any] = specs) -> pa.Table:
+                return pa.concat_tables([make_table(specs[i]) for i in batch.column("shard").to_pylist()])
+
+            shards = ray.data.from_items([{"shard": i} for i in range(len(specs))], override_num_blocks=len(specs))
+            rows = shards.map_batches(
+                generate,
+                batch_size=1,
+                batch_format="pyarrow",
+                num_cpus=1,
+                compute=ray.data.TaskPoolStrategy(size=workers),
+            )
+            rows.write_parquet(str(tmp / table))
+            counts[table] = sum(pq.ParquetFile(f).metadata.num_rows for f in (tmp / table).glob("*.parquet"))
+        return counts
+
+    return io.write_atomically(root, digest, write, manifest)
 
 
 def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -> Path:

@@ -121,19 +121,18 @@ def write_tables_local(
 ) -> Path:
     """Generate and commit a dataset in this process (no Ray): one Parquet file per shard. Reuses a
     complete dataset of the same hash. :func:`icprl.distributed.build_tables` is the Ray version."""
-    final = io.final_dir(root, digest)
-    if io.is_complete(final):
-        return final
-    t0 = time.perf_counter()
-    tmp = io.new_tmp_dir(root, digest)
-    counts: dict[str, int] = {}
-    for table, specs in tables.items():
-        (tmp / table).mkdir()
-        for i, spec in enumerate(specs):
-            tab = make_table(spec)
-            pq.write_table(tab, tmp / table / f"part-{i:05d}.parquet")
-            counts[table] = counts.get(table, 0) + tab.num_rows
-    return io.commit(tmp, final, manifest(counts, time.perf_counter() - t0))
+
+    def write(tmp: Path) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for table, specs in tables.items():
+            (tmp / table).mkdir()
+            for i, spec in enumerate(specs):
+                tab = make_table(spec)
+                pq.write_table(tab, tmp / table / f"part-{i:05d}.parquet")
+                counts[table] = counts.get(table, 0) + tab.num_rows
+        return counts
+
+    return io.write_atomically(root, digest, write, manifest)
 
 
 def write_local(p: DatasetPlan, root: str | Path) -> Path:

@@ -13,7 +13,9 @@ import json
 import os
 import shutil
 import socket
+import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +76,23 @@ def commit(tmp: Path, final: Path, manifest: dict[str, Any]) -> Path:
             raise
         shutil.rmtree(tmp, ignore_errors=True)  # another run committed the same hash first
     return final
+
+
+def write_atomically(
+    root: str | Path,
+    digest: str,
+    write: Callable[[Path], dict[str, int]],
+    manifest: Callable[[dict[str, int], float], dict[str, Any]],
+) -> Path:
+    """The dataset ``<root>/<digest>``: reused when complete, else ``write(staging_dir)`` fills a
+    staging folder (returning row counts per table) and it is committed with its manifest."""
+    final = final_dir(root, digest)
+    if is_complete(final):
+        return final
+    t0 = time.perf_counter()
+    tmp = new_tmp_dir(root, digest)
+    counts = write(tmp)
+    return commit(tmp, final, manifest(counts, time.perf_counter() - t0))
 
 
 def read_manifest(path: Path) -> dict[str, Any]:
