@@ -138,6 +138,76 @@ class BanditConfig:
 
 
 @dataclass(frozen=True)
+class SACConfig:
+    """Stable-Baselines3 SAC for the per-task Meta-World experts (SB3 defaults unless stated)."""
+
+    max_steps: int = 150_000
+    """Environment steps at most (the ``paper`` preset: 1000 episodes of 150 steps)."""
+    eval_every: int = 2500
+    """Evaluate the deterministic policy (one episode: reach-v3 is deterministic given its task) and
+    snapshot the actor every this many steps."""
+    converge_patience: int = 0
+    """0: train for ``max_steps``. Otherwise stop once the evaluated return has not improved by more
+    than ``converge_tol`` (relative) for this many evaluations in a row *and* success is 1."""
+    converge_tol: float = 0.02
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    learning_starts: int = 100
+    net_arch: tuple[int, ...] = (256, 256)
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """SB3's device. Small MLPs at batch 256 run faster on a CPU core than on a GPU; ``auto`` takes CUDA."""
+    gpus_per_expert: float = 0.0
+    """Ray GPU share of each expert actor (set with ``device: cuda`` on GPU nodes)."""
+    max_actors: int = 0
+    """Expert actors alive at once; 0 = one per CPU of the cluster now (a local Ray: its cores)."""
+
+
+@dataclass(frozen=True)
+class MetaWorldConfig:
+    """The Meta-World reach I-PRL study (appendices D-F): tasks, experts, data, model and training."""
+
+    env_name: str = "reach-v3"
+    horizon: int = 150
+    n_tasks: int = 50
+    """Tasks drawn from ML1's 50 training goals (seeded by ``split_seed``)."""
+    n_test_tasks: int = 5
+    """Held-out tasks, never used for training, tuning or early stopping."""
+    n_val_tasks: int = 4
+    """Pretraining tasks kept apart for validation and early stopping."""
+    split_seed: int = 0
+    sac: SACConfig = field(default_factory=SACConfig)
+    checkpoint_fractions: tuple[float, ...] = (0.2, 0.3, 0.4, 0.5, 0.8)
+    """Snapshots kept per expert, chosen by measured return as these fractions of the converged return."""
+    pair_fractions: tuple[float, float] = (0.2, 0.8)
+    """I-PRL pretraining: each step one action from each of these two checkpoints (appendix F)."""
+    quality_fractions: tuple[float, float, float] = (0.2, 0.4, 0.8)
+    """Deployment contexts of low / medium / high quality: both actions of every pair from this checkpoint."""
+    advantage_samples: int = 32
+    """Monte-Carlo actions from the converged policy for E_{a'~pi}[Q(s, a')] in A*(s, a)."""
+    bt_temperature: float = 1.0
+    """P(a > a') = sigmoid((A*(s,a) - A*(s,a')) / temperature)."""
+    contexts_per_task: int = 1000
+    eval_contexts_per_task: int = 3
+    """Deployment contexts per held-out task and quality (each deployed for one episode)."""
+    queries_per_context: int = 16
+    """Query states (from another trajectory of the same task) with the expert's action, for DPT/DP²T."""
+    data_seed: int = 0
+    reward_scale: float = 0.1
+    """Rewards enter DPT's context tokens multiplied by this (reach-v3 rewards lie in [0, 10])."""
+    sac_scratch_episodes: int = 1000
+    """SAC-from-scratch baseline: the best evaluated snapshot of the held-out task's SAC run within
+    this many episodes (section 7); must not exceed ``sac.max_steps / horizon``."""
+    gamma: float = 0.1
+    """Fixed variance of the Gaussian policy N(a; T(s, D), gamma I) (eq. 11 and the DPT likelihood)."""
+    algos: tuple[str, ...] = ("dpt", "dp2t", "icpo")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lam=1.0, icpo_queries=50))
+    """ICPO's ``lam`` scales the *preferred* squared distance here (appendix L, Meta-World)."""
+
+
+@dataclass(frozen=True)
 class TrackingConfig:
     tracking_uri: str = "sqlite:///mlflow.db"
     """MLflow store or server; the default is MLflow's local SQLite store in the working directory."""
@@ -155,6 +225,7 @@ class ExperimentConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     bandit: BanditConfig = field(default_factory=BanditConfig)
+    metaworld: MetaWorldConfig = field(default_factory=MetaWorldConfig)
     algos: tuple[str, ...] = ALGOS
     seeds: tuple[int, ...] = (0, 1, 2)
     """Pretraining seeds; results are reported over tasks and these seeds."""
@@ -179,6 +250,20 @@ def preset(name: str) -> ExperimentConfig:
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
                 train=TrainConfig(batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20),
             ),
+            metaworld=MetaWorldConfig(
+                horizon=30,
+                n_tasks=4,
+                n_test_tasks=1,
+                n_val_tasks=1,
+                sac=SACConfig(max_steps=600, eval_every=300),
+                contexts_per_task=4,
+                eval_contexts_per_task=1,
+                queries_per_context=4,
+                advantage_samples=4,
+                sac_scratch_episodes=20,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10),
+            ),
             seeds=(0,),
         )
     if name == "laptop":
@@ -190,6 +275,17 @@ def preset(name: str) -> ExperimentConfig:
             bandit=BanditConfig(
                 algos=("icpo",),
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=2000, eval_every=200, patience=3),
+            ),
+            # 16 tasks x 15k SAC steps is about 32 minutes on 2 cores; the SAC settings are the paper's
+            # (SB3 defaults) with a step budget instead of training to convergence.
+            metaworld=MetaWorldConfig(
+                n_tasks=16,
+                n_test_tasks=3,
+                n_val_tasks=2,
+                sac=SACConfig(max_steps=15_000),
+                contexts_per_task=200,
+                sac_scratch_episodes=100,
+                train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
             ),
         )
     if name == "paper":
@@ -207,6 +303,16 @@ def preset(name: str) -> ExperimentConfig:
                 dpt_queries=201,
                 model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
                 train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10, icpo_queries=0),
+            ),
+            metaworld=MetaWorldConfig(
+                sac=SACConfig(max_steps=150_000, converge_patience=4),
+                contexts_per_task=1000,
+                eval_contexts_per_task=10,
+                queries_per_context=150,
+                model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
+                train=TrainConfig(
+                    batch_size=32, max_steps=100_000, eval_every=1000, patience=10, lam=1.0, icpo_queries=0
+                ),
             ),
             seeds=(0, 1, 2, 3, 4),
         )
@@ -258,7 +364,18 @@ def config_hash(*parts: Any) -> str:
 
 
 _CONFIG_CLASSES: dict[str, type] = {
-    c.__name__: c for c in (EnvConfig, DataConfig, ModelConfig, TrainConfig, EvalConfig, TrackingConfig, BanditConfig)
+    c.__name__: c
+    for c in (
+        EnvConfig,
+        DataConfig,
+        ModelConfig,
+        TrainConfig,
+        EvalConfig,
+        TrackingConfig,
+        BanditConfig,
+        SACConfig,
+        MetaWorldConfig,
+    )
 }
 
 

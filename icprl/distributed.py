@@ -44,6 +44,9 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
     if ray.is_initialized():
         return
     env = {"env_vars": {"PYTHONHASHSEED": "0", "OMP_NUM_THREADS": "1"}}
+    # Ray folds log lines that differ only in numbers into "[repeated Nx]", which would hide all but
+    # one expert actor's progress line
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     address = address or os.environ.get("RAY_ADDRESS")
     if address:
         ray.init(address=address, runtime_env=env, log_to_driver=True)
@@ -94,6 +97,58 @@ def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -
     """The DarkRoom context dataset of ``plan`` (tables ``iprl`` and ``dpt``)."""
     tables = {t: [s for s in plan.specs if s.table == t] for t in schema.TABLES}
     return build_tables(plan.digest, root, tables, lambda spec: build.run_spec(plan, spec), plan.manifest, workers)
+
+
+# ----------------------------------------------------------------------------------------- experts
+@ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)
+class ExpertActor:
+    """Trains SAC experts one task at a time. A killed actor is restarted and its task retried; the
+    dead attempt's staging folder is never read (and is cleaned up by the next writer)."""
+
+    def train(self, m_dict: dict[str, Any], task_id: int, task: list[float], root: str) -> tuple[int, str]:
+        import numpy as np
+
+        from icprl.behavior import sac_experts
+        from icprl.config import MetaWorldConfig
+
+        torch.set_num_threads(1)
+        m = from_dict(MetaWorldConfig, m_dict)
+        path = sac_experts.train_expert(m, task_id, np.asarray(task), root, lambda s: print(s, flush=True))
+        return task_id, str(path)
+
+
+def train_experts(m: Any, tasks: Any, root: Path, progress: Callable[[str], None]) -> dict[int, str]:
+    """Every task's expert folder: cached ones as they are, the others trained by parallel actors
+    (``sac.max_actors`` of them, default one per cluster CPU), each asking for 1 CPU and
+    ``sac.gpus_per_expert`` GPUs."""
+    from ray.util import ActorPool
+
+    from icprl.behavior import sac_experts
+
+    paths: dict[int, str] = {}
+    todo = []
+    for t, task in enumerate(tasks):
+        final = io.final_dir(root, sac_experts.expert_digest(m, task))
+        if io.is_complete(final):
+            paths[t] = str(final)
+        else:
+            todo.append(t)
+    progress(f"experts: {len(paths)} cached, {len(todo)} to train under {root}")
+    if not todo:
+        return paths
+    n_actors = min(len(todo), m.sac.max_actors or cluster_cpus())
+    opts = {"num_cpus": 1, "num_gpus": m.sac.gpus_per_expert} if m.sac.gpus_per_expert else {"num_cpus": 1}
+    actors = [ExpertActor.options(**opts).remote() for _ in range(n_actors)]  # type: ignore[attr-defined]
+    pool = ActorPool(actors)
+    m_dict = to_dict(m)
+    for t, path in pool.map_unordered(
+        lambda a, t: a.train.remote(m_dict, t, [float(x) for x in tasks[t]], str(root)), todo
+    ):
+        paths[t] = path
+        progress(f"experts: task {t} done ({len(paths)}/{len(tasks)}): {path}")
+    for a in actors:
+        ray.kill(a)
+    return paths
 
 
 # ------------------------------------------------------------------------------------------- train

@@ -24,8 +24,11 @@ def returns_by_quality(
     results: dict[tuple[str, str], Summary],
     behavior: dict[str, float],
     optimum: float,
+    lines: dict[str, float] | None = None,
+    optimum_label: str = "optimum",
 ) -> Path:
-    """One panel per quality: a bar per method with its 95% CI, behavior and optimum as lines."""
+    """One panel per quality: a bar per method with its 95% CI, behavior and optimum (and any other
+    reference in ``lines``, label -> value) as horizontal lines."""
     fig, axes = plt.subplots(1, len(qualities), figsize=(4 * len(qualities), 3.6), sharey=True)
     axes = list(axes) if len(qualities) > 1 else [axes]
     for ax, q in zip(axes, qualities, strict=True):
@@ -34,7 +37,9 @@ def returns_by_quality(
         cis = [results[(a, q)].ci95 for a in algos]
         ax.bar(xs, means, yerr=cis, capsize=4, color=["#4c72b0", "#dd8452", "#55a868", "#c44e52"][: len(algos)])
         ax.axhline(behavior[q], color="k", ls="--", lw=1.2, label="behavior")
-        ax.axhline(optimum, color="gray", ls=":", lw=1.2, label="optimum")
+        ax.axhline(optimum, color="gray", ls=":", lw=1.2, label=optimum_label)
+        for (label, value), color in zip((lines or {}).items(), ("#8172b2", "#937860", "#da8bc3"), strict=False):
+            ax.axhline(value, color=color, ls="-.", lw=1.2, label=label)
         ax.set_xticks(list(xs), [LABELS.get(a, a) for a in algos], rotation=15)
         ax.set_title(f"{q} quality context")
     axes[0].set_ylabel("return (mean, 95% CI)")

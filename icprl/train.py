@@ -123,9 +123,16 @@ def bandit_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torc
     return Problem(bs.STUDY, core, spec, train_data, val_data, loss, bc.train)
 
 
+def metaworld_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    from icprl import metaworld_study
+
+    return metaworld_study.problem(cfg, algo, dataset, device)
+
+
 PROBLEMS: dict[str, Callable[[ExperimentConfig, str, Path, torch.device], Problem]] = {
     "darkroom_iprl": darkroom_problem,
     "dueling_bandit": bandit_problem,
+    "metaworld_iprl": metaworld_problem,
 }
 
 
@@ -228,6 +235,10 @@ def load_policy(path: Path, device: torch.device | str = "cpu") -> tuple[Any, di
         from icprl.models.bandit import BanditPolicy
 
         policy = BanditPolicy(**ckpt["spec"], cfg=from_dict(ModelConfig, ckpt["config"]["bandit"]["model"]))
+    elif ckpt.get("study") == "metaworld_iprl":
+        from icprl import metaworld_study
+
+        return metaworld_study.load_checkpoint_policy(ckpt).to(device), ckpt
     else:
         policy = DiscretePolicy(PolicySpec(**ckpt["spec"]), from_dict(ModelConfig, ckpt["config"]["model"]))
     policy.load_state_dict(ckpt["state_dict"])

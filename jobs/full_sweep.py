@@ -12,10 +12,11 @@ import dataclasses
 import sys
 import time
 
-from icprl import bandit_study, distributed, spaces, study
+from icprl import bandit_study, distributed, metaworld_study, spaces, study
 from icprl.config import ExperimentConfig, preset
+from icprl.data import io
 
-STUDIES = ("darkroom_iprl", "dueling_bandit")
+STUDIES = ("darkroom_iprl", "dueling_bandit", "metaworld_iprl")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -57,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
             cfg,
             train=dataclasses.replace(cfg.train, device=args.device),
             bandit=dataclasses.replace(cfg.bandit, train=dataclasses.replace(cfg.bandit.train, device=args.device)),
+            metaworld=dataclasses.replace(
+                cfg.metaworld, train=dataclasses.replace(cfg.metaworld.train, device=args.device)
+            ),
         )
     chosen = [s.strip() for s in args.studies.split(",") if s.strip()]
     unknown = sorted(set(chosen) - set(STUDIES))
@@ -85,6 +89,15 @@ def run_study(name: str, cfg: ExperimentConfig, resume: bool = False, tags: dict
     if name == "darkroom_iprl":
         result = study.run(cfg, progress, resume, tags)
         table = study.format_table(result.rows)
+    elif name == "metaworld_iprl":
+        mres = metaworld_study.run(cfg, progress, resume, tags)
+        result = mres
+        table = (
+            "return and success rate over held-out tasks x seeds (mean ± 95% CI)\n"
+            + metaworld_study.format_table(mres.rows)
+            + "\n\nSAC experts\n"
+            + metaworld_study.format_experts(mres.experts, io.read_manifest(mres.dataset)["splits"])
+        )
     else:
         res = bandit_study.run(cfg, progress, resume, tags)
         result, table = (

@@ -68,6 +68,28 @@ def test_full_sweep_smoke(tmp_path):
         f.path for f in client.list_artifacts(parent.info.run_id)
     }
 
+    # Meta-World reach: SAC experts, then DPT / DP²T / ICPO with return and success rate
+    assert "| icpo | high |" in proc.stdout and "| sac_scratch | - |" in proc.stdout
+    exp = client.get_experiment_by_name("icprl-metaworld-iprl")
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    assert all(r.info.status == "FINISHED" for r in runs)
+    parent = next(r for r in runs if r.data.tags.get("kind") == "study")
+    experts = [r for r in runs if r.data.tags.get("kind") == "expert"]
+    assert len(experts) == 4 and client.get_metric_history(experts[0].info.run_id, "return")
+    evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
+    assert {(r.data.tags["algo"], r.data.tags["quality"]) for r in evals} == {
+        (a, q) for a in ("dpt", "dp2t", "icpo") for q in ("low", "medium", "high")
+    }
+    for r in evals:
+        assert r.data.tags["env"] == "metaworld_reach" and r.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        assert 0.0 <= r.data.metrics["success_rate"] <= 1.0 and "return_mean" in r.data.metrics
+        assert r.data.params["metaworld.train.beta"] == "1.0" and r.data.params["metaworld.gamma"] == "0.1"
+    assert {"results.md", "results.csv", "returns_by_quality.png"} <= {
+        f.path for f in client.list_artifacts(parent.info.run_id)
+    }
+    experts_dir = tmp_path / "store" / "experts"
+    assert len([d for d in experts_dir.iterdir() if (d / "manifest.json").is_file()]) == 4
+
     # one dataset folder per study, complete, with no staging folder left behind
     datasets = list((tmp_path / "store" / "datasets").iterdir())
-    assert len(datasets) == 2 and all((d / "manifest.json").is_file() for d in datasets)
+    assert len(datasets) == 3 and all((d / "manifest.json").is_file() for d in datasets)

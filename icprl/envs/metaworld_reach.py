@@ -1,0 +1,71 @@
+"""Meta-World ML1 reach (metaworld 3.x, ``reach-v3``) with the goal hidden from the observation.
+
+A task is ML1's ``rand_vec`` (object position, then goal position): the environment is rebuilt from
+it anywhere (a Ray worker, a test) without pickling environments. ML1 sets ``partially_observable``,
+which zeroes the goal's three observation entries, so a policy must infer the goal from its context.
+Episodes are cut at ``horizon`` steps (Meta-World's own limit is 500). Given its task, reach-v3 is
+deterministic: a deterministic policy's return is measured by one episode.
+"""
+
+from __future__ import annotations
+
+import pickle
+from functools import lru_cache
+
+import gymnasium as gym
+import numpy as np
+
+ML1_TASKS = 50
+"""ML1 draws 50 training goals per environment; our tasks are taken from them."""
+
+
+@lru_cache(maxsize=4)
+def task_vectors(env_name: str, n_tasks: int, split_seed: int) -> np.ndarray:
+    """``(n_tasks, 6)`` task parameters (object xyz, goal xyz), fixed by ``split_seed``."""
+    import metaworld
+
+    if not 0 < n_tasks <= ML1_TASKS:
+        raise ValueError(f"metaworld.n_tasks must be in 1..{ML1_TASKS} (ML1's goals), got {n_tasks}")
+    ml1 = metaworld.ML1(env_name, seed=split_seed)
+    vecs = np.array([pickle.loads(t.data)["rand_vec"] for t in ml1.train_tasks], dtype=np.float64)
+    order = np.random.default_rng(split_seed).permutation(len(vecs))
+    return vecs[order[:n_tasks]]
+
+
+def task_split(n_tasks: int, n_test: int, n_val: int) -> dict[str, list[int]]:
+    """Task ids of the fixed split: the last ``n_test`` are held out, the ``n_val`` before them
+    validate pretraining, the rest pretrain. (Task order is already a seeded permutation.)"""
+    if not 0 < n_test < n_tasks or n_val < 0 or n_test + n_val >= n_tasks:
+        raise ValueError(
+            f"metaworld: n_tasks={n_tasks} cannot hold n_test_tasks={n_test} and n_val_tasks={n_val} "
+            "and still leave a pretraining task"
+        )
+    ids = list(range(n_tasks))
+    n_train = n_tasks - n_test - n_val
+    return {"train": ids[:n_train], "val": ids[n_train : n_train + n_val], "test": ids[n_train + n_val :]}
+
+
+def make_env(env_name: str, task: np.ndarray, horizon: int) -> gym.Env:
+    """The goal-hidden environment of one task, cut at ``horizon`` steps."""
+    import metaworld
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    if env_name not in ALL_V3_ENVIRONMENTS:
+        raise ValueError(f"unknown Meta-World environment {env_name!r}")
+    cls = ALL_V3_ENVIRONMENTS[env_name]
+    env = cls()
+    data = {"rand_vec": np.asarray(task, dtype=np.float64), "env_cls": cls, "partially_observable": True}
+    env.set_task(metaworld.Task(env_name=env_name, data=pickle.dumps(data)))
+    return gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
+
+
+def spaces(env_name: str) -> tuple[int, int]:
+    """(observation size, action size), read from the environment."""
+    env = make_env(env_name, task_vectors(env_name, 1, 0)[0], 1)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
+    env.close()
+    return int(obs_dim), int(act_dim)
+
+
+def goal(task: np.ndarray) -> np.ndarray:
+    return np.asarray(task)[3:6]

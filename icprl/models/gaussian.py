@@ -1,0 +1,70 @@
+"""Transformer policy with a Gaussian action head of fixed covariance, N(a; T(s, D), gamma I)
+(appendix G.1), for continuous control (Meta-World).
+
+Tokens per context step: I-PRL ``[s, a, a', y, s']``; DPT ``[s, a, r, s']``; query ``s``.
+Observations are standardised with the pretraining data's statistics (kept as buffers, so a
+checkpoint carries them); the mean action is squashed by tanh into the action box [-1, 1].
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import nn
+
+from icprl.config import ModelConfig
+from icprl.models.transformer import ContextQueryTransformer
+
+
+class GaussianPolicy(nn.Module):
+    def __init__(
+        self,
+        context_kind: Literal["iprl", "dpt"],
+        obs_dim: int,
+        act_dim: int,
+        horizon: int,
+        cfg: ModelConfig,
+        reward_scale: float = 1.0,
+    ):
+        super().__init__()
+        self.context_kind, self.obs_dim, self.act_dim, self.horizon = context_kind, obs_dim, act_dim, horizon
+        self.reward_scale = reward_scale
+        ctx_dim = 2 * obs_dim + (2 * act_dim + 1 if context_kind == "iprl" else act_dim + 1)
+        self.net = ContextQueryTransformer(cfg, ctx_dim, obs_dim, max_context=horizon)
+        self.head = nn.Linear(cfg.n_embd, act_dim)
+        self.obs_mean: torch.Tensor
+        self.obs_std: torch.Tensor
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+
+    def set_normalisation(self, obs: torch.Tensor) -> None:
+        """Standardise with the mean and std of ``obs`` ``(..., obs_dim)`` (constant entries: std 1)."""
+        flat = obs.reshape(-1, self.obs_dim).float()
+        std = flat.std(0)
+        self.obs_mean.copy_(flat.mean(0))
+        self.obs_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def context_tokens(self, obs, next_obs, first=None, second=None, label=None, action=None, reward=None):
+        """``(B, H, ctx_dim)`` tokens; pass the pair and label (I-PRL) or the action and reward (DPT)."""
+        parts = [self.features(obs)]
+        if self.context_kind == "iprl":
+            parts += [first, second, label[..., None].float()]
+        else:
+            parts += [action, reward[..., None] * self.reward_scale]
+        parts.append(self.features(next_obs))
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, tokens: torch.Tensor, query_obs: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+        """Mean actions ``(B, Q, act_dim)`` in [-1, 1]."""
+        return torch.tanh(self.head(self.net(tokens, self.features(query_obs), visible)))
+
+    def encode_context(self, tokens: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        return self.net.encode_context(tokens)
+
+    def mean_cached(self, cache: list[tuple[torch.Tensor, torch.Tensor]], query_obs: torch.Tensor) -> torch.Tensor:
+        """Same as ``forward`` with the whole context visible, from :meth:`encode_context`'s cache."""
+        return torch.tanh(self.head(self.net.query_cached(cache, self.features(query_obs))))

@@ -1,0 +1,66 @@
+"""Train (or find cached) the Meta-World SAC experts of some tasks and report how good they are.
+
+    python jobs/train_experts.py --preset paper --tasks 0,1
+
+Uses the same Ray actors and cache (``<storage>/experts/<hash>``) as the Meta-World study, so experts
+trained here are reused by ``jobs/full_sweep.py`` with the same preset. For each expert it prints the
+steps and wall time its training took (one CPU core per actor), its evaluations, and the success
+rate of the converged policy over ``--episodes`` stochastic episodes besides the deterministic one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from icprl import distributed
+from icprl.behavior import sac_experts
+from icprl.config import preset
+from icprl.data import metaworld as mwdata
+from icprl.envs import metaworld_reach as mw
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="paper", choices=["smoke", "laptop", "paper"])
+    ap.add_argument("--tasks", default="0,1", help="comma-separated task ids of the preset's task list")
+    ap.add_argument("--storage", default="icprl_store")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--address", default=None)
+    ap.add_argument("--num-cpus", type=int, default=None)
+    args = ap.parse_args(argv)
+    m = preset(args.preset).metaworld
+    vecs = mw.task_vectors(m.env_name, m.n_tasks, m.split_seed)
+    ids = [int(t) for t in args.tasks.split(",") if t.strip()]
+    bad = [t for t in ids if not 0 <= t < len(vecs)]
+    if bad:
+        print(f"--tasks {bad}: the {args.preset} preset has tasks 0..{len(vecs) - 1}", file=sys.stderr)
+        return 2
+    distributed.init_ray(args.address, args.num_cpus)
+    # train_experts numbers tasks by position: pass the chosen ones, then map back
+    paths = distributed.train_experts(m, vecs[ids], Path(args.storage).resolve() / "experts", print)
+    print(
+        "| task | steps | train seconds | converged return | success (last 3 evals) | "
+        f"deterministic success | stochastic success ({args.episodes} episodes) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for pos, t in enumerate(ids):
+        expert = sac_experts.Expert.load(paths[pos])
+        e = expert.manifest
+        det = sac_experts.evaluate_policy(
+            lambda o, ex=expert: ex.act(o[None])[0], mw.make_env(m.env_name, vecs[t], m.horizon)
+        )
+        envs = [mw.make_env(m.env_name, vecs[t], m.horizon) for _ in range(args.episodes)]
+        _, succ = mwdata.policy_rollout(expert.sample_converged, envs, m.horizon)
+        print(
+            f"| {t} | {e['steps']} | {e['train_seconds']:.0f} | {e['converged_return']:.1f} | "
+            f"{e['converged_success']:.2f} | {det[1]:.0f} (return {det[0]:.1f}) | {np.mean(succ):.2f} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

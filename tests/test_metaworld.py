@@ -1,0 +1,238 @@
+"""Meta-World reach: the fixed task split, the SAC-expert helpers and cache, the critic advantage,
+the Gaussian policy, and the data and objectives on a real (tiny) expert."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+import torch
+
+from icprl import distributed, metaworld_study
+from icprl.behavior import sac_experts as se
+from icprl.config import MetaWorldConfig, ModelConfig, SACConfig, preset
+from icprl.data import io
+from icprl.data import metaworld as mwdata
+from icprl.envs import metaworld_reach as mw
+from icprl.models import transformer as tfm
+from icprl.models.gaussian import GaussianPolicy
+from icprl.objectives.dpt import dpt_gaussian_loss
+
+TINY = MetaWorldConfig(
+    horizon=20,
+    n_tasks=4,
+    n_test_tasks=1,
+    n_val_tasks=1,
+    sac=SACConfig(max_steps=200, eval_every=100, learning_starts=50),
+    contexts_per_task=3,
+    eval_contexts_per_task=1,
+    queries_per_context=4,
+    advantage_samples=4,
+)
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    distributed.init_ray(num_cpus=2)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def tiny_expert(tmp_path_factory):
+    """A real (barely trained) SAC expert of task 0, trained in-process."""
+    task = mw.task_vectors(TINY.env_name, TINY.n_tasks, TINY.split_seed)[0]
+    return se.train_expert(TINY, 0, task, tmp_path_factory.mktemp("experts"), progress=lambda s: None), task
+
+
+# ------------------------------------------------------------------------------------------- tasks
+def test_task_split_is_fixed_and_goals_hidden():
+    a = mw.task_vectors("reach-v3", 50, 0)
+    b = mw.task_vectors.__wrapped__("reach-v3", 50, 0)  # recomputed, not the cached array
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (50, 6) and len({tuple(g) for g in a[:, 3:]}) == 50  # 50 distinct goals
+    assert not np.array_equal(mw.task_vectors("reach-v3", 50, 1), a)  # another split seed, another order
+    split = mw.task_split(50, 5, 4)
+    assert [len(split[k]) for k in ("train", "val", "test")] == [41, 4, 5]
+    assert set(split["train"]).isdisjoint(split["test"]) and set(split["val"]).isdisjoint(split["test"])
+    assert split == mw.task_split(50, 5, 4)
+    env = mw.make_env("reach-v3", a[0], 7)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape and np.all(obs[-3:] == 0)  # goal hidden
+    steps = 0
+    while True:
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        steps += 1
+        if term or trunc:
+            break
+    assert steps == 7  # our horizon, not Meta-World's 500
+    with pytest.raises(ValueError, match="n_tasks"):
+        mw.task_vectors("reach-v3", 51, 0)
+    with pytest.raises(ValueError, match="n_test_tasks"):
+        mw.task_split(5, 3, 2)
+
+
+# ----------------------------------------------------------------------------------- pure helpers
+def test_advantage_estimator_on_a_closed_form_critic():
+    # Q(s, a) = -||a - s||^2; pi(.|s) = N(m, sigma^2 I) in d dims, so
+    # E_pi[Q(s, a')] = -(||m - s||^2 + d sigma^2) and A(s, a) = ||m - s||^2 + d sigma^2 - ||a - s||^2
+    d, sigma = 3, 0.5
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.tensor([[0.0, 0.0, 0.0], [1.0, -1.0, 0.5]])
+    m = torch.tensor([0.2, 0.1, -0.3])
+    acts = torch.tensor([[0.5, 0.5, 0.5], [1.0, -1.0, 0.5]])
+
+    def q(o, a):
+        return -(a - o).pow(2).sum(-1)
+
+    def sample(o):
+        return m + sigma * torch.randn(o.shape[0], d, generator=gen)
+
+    got = se.critic_advantage(q, sample, obs, acts, n_samples=200_000)
+    want = (m - obs).pow(2).sum(-1) + d * sigma**2 - (acts - obs).pow(2).sum(-1)
+    torch.testing.assert_close(got, want, atol=0.01, rtol=0)
+    # a deterministic policy: exactly Q(s, a) - Q(s, m)
+    exact = se.critic_advantage(q, lambda o: m.expand(o.shape[0], d), obs, acts, n_samples=1)
+    torch.testing.assert_close(exact, q(obs, acts) - q(obs, m.expand(2, d)))
+    with pytest.raises(ValueError, match="advantage_samples"):
+        se.critic_advantage(q, sample, obs, acts, 0)
+
+
+def test_snapshot_choice_convergence_and_scratch_baseline():
+    returns = [100.0, 300.0, 450.0, 800.0, 1000.0, 990.0]
+    assert se.converged_return(returns) == pytest.approx((800 + 1000 + 990) / 3)
+    assert se.choose_snapshots(returns, 1000.0, (0.2, 0.3, 0.5, 0.8)) == [0, 1, 2, 3]
+    assert se.choose_snapshots([5.0, 5.0], 10.0, (0.5,)) == [0]  # ties: the earliest
+    succ = [0, 0, 0, 1, 1, 1]
+    assert not se.has_converged(returns, succ, 0, 0.02)  # fixed budget
+    assert se.has_converged(returns, succ, 1, 0.02)  # 990 <= 1000 * 1.02, and it succeeded
+    assert not se.has_converged(returns, succ, 3, 0.02)  # 1000 improved on 450 by far
+    assert not se.has_converged(returns, [0, 0, 0, 1, 1, 0], 1, 0.02)  # last one failed
+    hist = [
+        {"step": s, "return": r, "success": float(s >= 300)} for s, r in zip(range(0, 600, 100), returns, strict=True)
+    ]
+    assert se.scratch_baseline(hist, 250) == {"return": 450.0, "success": 0.0, "step": 200}
+    assert se.scratch_baseline(hist, 10_000)["return"] == 1000.0
+    with pytest.raises(ValueError):
+        se.scratch_baseline(hist[1:], 50)
+
+
+def test_gaussian_dpt_loss_closed_form():
+    mean = torch.tensor([[[0.0, 0.0], [1.0, 1.0]]])
+    target = torch.tensor([[[1.0, 0.0], [1.0, -1.0]]])
+    # squared distances 1 and 4, mean 2.5, divided by 2 gamma = 0.5
+    assert dpt_gaussian_loss(mean, target, 0.25).item() == pytest.approx(5.0)
+    with pytest.raises(ValueError):
+        dpt_gaussian_loss(mean, target[:, :1], 0.25)
+
+
+def test_gaussian_policy_cache_matches_full_pass():
+    torch.manual_seed(0)
+    pol = GaussianPolicy("iprl", 5, 2, 6, ModelConfig(n_layer=2, n_head=2, n_embd=16)).eval()
+    pol.set_normalisation(torch.randn(10, 6, 5) * 3 + 1)
+    b, h = 3, 6
+    obs, nxt = torch.randn(b, h, 5), torch.randn(b, h, 5)
+    tok = pol.context_tokens(obs, nxt, first=torch.rand(b, h, 2), second=torch.rand(b, h, 2), label=torch.ones(b, h))
+    q = torch.randn(b, 1, 5)
+    full = pol(tok, q, tfm.full_visible(1, h))
+    cached = pol.mean_cached(pol.encode_context(tok), q)
+    torch.testing.assert_close(full, cached, atol=1e-5, rtol=1e-5)
+    assert full.abs().max() <= 1.0
+
+
+# -------------------------------------------------------------------------------- a real expert
+def test_expert_files_cache_and_labels(tiny_expert, tmp_path):
+    path, task = tiny_expert
+    manifest = io.read_manifest(path)
+    assert manifest["steps"] == 200 and set(manifest["checkpoints"]) == {"0.2", "0.3", "0.4", "0.5", "0.8"}
+    assert not list(path.parent.glob(".tmp-*"))  # nothing half-written left behind
+    lines = []
+    again = se.train_expert(TINY, 0, task, path.parent, progress=lines.append)
+    assert again == path and lines and "cache hit" in lines[0]
+    other = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, learning_rate=1e-3))
+    assert se.expert_digest(other, task) != se.expert_digest(TINY, task)  # settings are in the key
+
+    expert = se.Expert.load(path)
+    obs = np.stack([mw.make_env("reach-v3", task, 5).reset(seed=0)[0]] * 4).astype(np.float32)
+    assert expert.sample(0.2, obs).shape == (4, 4) and np.abs(expert.sample(0.8, obs)).max() <= 1.0
+    acts = expert.act(obs)
+    np.testing.assert_allclose(acts, expert.act(obs))  # the expert's labels are deterministic
+    adv = expert.advantage(obs, acts, 8)
+    assert adv.shape == (4,) and np.isfinite(adv).all()
+    with pytest.raises(KeyError, match="0.9"):
+        expert.sample(0.9, obs)
+
+
+def test_context_rows_follow_the_preferred_action(tiny_expert):
+    path, task = tiny_expert
+    shard = mwdata.MWShard("test", 0, "high", (0.8, 0.8), 3, (0, 1))
+    tab = mwdata.shard_table(shard, TINY, str(path), task, chunk=2)
+    assert tab.num_rows == 3 and tab.schema == mwdata.mw_schema(20, 4, 39, 4)
+    cols = {n: np.array(tab.column(n).to_pylist()) for n in ("action_a", "action_b", "label", "action", "reward")}
+    first_wins = cols["label"][..., None] == 1
+    np.testing.assert_allclose(cols["action"], np.where(first_wins, cols["action_a"], cols["action_b"]))
+    np.testing.assert_allclose(np.array(tab.column("context_return").to_pylist()), cols["reward"].sum(1), rtol=1e-5)
+    assert np.isfinite(np.array(tab.column("behavior_return").to_pylist())).all()  # held-out rows carry it
+    again = mwdata.shard_table(shard, TINY, str(path), task, chunk=2)
+    assert again.equals(tab)  # deterministic given the shard's seed
+
+
+def test_icpo_gaussian_objective_prefers_the_preferred_action():
+    """One gradient step of eq. 11 moves the policy's mean towards the preferred action."""
+    torch.manual_seed(0)
+    m = dataclasses.replace(TINY, model=ModelConfig(n_layer=1, n_head=2, n_embd=16))
+    pol = metaworld_study.build_policy(m, "icpo", 3, 2)
+    b, h = 8, 5
+    pos, neg = torch.full((b, h, 2), 0.5), torch.full((b, h, 2), -0.5)
+    batch = metaworld_study.MWBatch(
+        torch.randn(b, h, 3), torch.randn(b, h, 3), pos, neg, torch.ones(b, h), pos, torch.zeros(b, h),
+        torch.randn(b, 2, 3), torch.zeros(b, 2, 2),
+    )  # fmt: skip
+    opt = torch.optim.SGD(pol.parameters(), lr=0.5)
+    before = metaworld_study.objective(pol, pol, batch, "icpo", m)
+    before.backward()
+    opt.step()
+    after = metaworld_study.objective(pol, pol, batch, "icpo", m)
+    assert after < before
+    fields = zip(batch._fields, batch, strict=True)
+    swapped = metaworld_study.MWBatch(*(torch.zeros(b, h) if f == "label" else x for f, x in fields))
+    # the same pair with the other action preferred
+    assert metaworld_study.objective(pol, pol, swapped, "icpo", m) > after
+
+
+# -------------------------------------------------------------------------------------- Ray actors
+@pytest.mark.slow
+def test_expert_actors_cache_and_retry_a_killed_actor(ray_local, tmp_path):
+    tasks = mw.task_vectors(TINY.env_name, TINY.n_tasks, TINY.split_seed)[:2]
+    lines: list[str] = []
+    paths = distributed.train_experts(TINY, tasks, tmp_path, lines.append)
+    assert sorted(paths) == [0, 1] and all(
+        io.is_complete(io.final_dir(tmp_path, os.path.basename(p))) for p in paths.values()
+    )
+    lines.clear()
+    assert distributed.train_experts(TINY, tasks, tmp_path, lines.append) == paths
+    assert lines == ["experts: 2 cached, 0 to train under " + str(tmp_path)]  # a rerun trains nothing
+
+    # kill the actor's process mid-training: Ray restarts it and retries the task
+    slow = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, max_steps=600, eval_every=200))
+    actor = distributed.ExpertActor.remote()  # type: ignore[attr-defined]
+    pid = ray.get(actor.__ray_call__.remote(lambda self: os.getpid()))
+    ref = actor.train.remote(dataclasses.asdict(slow), 2, [float(x) for x in tasks[1]], str(tmp_path / "retry"))
+    time.sleep(4)
+    os.kill(pid, 9)
+    task_id, path = ray.get(ref, timeout=300)
+    assert task_id == 2 and io.read_manifest(Path(path))["steps"] == 600
+    assert not list((tmp_path / "retry").glob(".tmp-*"))
+    ray.kill(actor)
+
+
+def test_presets_budget_sac_scratch_within_the_expert_run():
+    for name in ("smoke", "laptop", "paper"):
+        m = preset(name).metaworld
+        assert m.sac_scratch_episodes * m.horizon <= m.sac.max_steps
+        assert set(m.pair_fractions) | set(m.quality_fractions) <= set(m.checkpoint_fractions)
