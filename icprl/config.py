@@ -208,6 +208,33 @@ class MetaWorldConfig:
 
 
 @dataclass(frozen=True)
+class TPRLConfig:
+    """The DarkRoom T-PRL study (section 6.2, appendices F, H, J): trajectory-pair contexts, ICRG
+    (in-context reward estimator + DIT) and DP²T. Tasks, horizon and behavior mixtures are ``env`` and
+    ``data``'s (the I-PRL study's calibration)."""
+
+    pairs_per_task: int = 5000
+    """Pretraining trajectory pairs per task (appendix F)."""
+    eval_pairs_per_task: int = 4
+    """Deployment pairs per held-out task and quality."""
+    bt_temperature: float = 1.0
+    """P(tau1 > tau2) = sigmoid((R(tau1) - R(tau2)) / temperature) on true returns (eq. 4)."""
+    discount: float = 0.95
+    """gamma of DIT's in-trajectory returns-to-go (eq. 12)."""
+    eta: float = 1.0
+    """DIT's temperature: weights exp(A / eta) (eq. 14)."""
+    weight_clip: float = 20.0
+    """DIT weights are normalised to mean 1 over each batch, then clipped at this value."""
+    queries_per_context: int = 26
+    """DP²T: query states with optimal actions per pair."""
+    algos: tuple[str, ...] = ("dp2t", "icrg")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Every T-PRL transformer (reward estimator, Q, V, policies): appendix G's 4 x 32 x 4 for DarkRoom."""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1200, patience=4))
+    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings."""
+
+
+@dataclass(frozen=True)
 class TrackingConfig:
     tracking_uri: str = "sqlite:///mlflow.db"
     """MLflow store or server; the default is MLflow's local SQLite store in the working directory."""
@@ -226,6 +253,7 @@ class ExperimentConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     bandit: BanditConfig = field(default_factory=BanditConfig)
     metaworld: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+    tprl: TPRLConfig = field(default_factory=TPRLConfig)
     algos: tuple[str, ...] = ALGOS
     seeds: tuple[int, ...] = (0, 1, 2)
     """Pretraining seeds; results are reported over tasks and these seeds."""
@@ -264,6 +292,12 @@ def preset(name: str) -> ExperimentConfig:
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
                 train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10),
             ),
+            tprl=TPRLConfig(
+                pairs_per_task=4,
+                eval_pairs_per_task=2,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=8, max_steps=20, eval_every=10, patience=2),
+            ),
             seeds=(0,),
         )
     if name == "laptop":
@@ -287,6 +321,7 @@ def preset(name: str) -> ExperimentConfig:
                 sac_scratch_episodes=100,
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
             ),
+            tprl=TPRLConfig(pairs_per_task=100),
         )
     if name == "paper":
         return ExperimentConfig(
@@ -313,6 +348,10 @@ def preset(name: str) -> ExperimentConfig:
                 train=TrainConfig(
                     batch_size=32, max_steps=100_000, eval_every=1000, patience=10, lam=1.0, icpo_queries=0
                 ),
+            ),
+            tprl=TPRLConfig(
+                model=ModelConfig(n_layer=4, n_head=4, n_embd=32),
+                train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10),
             ),
             seeds=(0, 1, 2, 3, 4),
         )
@@ -375,6 +414,7 @@ _CONFIG_CLASSES: dict[str, type] = {
         BanditConfig,
         SACConfig,
         MetaWorldConfig,
+        TPRLConfig,
     )
 }
 

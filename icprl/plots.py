@@ -13,7 +13,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from icprl.stats import Summary  # noqa: E402
 
-LABELS = {"dpt": "DPT (reward oracle)", "dp2t": "DP²T", "icpo": "ICPO", "dts": "DTS", "behavior": "behavior"}
+LABELS = {
+    "dpt": "DPT (reward oracle)",
+    "dp2t": "DP²T",
+    "icpo": "ICPO",
+    "icrg": "ICRG",
+    "dts": "DTS",
+    "behavior": "behavior",
+}
 
 
 def returns_by_quality(
@@ -76,6 +83,31 @@ def regret_curves(
         ax.set_xlabel("h (comparisons in context)")
     axes[0].set_ylabel("weak regret (mean, 95% CI)")
     axes[-1].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def reward_estimates(path: Path, title: str, per_seed: dict[int, dict[str, float]]) -> Path:
+    """Figure 8 style: the reward estimator's mean output on goal steps vs other steps of held-out
+    behavior trajectories, and its preference accuracy and reward correlation, per seed."""
+    import numpy as np
+
+    seeds = sorted(per_seed)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    x = np.arange(len(seeds))
+    ax1.bar(x - 0.2, [per_seed[s]["reward_hat_goal"] for s in seeds], 0.4, label="steps on the goal (r = 1)")
+    ax1.bar(x + 0.2, [per_seed[s]["reward_hat_other"] for s in seeds], 0.4, label="other steps (r = 0)")
+    ax1.set_xticks(list(x), [f"seed {s}" for s in seeds])
+    ax1.set_ylabel("mean estimated reward")
+    ax1.legend(fontsize=8)
+    ax2.bar(x - 0.2, [per_seed[s]["pref_accuracy"] for s in seeds], 0.4, label="preference accuracy")
+    ax2.bar(x + 0.2, [per_seed[s]["reward_pearson"] for s in seeds], 0.4, label="reward Pearson r")
+    ax2.set_xticks(list(x), [f"seed {s}" for s in seeds])
+    ax2.set_ylim(0, 1)
+    ax2.legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

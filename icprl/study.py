@@ -164,9 +164,10 @@ def run(
     return StudyResult(tuple(rows), parent, dataset, time.perf_counter() - t0, out)
 
 
-def _summarise(cfg, evals, behavior, optimum):
+def _summarise(cfg, evals, behavior, optimum, algos=None, setting=SETTING):
+    """Rows per (algo, quality) over held-out goals x seeds; ``algos`` defaults to ``cfg.algos``."""
     rows, per_seed = [], {}
-    for algo in cfg.algos:
+    for algo in algos or cfg.algos:
         for q in QUALITIES:
             units, ctx = [], []
             for seed in cfg.seeds:
@@ -178,7 +179,7 @@ def _summarise(cfg, evals, behavior, optimum):
                 ctx.append(e["context_return"][m].mean())
             s = mean_ci95(np.concatenate(units))
             rows.append(
-                Row(ENV, SETTING, algo, q, s.mean, s.ci95, s.n, behavior[q].mean, float(np.mean(ctx)), optimum.mean)
+                Row(ENV, setting, algo, q, s.mean, s.ci95, s.n, behavior[q].mean, float(np.mean(ctx)), optimum.mean)
             )
     return rows, per_seed
 
@@ -212,16 +213,26 @@ def _log(
     dataset: Path,
     seconds: float,
     extra_tags: dict[str, str],
+    setting: str = SETTING,
+    algos: tuple[str, ...] | None = None,
+    eval_extra: dict[tuple[str, int], dict[str, float]] | None = None,
+    parent_metrics: dict[str, float] | None = None,
+    load_ckpt: Callable[[Path], dict[str, Any]] | None = None,
+    figures: list[Path] | None = None,
 ) -> str:
-    """All MLflow logging, from the driver only: parent run, train runs, eval runs, summaries."""
-    tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-darkroom-iprl")
+    """All MLflow logging, from the driver only: parent run, train runs, eval runs, summaries.
+
+    The T-PRL study reuses it with ``setting="tprl"``, its own algorithms, extra eval metrics
+    (``pref_accuracy``, ...) and figures."""
+    algos = algos or cfg.algos
+    tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-darkroom-{setting}")
     params = flatten(cfg)
-    base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": manifest["hash"], **extra_tags}
-    parent = tr.start(f"{ENV}-{SETTING}-{cfg.preset}", {**base, "kind": "study"}, params)
+    base = {"env": ENV, "setting": setting, "preset": cfg.preset, "dataset_hash": manifest["hash"], **extra_tags}
+    parent = tr.start(f"{ENV}-{setting}-{cfg.preset}", {**base, "kind": "study"}, params)
     try:
         (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
         tr.artifact(parent, out / "manifest.json", "dataset")
-        train_ids = tr.train_runs(parent, base, params, checkpoints, lambda ck: train.load_policy(ck)[1])
+        train_ids = tr.train_runs(parent, base, params, checkpoints, load_ckpt or (lambda ck: train.load_policy(ck)[1]))
         for (algo, seed, q), (s, ctx_ret) in per_seed.items():
             tags = {
                 **base,
@@ -242,6 +253,7 @@ def _log(
                     "optimal_return_mean": optimum.mean,
                     "context_return_mean": ctx_ret,
                     "deploy_episodes_per_s": evals[(algo, seed)]["episodes"] / evals[(algo, seed)]["seconds"],
+                    **(eval_extra or {}).get((algo, seed), {}),
                 },
             )
             tr.finish(rid)
@@ -301,16 +313,19 @@ def _log(
         results = {(r.algo, r.quality): Summary(r.return_mean, r.return_ci95, r.n) for r in rows}
         plots.returns_by_quality(
             out / "returns_by_quality.png",
-            f"DarkRoom I-PRL ({cfg.preset})",
+            f"DarkRoom {setting.upper()} ({cfg.preset})",
             QUALITIES,
-            cfg.algos,
+            algos,
             results,
             {q: behavior[q].mean for q in QUALITIES},
             optimum.mean,
         )
         for name in ("results.md", "results.csv", "returns_by_quality.png"):
             tr.artifact(parent, out / name)
+        for fig in figures or []:
+            tr.artifact(parent, fig)
         tr.metrics(parent, {f"return_mean.{r.algo}.{r.quality}": r.return_mean for r in rows})
+        tr.metrics(parent, parent_metrics or {})
         tr.metrics(parent, {"study_seconds": seconds})
         tr.finish(parent)
     except BaseException:

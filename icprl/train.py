@@ -133,17 +133,83 @@ PROBLEMS: dict[str, Callable[[ExperimentConfig, str, Path, torch.device], Proble
     "darkroom_iprl": darkroom_problem,
     "dueling_bandit": bandit_problem,
     "metaworld_iprl": metaworld_problem,
+    "darkroom_tprl": lambda cfg, algo, dataset, device: _tprl_problem(cfg, algo, dataset, device),
 }
 
 
-@torch.no_grad()
+def _tprl_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    from icprl import tprl_study
+
+    return tprl_study.dp2t_problem(cfg, algo, dataset, device)
+
+
 def evaluate_loss(policy: nn.Module, problem: Problem, data: Any, chunk: int = 256) -> float:
     """Mean loss over ``data`` in chunks (every query scored), in eval mode."""
+    return _mean_loss(policy, problem.loss, data, chunk)
+
+
+def fit_module(
+    core: nn.Module,
+    loss_fn: Callable[[nn.Module, Any, bool], torch.Tensor],
+    train_data: Any,
+    val_data: Any,
+    tc: TrainConfig,
+    seed: int,
+    device: torch.device,
+    report: Report,
+    rank: int = 0,
+    wrap: Callable[[nn.Module], nn.Module] | None = None,
+) -> tuple[dict[str, torch.Tensor], dict[str, float], list[dict[str, float]]]:
+    """AdamW on ``loss_fn`` over random batches of ``train_data`` with early stopping on
+    ``val_data``; returns the best state dict, a summary and the validation history."""
+    t0 = time.perf_counter()
+    policy = wrap(core) if wrap else core
+    opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    gen = torch.Generator().manual_seed(seed * 1000 + rank)
+    best_val, best_step, best_state, bad = float("inf"), 0, copy.deepcopy(core.state_dict()), 0
+    history: list[dict[str, float]] = []
+    running, n_run, step = 0.0, 0, 0
+    for step in range(1, tc.max_steps + 1):
+        idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen).to(device)
+        loss = loss_fn(policy, select_rows(train_data, idx), True)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
+        opt.step()
+        running, n_run = running + loss.item(), n_run + 1
+        if step % tc.eval_every == 0 or step == tc.max_steps:
+            val = _mean_loss(policy, loss_fn, val_data)
+            row = {
+                "step": float(step),
+                "train_loss": running / n_run,
+                "val_loss": val,
+                "samples": float(step * tc.batch_size),
+                "seconds": time.perf_counter() - t0,
+            }
+            history.append(row)
+            running, n_run = 0.0, 0
+            if val < best_val - 1e-6:
+                best_val, best_step, bad = val, step, 0
+                best_state = copy.deepcopy(core.state_dict())
+            else:
+                bad += 1
+            report(row, None)
+            if bad >= tc.patience:
+                break
+    core.load_state_dict(best_state)
+    summary = {"best_val_loss": best_val, "best_step": float(best_step), "steps": float(step)}
+    return {k: v.cpu() for k, v in best_state.items()}, summary, history
+
+
+@torch.no_grad()
+def _mean_loss(
+    policy: nn.Module, loss_fn: Callable[[nn.Module, Any, bool], torch.Tensor], data: Any, chunk: int = 256
+) -> float:
     policy.eval()
     total, n = 0.0, 0
     for i in range(0, len(data), chunk):
         b = select_rows(data, slice(i, i + chunk))
-        total += float(problem.loss(policy, b, False)) * len(b)
+        total += float(loss_fn(policy, b, False)) * len(b)
         n += len(b)
     policy.train()
     return total / n
@@ -163,57 +229,32 @@ def train_policy(
     """Pretrain one policy with early stopping on the validation tasks; return the best checkpoint."""
     t0 = time.perf_counter()
     torch.manual_seed(seed)
+    if study == "darkroom_tprl" and algo == "icrg":  # three models in sequence (section 6.2)
+        from icprl import tprl_study
+
+        ckpt = tprl_study.train_icrg(cfg, seed, dataset, device, report, rank)
+        report({k: ckpt[k] for k in ("best_val_loss", "best_step", "steps")}, ckpt)
+        return TrainOutcome(ckpt, ckpt["history"])
     if study not in PROBLEMS:
         raise ValueError(f"unknown study {study!r}; expected one of {sorted(PROBLEMS)}")
     problem = PROBLEMS[study](cfg, algo, dataset, device)
-    core, tc, train_data = problem.core, problem.tc, problem.train_data
-    policy = wrap(core) if wrap else core
-    opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    gen = torch.Generator().manual_seed(seed * 1000 + rank)
-    best_val, best_step, best_state, bad = float("inf"), 0, copy.deepcopy(core.state_dict()), 0
-    history: list[dict[str, float]] = []
-    running, n_run, step = 0.0, 0, 0
-    for step in range(1, tc.max_steps + 1):
-        idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen).to(device)
-        loss = problem.loss(policy, select_rows(train_data, idx), True)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
-        opt.step()
-        running, n_run = running + loss.item(), n_run + 1
-        if step % tc.eval_every == 0 or step == tc.max_steps:
-            val = evaluate_loss(policy, problem, problem.val_data)
-            row = {
-                "step": float(step),
-                "train_loss": running / n_run,
-                "val_loss": val,
-                "samples": float(step * tc.batch_size),
-                "seconds": time.perf_counter() - t0,
-            }
-            history.append(row)
-            running, n_run = 0.0, 0
-            if val < best_val - 1e-6:
-                best_val, best_step, bad = val, step, 0
-                best_state = copy.deepcopy(core.state_dict())
-            else:
-                bad += 1
-            report(row, None)
-            if bad >= tc.patience:
-                break
+    state, summary, history = fit_module(
+        problem.core, problem.loss, problem.train_data, problem.val_data, problem.tc, seed, device, report, rank, wrap
+    )
     ckpt = {
-        "state_dict": {k: v.cpu() for k, v in best_state.items()},
+        "state_dict": state,
         "study": problem.study,
         "spec": problem.spec,
         "config": to_dict(cfg),
         "algo": algo,
         "seed": seed,
-        "best_step": best_step,
-        "best_val_loss": best_val,
-        "steps": step,
+        **summary,
+        "best_step": int(summary["best_step"]),
+        "steps": int(summary["steps"]),
         "history": history,
         "seconds": time.perf_counter() - t0,
     }
-    report({"best_val_loss": best_val, "best_step": float(best_step), "steps": float(step)}, ckpt)
+    report(summary, ckpt)
     return TrainOutcome(ckpt, history)
 
 

@@ -12,11 +12,11 @@ import dataclasses
 import sys
 import time
 
-from icprl import bandit_study, distributed, metaworld_study, spaces, study
+from icprl import bandit_study, distributed, metaworld_study, spaces, study, tprl_study
 from icprl.config import ExperimentConfig, preset
 from icprl.data import io
 
-STUDIES = ("darkroom_iprl", "dueling_bandit", "metaworld_iprl")
+STUDIES = ("darkroom_iprl", "darkroom_tprl", "dueling_bandit", "metaworld_iprl")
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -58,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg,
             train=dataclasses.replace(cfg.train, device=args.device),
             bandit=dataclasses.replace(cfg.bandit, train=dataclasses.replace(cfg.bandit.train, device=args.device)),
+            tprl=dataclasses.replace(cfg.tprl, train=dataclasses.replace(cfg.tprl.train, device=args.device)),
             metaworld=dataclasses.replace(
                 cfg.metaworld, train=dataclasses.replace(cfg.metaworld.train, device=args.device)
             ),
@@ -89,6 +90,14 @@ def run_study(name: str, cfg: ExperimentConfig, resume: bool = False, tags: dict
     if name == "darkroom_iprl":
         result = study.run(cfg, progress, resume, tags)
         table = study.format_table(result.rows)
+    elif name == "darkroom_tprl":
+        tres = tprl_study.run(cfg, progress, resume, tags)
+        result = tres
+        table = (
+            study.format_table(tres.rows)
+            + "\n\nreward estimator on held-out tasks\n"
+            + (tprl_study.format_reward_metrics(tres.reward_metrics))
+        )
     elif name == "metaworld_iprl":
         mres = metaworld_study.run(cfg, progress, resume, tags)
         result = mres

@@ -1,0 +1,580 @@
+"""The DarkRoom T-PRL study (section 6.2; appendices F, H, J; Algorithm 2).
+
+Data: pairs of rollouts of a calibrated mixture, labelled by Bradley-Terry on their returns.
+ICRG, one fit per seed, in three stages each with early stopping on the validation tasks:
+  1. the in-context reward estimator R_psi(s, a | D^T) by eq. 10;
+  2. every pretraining trajectory labelled with R_psi, then DIT's Q and V transformers fitted to the
+     labelled in-trajectory returns-to-go (eq. 12);
+  3. the DIT policy by advantage-weighted likelihood (eqs. 13-14) on reward-labelled contexts.
+Deployment (Algorithm 2): R_psi, conditioned on the test pair, labels a behavior trajectory of the
+test task; the DIT policy acts on that reward-augmented context. DP²T conditions on the pair itself
+and is trained on query states with optimal actions.
+
+**Every conditioning context is another pair (or trajectory) of the same task than the one scored.**
+Eq. 10 written literally scores a pair with R_psi conditioned on that same pair: the estimator can
+then satisfy it by recognising which context trajectory a query step came from (the label leaks, as
+ICPO's leave-one-out mask did in I-PRL), which says nothing about rewards. Deployment labels a
+*different* trajectory than the pair it conditions on, so training does the same.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from icprl import deploy, plots, study
+from icprl.config import QUALITIES, ExperimentConfig, config_hash, to_dict
+from icprl.data import build, io, schema
+from icprl.data import tprl as tdata
+from icprl.data.loader import ContextBatch, select_rows, to_device
+from icprl.envs import darkroom as dr
+from icprl.models import transformer as tfm
+from icprl.models.policy import DiscretePolicy, PolicySpec
+from icprl.models.tprl import PairPolicy, RewardEstimator, ValueNet
+from icprl.objectives import icrg
+from icprl.objectives.dpt import dpt_loss
+from icprl.stats import Summary, mean_ci95
+
+ENV, SETTING, STUDY = "darkroom", "tprl", "darkroom_tprl"
+Progress = Callable[[str], None]
+
+
+class Traj(NamedTuple):
+    obs: torch.Tensor
+    action: torch.Tensor
+    next_obs: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+
+class PairBatch(NamedTuple):
+    """Rows of the ``tprl`` table. ``reward_*`` are the true rewards: metrics only, never model input."""
+
+    obs_1: torch.Tensor
+    action_1: torch.Tensor
+    next_obs_1: torch.Tensor
+    obs_2: torch.Tensor
+    action_2: torch.Tensor
+    next_obs_2: torch.Tensor
+    obs_3: torch.Tensor
+    action_3: torch.Tensor
+    next_obs_3: torch.Tensor
+    label: torch.Tensor
+    query_obs: torch.Tensor
+    query_action: torch.Tensor
+    reward_1: torch.Tensor
+    reward_2: torch.Tensor
+    reward_3: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.obs_1.shape[0]
+
+    def traj(self, k: int) -> Traj:
+        return Traj(getattr(self, f"obs_{k}"), getattr(self, f"action_{k}"), getattr(self, f"next_obs_{k}"))
+
+    def ordered(self) -> tuple[Traj, Traj]:
+        """(preferred, non-preferred) trajectory of every pair."""
+        y = self.label.bool()
+        t1, t2 = self.traj(1), self.traj(2)
+        pick = lambda a, b: torch.where(y.view(-1, *([1] * (a.ndim - 1))), a, b)  # noqa: E731
+        return Traj(*map(pick, t1, t2)), Traj(*map(pick, t2, t1))
+
+
+class Meta(NamedTuple):
+    task_id: np.ndarray
+    quality: np.ndarray
+    partner: np.ndarray
+    """Index of another row of the same task (the next one, cyclically): the conditioning context."""
+    context_return: np.ndarray
+
+
+# -------------------------------------------------------------------------------------------- data
+@dataclass(frozen=True)
+class TPRLPlan:
+    digest: str
+    base: build.DatasetPlan
+    shards: tuple[tdata.TPRLShard, ...]
+    data_fields: dict[str, Any]
+
+    def manifest(self, row_counts: dict[str, int], seconds: float) -> dict[str, Any]:
+        """The I-PRL manifest's split, goals and calibration, plus the T-PRL data settings."""
+        m = self.base.manifest(row_counts, seconds)
+        m.update(hash=self.digest, study=STUDY, tprl=self.data_fields)
+        return m
+
+
+def plan(cfg: ExperimentConfig) -> tuple[TPRLPlan, Callable[[tdata.TPRLShard], Any]]:
+    base = build.plan(cfg.env, cfg.data)  # the split and the calibrated mixtures of the I-PRL study
+    t = cfg.tprl
+    ps = tuple(c.p for c in base.calibration)
+    shards = []
+    for s_i, (split, ids) in enumerate(base.splits.items()):
+        for c_i, chunk in enumerate(np.array_split(np.asarray(ids), min(cfg.data.n_shards, len(ids)))):
+            shards.append(
+                tdata.TPRLShard(
+                    split,
+                    tuple(int(i) for i in chunk),
+                    tuple((int(g[0]), int(g[1])) for g in base.goals[chunk]),
+                    QUALITIES,
+                    ps,
+                    t.eval_pairs_per_task if split == "test" else t.pairs_per_task,
+                    (cfg.data.seed, 7, s_i, c_i),
+                )
+            )
+    data_fields = {
+        "pairs": t.pairs_per_task,
+        "eval_pairs": t.eval_pairs_per_task,
+        "bt": t.bt_temperature,
+        "queries": t.queries_per_context,
+        "table": tdata.TABLE,
+        "schema_version": schema.SCHEMA_VERSION,
+    }
+    digest = config_hash(cfg.env, cfg.data, data_fields)
+    p = TPRLPlan(digest, base, tuple(shards), data_fields)
+    e = cfg.env
+
+    def make(shard: tdata.TPRLShard) -> Any:
+        return tdata.generate(shard, e.horizon, e.size, e.start, t.bt_temperature, t.queries_per_context)
+
+    return p, make
+
+
+def load(path: Path, split: str) -> tuple[PairBatch, Meta]:
+    manifest = io.read_manifest(path)
+    expected = tdata.tprl_schema(manifest["env"]["horizon"], manifest["tprl"]["queries"])
+    tab = io.read_table(path, tdata.TABLE, split, expected=expected)
+    order = np.lexsort((schema.column_numpy(tab, "context_idx"), schema.column_numpy(tab, "task_id")))
+    tab = tab.take(order)
+    col = lambda n, dt=torch.float32: torch.from_numpy(np.array(schema.column_numpy(tab, n))).to(dt)  # noqa: E731
+    fields = {}
+    for name in PairBatch._fields:
+        fields[name] = col(name, torch.long if name.startswith(("action", "query_action")) else torch.float32)
+    batch = PairBatch(**fields)
+    task_id = schema.column_numpy(tab, "task_id").astype(np.int64)
+    partner = np.empty(len(task_id), np.int64)
+    for t in np.unique(task_id):
+        rows = np.flatnonzero(task_id == t)
+        partner[rows] = np.roll(rows, -1) if len(rows) > 1 else rows
+    ret = (schema.column_numpy(tab, "return_1") + schema.column_numpy(tab, "return_2")) / 2
+    return batch, Meta(task_id, schema.column_numpy(tab, "quality").astype(str), partner, ret.astype(np.float64))
+
+
+# ------------------------------------------------------------------------------ ICRG, three stages
+class RewardData(NamedTuple):
+    """Eq. 10 examples: a conditioning pair and a scored pair of the same task, each ordered
+    (preferred first)."""
+
+    c_pos_obs: torch.Tensor
+    c_pos_action: torch.Tensor
+    c_pos_next: torch.Tensor
+    c_neg_obs: torch.Tensor
+    c_neg_action: torch.Tensor
+    c_neg_next: torch.Tensor
+    t_pos_obs: torch.Tensor
+    t_pos_action: torch.Tensor
+    t_neg_obs: torch.Tensor
+    t_neg_action: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.c_pos_obs.shape[0]
+
+
+def _rows(x: Any, idx: Any) -> Any:
+    return select_rows(x, idx.to(x[0].device) if isinstance(idx, torch.Tensor) else idx)
+
+
+def reward_data(b: PairBatch, partner: np.ndarray) -> RewardData:
+    pos, neg = b.ordered()
+    idx = torch.as_tensor(partner, device=b.obs_1.device)
+    return RewardData(
+        pos.obs[idx], pos.action[idx], pos.next_obs[idx], neg.obs[idx], neg.action[idx], neg.next_obs[idx],
+        pos.obs, pos.action, neg.obs, neg.action,
+    )  # fmt: skip
+
+
+def reward_loss(model: nn.Module, core: RewardEstimator, d: RewardData) -> torch.Tensor:
+    tokens = core.context_tokens(
+        (d.c_pos_obs, d.c_pos_action, d.c_pos_next), (d.c_neg_obs, d.c_neg_action, d.c_neg_next)
+    )
+    h = d.t_pos_obs.shape[1]
+    r = model(tokens, torch.cat([d.t_pos_obs, d.t_neg_obs], 1), torch.cat([d.t_pos_action, d.t_neg_action], 1))
+    return icrg.pair_reward_loss(r[:, :h], r[:, h:])
+
+
+@torch.no_grad()
+def estimate_rewards(core: RewardEstimator, ctx: PairBatch, target: Traj, chunk: int = 128) -> torch.Tensor:
+    """R_psi(s, a | ctx pair) at every step of ``target`` ``(B, H)``; row i of ctx conditions row i."""
+    core.eval()
+    out = []
+    for lo in range(0, len(target), chunk):
+        s = slice(lo, lo + chunk)
+        pos, neg = select_rows(ctx, s).ordered()
+        tokens = core.context_tokens(tuple(pos), tuple(neg))
+        out.append(core(tokens, target.obs[s], target.action[s]))
+    return torch.cat(out)
+
+
+class ValueData(NamedTuple):
+    """DIT examples: a reward-labelled context trajectory and a target trajectory with its
+    returns-to-go (both of the same task; labels from R_psi)."""
+
+    c_obs: torch.Tensor
+    c_action: torch.Tensor
+    c_next: torch.Tensor
+    c_reward: torch.Tensor
+    t_obs: torch.Tensor
+    t_action: torch.Tensor
+    t_return: torch.Tensor
+    t_adv: torch.Tensor
+    """A = Q - V, filled after stage 2 (zeros before)."""
+
+    def __len__(self) -> int:
+        return self.c_obs.shape[0]
+
+
+def value_data(b: PairBatch, partner: np.ndarray, rhat: dict[int, torch.Tensor], discount: float) -> ValueData:
+    """For each row and trajectory k in (1, 2): context = the partner row's trajectory k."""
+    idx = torch.as_tensor(partner, device=b.obs_1.device)
+    parts = []
+    for k in (1, 2):
+        t = b.traj(k)
+        parts.append(
+            ValueData(
+                t.obs[idx], t.action[idx], t.next_obs[idx], rhat[k][idx], t.obs, t.action,
+                icrg.returns_to_go(rhat[k], discount), torch.zeros_like(rhat[k]),
+            )
+        )  # fmt: skip
+    return ValueData(*(torch.cat(x) for x in zip(*parts, strict=True)))
+
+
+class QV(nn.Module):
+    def __init__(self, size: int, n_actions: int, horizon: int, cfg):
+        super().__init__()
+        self.q = ValueNet(size, n_actions, horizon, cfg, with_action=True)
+        self.v = ValueNet(size, n_actions, horizon, cfg, with_action=False)
+
+    def forward(self, d: ValueData) -> tuple[torch.Tensor, torch.Tensor]:
+        tokens = self.q.context_tokens(d.c_obs, d.c_action, d.c_next, d.c_reward)
+        return self.q(tokens, d.t_obs, d.t_action), self.v(tokens, d.t_obs, d.t_action)
+
+
+@torch.no_grad()
+def advantages(qv: QV, d: ValueData, chunk: int = 256) -> torch.Tensor:
+    qv.eval()
+    out = []
+    for lo in range(0, len(d), chunk):
+        q, v = qv(select_rows(d, slice(lo, lo + chunk)))
+        out.append(q - v)
+    return torch.cat(out)
+
+
+def dit_policy(cfg: ExperimentConfig) -> DiscretePolicy:
+    spec = PolicySpec("dpt", cfg.env.size, dr.N_ACTIONS, cfg.env.horizon)
+    return DiscretePolicy(spec, cfg.tprl.model)
+
+
+def dit_loss(policy: nn.Module, core: DiscretePolicy, d: ValueData, eta: float, clip: float) -> torch.Tensor:
+    ctx = ContextBatch(d.c_obs, d.c_next, d.t_obs, d.t_action, action=d.c_action, reward=d.c_reward)
+    tokens = core.context_tokens(ctx)
+    logits = policy(tokens, d.t_obs, tfm.full_visible(d.t_obs.shape[1], tokens.shape[1], tokens.device))
+    return icrg.weighted_nll(logits, d.t_action, icrg.dit_weights(d.t_adv, eta, clip))
+
+
+def train_icrg(
+    cfg: ExperimentConfig, seed: int, dataset: Path, device: torch.device, report: Callable, rank: int = 0
+) -> dict[str, Any]:
+    """The three ICRG stages; one checkpoint with the reward estimator, Q/V and the DIT policy."""
+    from icprl import train
+
+    t0 = time.perf_counter()
+    t = cfg.tprl
+    size, horizon = cfg.env.size, cfg.env.horizon
+    tr_b, tr_m = load(dataset, "train")
+    va_b, va_m = load(dataset, "val")
+    tr_b, va_b = to_device(tr_b, device), to_device(va_b, device)
+    torch.manual_seed(seed)
+
+    def staged(stage: str) -> Callable:
+        def rep(metrics: dict[str, float], ckpt: Any) -> None:
+            report({**metrics, "stage": stage} if "val_loss" in metrics else metrics, ckpt)
+
+        return rep
+
+    reward = RewardEstimator(size, dr.N_ACTIONS, horizon, t.model).to(device)
+    r_state, r_sum, r_hist = train.fit_module(
+        reward, lambda m, d, _: reward_loss(m, reward, d), reward_data(tr_b, tr_m.partner),
+        reward_data(va_b, va_m.partner), t.train, seed, device, staged("reward"), rank,
+    )  # fmt: skip
+    labelled = {}
+    for name, b, m in (("train", tr_b, tr_m), ("val", va_b, va_m)):
+        ctx = _rows(b, torch.as_tensor(m.partner))
+        rhat = {k: estimate_rewards(reward, ctx, b.traj(k)) for k in (1, 2)}
+        labelled[name] = value_data(b, m.partner, rhat, t.discount)
+    qv = QV(size, dr.N_ACTIONS, horizon, t.model).to(device)
+
+    def qv_loss(model: nn.Module, d: ValueData, _: bool) -> torch.Tensor:
+        return icrg.value_loss(*model(d), d.t_return)
+
+    v_state, v_sum, v_hist = train.fit_module(
+        qv, qv_loss, labelled["train"], labelled["val"], t.train, seed + 1, device, staged("values"), rank
+    )
+    for name in labelled:
+        d = labelled[name]
+        labelled[name] = ValueData(*d[:-1], advantages(qv, d))  # (NamedTuple._replace trips on our __len__)
+    policy = dit_policy(cfg).to(device)
+    p_state, p_sum, p_hist = train.fit_module(
+        policy, lambda m, d, _: dit_loss(m, policy, d, t.eta, t.weight_clip), labelled["train"], labelled["val"],
+        t.train, seed + 2, device, staged("policy"), rank,
+    )  # fmt: skip
+    adv = labelled["train"].t_adv
+    return {
+        "study": STUDY,
+        "algo": "icrg",
+        "seed": seed,
+        "config": to_dict(cfg),
+        "state_dict": {"reward": r_state, "qv": v_state, "policy": p_state},
+        "stages": {"reward": r_sum, "values": v_sum, "policy": p_sum},
+        "advantage_train": {"mean": float(adv.mean()), "std": float(adv.std()), "max": float(adv.max())},
+        "best_val_loss": p_sum["best_val_loss"],
+        "best_step": int(p_sum["best_step"]),
+        "steps": int(r_sum["steps"] + v_sum["steps"] + p_sum["steps"]),
+        "history": [{**h, "stage_index": float(i)} for i, hs in enumerate((r_hist, v_hist, p_hist)) for h in hs],
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+# ------------------------------------------------------------------------------------------ DP²T
+class PairContext(NamedTuple):
+    """A pair context for DP²T (training and deployment)."""
+
+    obs_1: torch.Tensor
+    action_1: torch.Tensor
+    next_obs_1: torch.Tensor
+    obs_2: torch.Tensor
+    action_2: torch.Tensor
+    next_obs_2: torch.Tensor
+    label: torch.Tensor
+    query_obs: torch.Tensor
+    query_action: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.obs_1.shape[0]
+
+    def select(self, idx: Any) -> PairContext:
+        return select_rows(self, idx)
+
+    def to(self, device: torch.device) -> PairContext:
+        return to_device(self, device)
+
+
+def pair_context(b: PairBatch) -> PairContext:
+    return PairContext(
+        b.obs_1, b.action_1, b.next_obs_1, b.obs_2, b.action_2, b.next_obs_2, b.label, b.query_obs, b.query_action
+    )
+
+
+class DeployablePair(nn.Module):
+    """PairPolicy behind the interface :func:`icprl.deploy.deploy_offline` expects."""
+
+    def __init__(self, core: PairPolicy):
+        super().__init__()
+        self.core = core
+        self.spec = PolicySpec("iprl", core.size, core.n_actions, core.horizon)
+
+    def context_tokens(self, c: PairContext) -> torch.Tensor:
+        return self.core.context_tokens(
+            (c.obs_1, c.action_1, c.next_obs_1), (c.obs_2, c.action_2, c.next_obs_2), c.label
+        )
+
+    def forward(
+        self, tokens: torch.Tensor, query_obs: torch.Tensor, visible: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return self.core(tokens, query_obs)
+
+    def encode_context(self, tokens):
+        return self.core.encode_context(tokens)
+
+    def logits_cached(self, cache, query_obs):
+        return self.core.logits_cached(cache, query_obs)
+
+
+def dp2t_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device):
+    from icprl.train import Problem
+
+    if algo != "dp2t":
+        raise ValueError(f"T-PRL trains dp2t or icrg, not {algo!r}")
+    core = DeployablePair(PairPolicy(cfg.env.size, dr.N_ACTIONS, cfg.env.horizon, cfg.tprl.model)).to(device)
+
+    def loss(policy: nn.Module, c: PairContext, _: bool) -> torch.Tensor:
+        return dpt_loss(policy(core.context_tokens(c), c.query_obs), c.query_action)
+
+    data = {s: to_device(pair_context(load(dataset, s)[0]), device) for s in ("train", "val")}
+    spec = {"algo": "dp2t"}
+    return Problem(STUDY, core, spec, data["train"], data["val"], loss, cfg.tprl.train)
+
+
+def load_checkpoint_models(ckpt: dict[str, Any]) -> dict[str, nn.Module]:
+    from icprl.config import ExperimentConfig, from_dict
+
+    cfg = from_dict(ExperimentConfig, ckpt["config"])
+    size, horizon, model = cfg.env.size, cfg.env.horizon, cfg.tprl.model
+    if ckpt["algo"] == "dp2t":
+        pol = DeployablePair(PairPolicy(size, dr.N_ACTIONS, horizon, model))
+        pol.load_state_dict(ckpt["state_dict"])
+        return {"policy": pol.eval()}
+    reward = RewardEstimator(size, dr.N_ACTIONS, horizon, model)
+    reward.load_state_dict(ckpt["state_dict"]["reward"])
+    policy = dit_policy(cfg)
+    policy.load_state_dict(ckpt["state_dict"]["policy"])
+    return {"reward": reward.eval(), "policy": policy.eval()}
+
+
+# ------------------------------------------------------------------------------------- evaluation
+def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Meta) -> dict[str, float]:
+    """R_psi conditioned on each held-out pair, scoring every *other* pair of the same task:
+    ``pref_accuracy`` over pairs with unequal true returns (ties carry no preference), and with
+    ties counted (``pref_accuracy_all``, ties scored against their BT label); ``reward_pearson``
+    between the estimated rewards of the behavior trajectory (centred per context: eq. 10 fixes
+    rewards up to a constant) and the true rewards."""
+    correct, correct_all, n, n_all = 0, 0, 0, 0
+    for t in np.unique(m.task_id):
+        rows = np.flatnonzero(m.task_id == t)
+        for c in rows:
+            others = torch.as_tensor(rows[rows != c])
+            if len(others) == 0:
+                continue
+            ctx = _rows(b, torch.full((len(others),), int(c)))
+            tgt = _rows(b, others)
+            r1 = estimate_rewards(reward, ctx, tgt.traj(1)).sum(1)
+            r2 = estimate_rewards(reward, ctx, tgt.traj(2)).sum(1)
+            pred = (r1 > r2).long()
+            true1, true2 = tgt.reward_1.sum(1), tgt.reward_2.sum(1)
+            strict = true1 != true2
+            correct += int((pred[strict] == (true1 > true2)[strict].long()).sum())
+            n += int(strict.sum())
+            correct_all += int((pred == tgt.label.long()).sum())
+            n_all += len(others)
+    rhat = estimate_rewards(reward, b, b.traj(3))
+    centred = (rhat - rhat.mean(1, keepdim=True)).flatten().numpy()
+    true = b.reward_3.flatten().numpy()
+    pearson = float(np.corrcoef(centred, true)[0, 1]) if true.std() > 0 and centred.std() > 0 else float("nan")
+    return {
+        "pref_accuracy": correct / max(n, 1),
+        "pref_accuracy_all": correct_all / max(n_all, 1),
+        "pref_pairs": float(n),
+        "reward_pearson": pearson,
+        "reward_hat_goal": float(rhat[b.reward_3 > 0].mean()) if (b.reward_3 > 0).any() else float("nan"),
+        "reward_hat_other": float(rhat[b.reward_3 == 0].mean()),
+    }
+
+
+def evaluate_checkpoint(checkpoint: Path, dataset: Path, cfg: ExperimentConfig, seed: int) -> dict[str, Any]:
+    from icprl import train
+
+    ckpt = torch.load(Path(checkpoint) / train.CHECKPOINT_FILE, map_location="cpu", weights_only=False)
+    models = load_checkpoint_models(ckpt)
+    b, m = load(dataset, "test")
+    goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[m.task_id]
+    t0 = time.perf_counter()
+    extra: dict[str, float] = {}
+    if ckpt["algo"] == "dp2t":
+        policy, contexts = models["policy"], pair_context(b)
+    else:
+        reward = models["reward"]
+        extra = preference_metrics(reward, b, m)  # type: ignore[arg-type]
+        rhat = estimate_rewards(reward, b, b.traj(3))  # Algorithm 2: label the behavior trajectory
+        policy = models["policy"]
+        contexts = ContextBatch(b.obs_3, b.next_obs_3, b.query_obs, b.query_action, action=b.action_3, reward=rhat)
+    returns = deploy.deploy_offline(
+        policy, contexts, goals, cfg.eval.episodes_per_context, cfg.env.start, cfg.eval.action_selection,  # type: ignore[arg-type]
+        seed=30_000 + seed,
+    )  # fmt: skip
+    return {
+        "returns": returns,
+        "task_id": m.task_id,
+        "quality": m.quality,
+        "context_return": m.context_return,
+        "seconds": time.perf_counter() - t0,
+        "episodes": returns.size,
+        "metrics": extra,
+    }
+
+
+# ------------------------------------------------------------------------------------------ study
+@dataclass(frozen=True)
+class TPRLResult:
+    rows: tuple[study.Row, ...]
+    reward_metrics: dict[str, Summary]
+    parent_run_id: str
+    dataset: Path
+    seconds: float
+
+
+def run(
+    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
+) -> TPRLResult:
+    from icprl import distributed
+
+    t0 = time.perf_counter()
+    stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
+    t = cfg.tprl
+    device = distributed.resolve_device(t.train.device)
+    storage = Path(cfg.storage).resolve()
+    progress(
+        f"{stamp()} tprl data: {t.pairs_per_task} pairs per pretraining task, {t.eval_pairs_per_task} per held-out task and quality"
+    )
+    p, make = plan(cfg)
+    dataset = distributed.build_tables(
+        p.digest, storage / "datasets", {tdata.TABLE: list(p.shards)}, make, p.manifest, distributed.cluster_cpus()
+    )
+    manifest = io.read_manifest(dataset)
+    progress(f"{stamp()} tprl data: {dataset} ({manifest['row_counts']} rows)")
+    jobs = [(a, s) for a in t.algos for s in cfg.seeds]
+    tag = config_hash(cfg.env, cfg.data, cfg.tprl, list(cfg.seeds))
+    run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
+    reuse = (lambda job: distributed.finished_checkpoint(storage, run_name(job))) if resume else None  # noqa: E731
+    checkpoints, evals = distributed.fit_and_evaluate(
+        to_dict(cfg), jobs, dataset, device, STUDY, t.train.num_workers,
+        lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
+        run_name, progress, stamp, reuse,
+    )  # fmt: skip
+    behavior, optimum = study.reference_returns(manifest, cfg)
+    rows, per_seed = study._summarise(cfg, evals, behavior, optimum, algos=t.algos, setting=SETTING)
+    reward_metrics = {
+        k: mean_ci95(np.array([evals[("icrg", s)]["metrics"][k] for s in cfg.seeds]))
+        for k in ("pref_accuracy", "pref_accuracy_all", "reward_pearson")
+        if "icrg" in t.algos
+    }
+    out = Path(tempfile.mkdtemp(prefix="icprl-tprl-"))
+    extra_eval = {job: e["metrics"] for job, e in evals.items()}
+    figures = []
+    if reward_metrics:
+        figures.append(
+            plots.reward_estimates(
+                out / "reward_estimates.png",
+                f"DarkRoom T-PRL: R_psi on held-out behavior trajectories ({cfg.preset})",
+                {s: evals[("icrg", s)]["metrics"] for s in cfg.seeds},
+            )
+        )
+    parent = study._log(
+        cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out, dataset,
+        time.perf_counter() - t0, tags or {}, setting=SETTING, algos=t.algos, eval_extra=extra_eval,
+        parent_metrics={f"{k}_mean": v.mean for k, v in reward_metrics.items()},
+        load_ckpt=lambda ck: torch.load(Path(ck) / "policy.pt", map_location="cpu", weights_only=False),
+        figures=figures,
+    )  # fmt: skip
+    progress(f"{stamp()} tprl done: MLflow parent run {parent}")
+    return TPRLResult(tuple(rows), reward_metrics, parent, dataset, time.perf_counter() - t0)
+
+
+def format_reward_metrics(metrics: dict[str, Summary]) -> str:
+    return "\n".join(f"{k}: {v.mean:.3f} ± {v.ci95:.3f} (over {v.n} seeds)" for k, v in metrics.items())
