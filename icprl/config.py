@@ -196,6 +196,10 @@ class MetaWorldConfig:
     data_seed: int = 0
     reward_scale: float = 0.1
     """Rewards enter DPT's context tokens multiplied by this (reach-v3 rewards lie in [0, 10])."""
+    policy_obs: Literal["all", "proprio"] = "proprio"
+    """What the transformer policies see of each observation: everything, or only the hand
+    (:data:`icprl.envs.metaworld_reach.PROPRIO`). The object's position is fixed per task and
+    irrelevant to reach, so it identifies pretraining tasks without saying anything about the goal."""
     sac_scratch_episodes: int = 1000
     """SAC-from-scratch baseline: the best evaluated snapshot of the held-out task's SAC run within
     this many episodes (section 7); must not exceed ``sac.max_steps / horizon``."""
@@ -279,16 +283,16 @@ def preset(name: str) -> ExperimentConfig:
                 train=TrainConfig(batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20),
             ),
             metaworld=MetaWorldConfig(
-                horizon=30,
+                horizon=20,
                 n_tasks=4,
                 n_test_tasks=1,
                 n_val_tasks=1,
-                sac=SACConfig(max_steps=600, eval_every=300),
+                sac=SACConfig(max_steps=300, eval_every=150),
                 contexts_per_task=4,
                 eval_contexts_per_task=1,
                 queries_per_context=4,
                 advantage_samples=4,
-                sac_scratch_episodes=20,
+                sac_scratch_episodes=15,
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
                 train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10),
             ),
@@ -321,7 +325,10 @@ def preset(name: str) -> ExperimentConfig:
                 sac_scratch_episodes=100,
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
             ),
-            tprl=TPRLConfig(pairs_per_task=100),
+            tprl=TPRLConfig(
+                pairs_per_task=100,
+                train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1500, eval_every=100, patience=4),
+            ),
         )
     if name == "paper":
         return ExperimentConfig(

@@ -73,6 +73,9 @@ def build_tables(
 
     def write(tmp: Path) -> dict[str, int]:
         counts: dict[str, int] = {}
+        # Ray Data reserves half of the CPUs for each operator by default; with 2 CPUs that left the
+        # generator one task at a time while the cheap Parquet writer held the other CPU idle
+        ray.data.DataContext.get_current().op_resource_reservation_enabled = False
         for table, specs in tables.items():
 
             def generate(batch: pa.Table, specs: list[Any] = specs) -> pa.Table:

@@ -35,6 +35,12 @@ from icprl.tracking import Tracker
 ENV, SETTING, STUDY = "metaworld_reach", "iprl", "metaworld_iprl"
 CONTEXT_KIND: dict[str, Literal["iprl", "dpt"]] = {"dpt": "dpt", "dp2t": "iprl", "icpo": "iprl"}
 Progress = Callable[[str], None]
+DATA_FIELDS = (
+    "env_name", "horizon", "n_tasks", "n_test_tasks", "n_val_tasks", "split_seed", "sac", "checkpoint_fractions",
+    "pair_fractions", "quality_fractions", "advantage_samples", "bt_temperature", "contexts_per_task",
+    "eval_contexts_per_task", "queries_per_context", "data_seed",
+)  # fmt: skip
+"""The MetaWorldConfig fields a dataset depends on (its hash); model and training settings are not."""
 
 
 class MWBatch(NamedTuple):
@@ -115,7 +121,10 @@ def plan(m: MetaWorldConfig, experts: dict[int, str]) -> MWPlan:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
             shards.append(mwdata.MWShard("test", t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, 2, t, qi)))
     expert_hashes = [Path(experts[t]).name for t in range(len(tasks))]
-    digest = config_hash(m, {"schema_version": schema.SCHEMA_VERSION, "table": mwdata.TABLE, "experts": expert_hashes})
+    data_part = {k: v for k, v in to_dict(m).items() if k in DATA_FIELDS}
+    digest = config_hash(
+        data_part, {"schema_version": schema.SCHEMA_VERSION, "table": mwdata.TABLE, "experts": expert_hashes}
+    )
     return MWPlan(digest, m, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name))
 
 
@@ -177,7 +186,8 @@ def objective(
 def build_policy(m: MetaWorldConfig, algo: str, obs_dim: int, act_dim: int) -> GaussianPolicy:
     if algo not in CONTEXT_KIND:
         raise ValueError(f"Meta-World trains one of {sorted(CONTEXT_KIND)}, not {algo!r}")
-    return GaussianPolicy(CONTEXT_KIND[algo], obs_dim, act_dim, m.horizon, m.model, m.reward_scale)
+    mask = torch.as_tensor(mw.policy_obs_mask(obs_dim, m.policy_obs))
+    return GaussianPolicy(CONTEXT_KIND[algo], obs_dim, act_dim, m.horizon, m.model, m.reward_scale, mask)
 
 
 def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device):

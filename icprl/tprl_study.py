@@ -530,7 +530,8 @@ def run(
     device = distributed.resolve_device(t.train.device)
     storage = Path(cfg.storage).resolve()
     progress(
-        f"{stamp()} tprl data: {t.pairs_per_task} pairs per pretraining task, {t.eval_pairs_per_task} per held-out task and quality"
+        f"{stamp()} tprl data: {t.pairs_per_task} pairs per pretraining task, "
+        f"{t.eval_pairs_per_task} per held-out task and quality"
     )
     p, make = plan(cfg)
     dataset = distributed.build_tables(

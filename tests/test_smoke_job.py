@@ -18,7 +18,7 @@ def test_full_sweep_smoke(tmp_path):
         env=job_env(),
         capture_output=True,
         text=True,
-        timeout=400,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "| darkroom | iprl | icpo | high |" in proc.stdout  # the results table is printed
@@ -68,6 +68,23 @@ def test_full_sweep_smoke(tmp_path):
         f.path for f in client.list_artifacts(parent.info.run_id)
     }
 
+    # DarkRoom T-PRL: DP²T and ICRG, the reward estimator's metrics on held-out tasks
+    assert "| darkroom | tprl | icrg | high |" in proc.stdout and "pref_accuracy:" in proc.stdout
+    exp = client.get_experiment_by_name("icprl-darkroom-tprl")
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    assert all(r.info.status == "FINISHED" for r in runs)
+    parent = next(r for r in runs if r.data.tags.get("kind") == "study")
+    evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
+    assert {r.data.tags["algo"] for r in evals} == {"dp2t", "icrg"}
+    for r in evals:
+        assert r.data.tags["setting"] == "tprl" and r.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        if r.data.tags["algo"] == "icrg":
+            assert 0.0 <= r.data.metrics["pref_accuracy"] <= 1.0 and "reward_pearson" in r.data.metrics
+    assert {"results.md", "returns_by_quality.png", "reward_estimates.png"} <= {
+        f.path for f in client.list_artifacts(parent.info.run_id)
+    }
+    assert "pref_accuracy_mean" in parent.data.metrics and parent.data.params["tprl.eta"] == "1.0"
+
     # Meta-World reach: SAC experts, then DPT / DP²T / ICPO with return and success rate
     assert "| icpo | high |" in proc.stdout and "| sac_scratch | - |" in proc.stdout
     exp = client.get_experiment_by_name("icprl-metaworld-iprl")
@@ -92,4 +109,4 @@ def test_full_sweep_smoke(tmp_path):
 
     # one dataset folder per study, complete, with no staging folder left behind
     datasets = list((tmp_path / "store" / "datasets").iterdir())
-    assert len(datasets) == 3 and all((d / "manifest.json").is_file() for d in datasets)
+    assert len(datasets) == 4 and all((d / "manifest.json").is_file() for d in datasets)

@@ -69,3 +69,21 @@ def spaces(env_name: str) -> tuple[int, int]:
 
 def goal(task: np.ndarray) -> np.ndarray:
     return np.asarray(task)[3:6]
+
+
+PROPRIO = (0, 1, 2, 3, 18, 19, 20, 21)
+"""Observation entries of the hand (xyz, gripper opening) in the current and the previous frame;
+the others are the (irrelevant to reach) object's pose, a second object's zeros, and the hidden goal."""
+
+
+def policy_obs_mask(obs_dim: int, which: str) -> np.ndarray:
+    """1 for the observation entries a policy sees: ``all`` or ``proprio`` (:data:`PROPRIO`)."""
+    if which == "all":
+        return np.ones(obs_dim)
+    if which == "proprio":
+        if obs_dim != 39:
+            raise ValueError(f"metaworld.policy_obs=proprio expects Meta-World's 39-d observation, got {obs_dim}")
+        mask = np.zeros(obs_dim)
+        mask[list(PROPRIO)] = 1
+        return mask
+    raise ValueError(f"metaworld.policy_obs must be 'all' or 'proprio', got {which!r}")

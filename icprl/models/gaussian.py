@@ -2,8 +2,9 @@
 (appendix G.1), for continuous control (Meta-World).
 
 Tokens per context step: I-PRL ``[s, a, a', y, s']``; DPT ``[s, a, r, s']``; query ``s``.
-Observations are standardised with the pretraining data's statistics (kept as buffers, so a
-checkpoint carries them); the mean action is squashed by tanh into the action box [-1, 1].
+Observations are standardised with the pretraining data's statistics and may be masked (both kept
+as buffers, so a checkpoint carries them); the mean action is squashed by tanh into the action box
+[-1, 1].
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ class GaussianPolicy(nn.Module):
         horizon: int,
         cfg: ModelConfig,
         reward_scale: float = 1.0,
+        obs_mask: torch.Tensor | None = None,
     ):
         super().__init__()
         self.context_kind, self.obs_dim, self.act_dim, self.horizon = context_kind, obs_dim, act_dim, horizon
@@ -35,8 +37,10 @@ class GaussianPolicy(nn.Module):
         self.head = nn.Linear(cfg.n_embd, act_dim)
         self.obs_mean: torch.Tensor
         self.obs_std: torch.Tensor
+        self.obs_mask: torch.Tensor
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.register_buffer("obs_mask", torch.ones(obs_dim) if obs_mask is None else obs_mask.float())
 
     def set_normalisation(self, obs: torch.Tensor) -> None:
         """Standardise with the mean and std of ``obs`` ``(..., obs_dim)`` (constant entries: std 1)."""
@@ -46,7 +50,8 @@ class GaussianPolicy(nn.Module):
         self.obs_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
-        return (obs - self.obs_mean) / self.obs_std
+        """Standardised observations; entries outside ``obs_mask`` are zeroed (never seen)."""
+        return (obs - self.obs_mean) / self.obs_std * self.obs_mask
 
     def context_tokens(self, obs, next_obs, first=None, second=None, label=None, action=None, reward=None):
         """``(B, H, ctx_dim)`` tokens; pass the pair and label (I-PRL) or the action and reward (DPT)."""

@@ -1,0 +1,135 @@
+"""T-PRL: eq. 10, DIT's returns-to-go and weights, the reward estimator on a two-task toy, and the
+T-PRL data and stages on a real smoke dataset."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from icprl import tprl_study as ts
+from icprl import train
+from icprl.behavior import darkroom as beh
+from icprl.config import ModelConfig, TrainConfig, preset
+from icprl.data import build
+from icprl.data import tprl as tdata
+from icprl.envs import darkroom as dr
+from icprl.models.tprl import RewardEstimator
+from icprl.objectives import icrg
+
+
+def test_pair_reward_loss_hand_computed():
+    pos = torch.tensor([[1.0, 0.5, 0.0], [0.0, 0.0, 0.0]])
+    neg = torch.tensor([[0.0, 0.5, 0.0], [1.0, 1.0, 0.0]])
+    # sums: 1.5 vs 0.5 -> d = 1; 0 vs 2 -> d = -2
+    want = -(math.log(1 / (1 + math.exp(-1.0))) + math.log(1 / (1 + math.exp(2.0)))) / 2
+    assert icrg.pair_reward_loss(pos, neg).item() == pytest.approx(want, rel=1e-6)
+    with pytest.raises(ValueError):
+        icrg.pair_reward_loss(pos, neg[:, :2])
+
+
+def test_returns_to_go_and_dit_weights_on_a_small_trajectory():
+    r = torch.tensor([[0.0, 1.0, 0.0, 2.0]])
+    g = icrg.returns_to_go(r, 0.5)
+    # G_3 = 2, G_2 = 0 + 0.5 * 2 = 1, G_1 = 1 + 0.5 = 1.5, G_0 = 0 + 0.75
+    torch.testing.assert_close(g, torch.tensor([[0.75, 1.5, 1.0, 2.0]]))
+    torch.testing.assert_close(icrg.returns_to_go(r, 1.0), torch.tensor([[3.0, 3.0, 2.0, 2.0]]))
+    adv = torch.tensor([[0.0, math.log(3.0)]])
+    w = icrg.dit_weights(adv, eta=1.0, clip=100.0)
+    torch.testing.assert_close(w, torch.tensor([[0.5, 1.5]]))  # exp(A) = 1, 3; mean 2
+    big = icrg.dit_weights(torch.tensor([[0.0, 0.0, 1000.0]]), eta=1.0, clip=2.5)
+    assert torch.isfinite(big).all() and big.max().item() == pytest.approx(2.5)  # no overflow, clipped
+    torch.testing.assert_close(icrg.dit_weights(adv * 10, eta=10.0, clip=100.0), w)  # only A / eta matters
+    logits = torch.log(torch.tensor([[[0.25, 0.75], [0.5, 0.5]]]))
+    nll = icrg.weighted_nll(logits, torch.tensor([[1, 0]]), torch.tensor([[2.0, 1.0]]))
+    assert nll.item() == pytest.approx(-(2 * math.log(0.75) + math.log(0.5)) / 2)
+
+
+def _toy_pairs(goals: np.ndarray, n: int, seed: int) -> ts.PairBatch:
+    """Pairs of DarkRoom rollouts (mixture p ~ U(0, 1)) on the given goals, labelled by true return."""
+    rng = np.random.default_rng(seed)
+    g = goals[rng.integers(0, len(goals), n)]
+    out = {}
+    for k in ("1", "2", "3"):
+        ro = beh.rollout_mixed(g, rng.random(n), 20, 5, "random", rng)
+        out |= {
+            f"obs_{k}": ro.states,
+            f"action_{k}": ro.actions,
+            f"next_obs_{k}": ro.next_states,
+            f"reward_{k}": ro.rewards,
+        }
+    label = (out["reward_1"].sum(1) > out["reward_2"].sum(1)).astype(np.int64)
+    t = lambda x, dt=torch.float32: torch.as_tensor(np.asarray(x)).to(dt)  # noqa: E731
+    fields = {name: t(v, torch.long if name.startswith("action") else torch.float32) for name, v in out.items()}
+    q = torch.zeros(n, 1, 2)
+    return ts.PairBatch(**fields, label=t(label), query_obs=q, query_action=torch.zeros(n, 1, dtype=torch.long)), g
+
+
+@pytest.mark.slow
+def test_reward_estimator_learns_a_two_task_toy():
+    """Two goals; R_psi conditioned on one pair of a task must rank the other pairs of that task."""
+    goals = np.array([[0, 0], [4, 4]])
+    b, g = _toy_pairs(goals, 600, 0)
+    task = (g[:, 0] == 4).astype(np.int64)
+    partner = np.empty(len(task), np.int64)
+    for t in (0, 1):
+        rows = np.flatnonzero(task == t)
+        partner[rows] = np.roll(rows, -1)
+    torch.manual_seed(0)
+    model = RewardEstimator(5, dr.N_ACTIONS, 20, ModelConfig(n_layer=2, n_head=2, n_embd=32))
+    data = ts.reward_data(b, partner)
+    tc = TrainConfig(lr=2e-3, batch_size=32, max_steps=400, eval_every=400, patience=1)
+    train.fit_module(
+        model, lambda m, d, _: ts.reward_loss(m, model, d), data, data, tc, 0, torch.device("cpu"), lambda *a: None
+    )
+    test, tg = _toy_pairs(goals, 200, 1)
+    ttask = (tg[:, 0] == 4).astype(np.int64)
+    meta = ts.Meta(ttask, np.array(["x"] * 200), np.zeros(200, np.int64), np.zeros(200))
+    metrics = ts.preference_metrics(model, test, meta)
+    assert metrics["pref_accuracy"] >= 0.9, metrics
+    assert metrics["reward_hat_goal"] > metrics["reward_hat_other"]
+
+
+@pytest.fixture(scope="module")
+def smoke_tprl(tmp_path_factory):
+    cfg = preset("smoke")
+    p, make = ts.plan(cfg)
+    return cfg, build.write_tables_local(
+        p.digest, tmp_path_factory.mktemp("tprl"), {tdata.TABLE: list(p.shards)}, make, p.manifest
+    )
+
+
+def test_tprl_rows_labels_and_partners(smoke_tprl):
+    cfg, ds = smoke_tprl
+    b, m = ts.load(ds, "train")
+    r1, r2 = b.reward_1.sum(1), b.reward_2.sum(1)
+    decided = (r1 - r2).abs() > 10  # BT on returns at temperature 1: a gap of 10 is decided
+    assert decided.any() and torch.equal(b.label[decided].bool(), (r1 > r2)[decided])
+    assert all(m.task_id[m.partner] == m.task_id) and all(m.partner != np.arange(len(m.partner)))
+    pos, neg = b.ordered()
+    torch.testing.assert_close(pos.obs[b.label.bool()], b.obs_1[b.label.bool()])
+    torch.testing.assert_close(neg.obs[b.label.bool()], b.obs_2[b.label.bool()])
+    _, tm = ts.load(ds, "test")
+    assert sorted(set(tm.quality)) == ["high", "low", "medium"]
+    # the true reward is the goal indicator of the next cell (DarkRoom), stored only for metrics
+    goals = np.asarray(build.plan(cfg.env, cfg.data).goals)[m.task_id]
+    nxt = b.next_obs_3.long().numpy()
+    want = np.stack([dr.rewards(nxt[:, h], goals) for h in range(nxt.shape[1])], 1)
+    np.testing.assert_allclose(b.reward_3.numpy(), want)
+
+
+def test_icrg_stages_and_deployment_run(smoke_tprl, tmp_path):
+    cfg, ds = smoke_tprl
+    seen: list[str] = []
+    out = train.train_policy(
+        cfg, "icrg", 0, ds, torch.device("cpu"), lambda m, ck: seen.append(m.get("stage", "")), study="darkroom_tprl"
+    )
+    assert {"reward", "values", "policy"} <= set(seen)
+    ck = out.checkpoint
+    assert set(ck["state_dict"]) == {"reward", "qv", "policy"} and ck["best_step"] > 0
+    train.save_checkpoint(ck, tmp_path)
+    e = ts.evaluate_checkpoint(tmp_path, ds, cfg, 0)
+    assert e["returns"].shape == (len(e["task_id"]), cfg.eval.episodes_per_context)
+    assert 0.0 <= e["metrics"]["pref_accuracy"] <= 1.0 and -1.0 <= e["metrics"]["reward_pearson"] <= 1.0
