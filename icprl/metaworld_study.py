@@ -21,7 +21,7 @@ from torch import nn
 
 from icprl import plots
 from icprl.behavior import sac_experts
-from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, flatten, to_dict
+from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, flatten, from_dict, to_dict
 from icprl.data import io, schema
 from icprl.data import metaworld as mwdata
 from icprl.envs import metaworld_reach as mw
@@ -211,8 +211,6 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
 
 
 def load_checkpoint_policy(ckpt: dict[str, Any]) -> GaussianPolicy:
-    from icprl.config import from_dict
-
     m = from_dict(MetaWorldConfig, ckpt["config"]["metaworld"])
     spec = ckpt["spec"]
     policy = build_policy(m, spec["algo"], spec["obs_dim"], spec["act_dim"])
@@ -251,7 +249,8 @@ def evaluate_checkpoint(checkpoint: Path, dataset: Path) -> dict[str, Any]:
     policy, ckpt = train.load_policy(checkpoint)
     batch, meta = load(dataset, "test")
     t0 = time.perf_counter()
-    returns, success = deploy_offline(policy, batch, meta.task, from_dict_mw(ckpt))  # type: ignore[arg-type]
+    m = from_dict(MetaWorldConfig, ckpt["config"]["metaworld"])
+    returns, success = deploy_offline(policy, batch, meta.task, m)  # type: ignore[arg-type]
     return {
         "returns": returns,
         "success": success,
@@ -260,12 +259,6 @@ def evaluate_checkpoint(checkpoint: Path, dataset: Path) -> dict[str, Any]:
         "seconds": time.perf_counter() - t0,
         "episodes": len(returns),
     }
-
-
-def from_dict_mw(ckpt: dict[str, Any]) -> MetaWorldConfig:
-    from icprl.config import from_dict
-
-    return from_dict(MetaWorldConfig, ckpt["config"]["metaworld"])
 
 
 # ------------------------------------------------------------------------------------------ study

@@ -9,7 +9,12 @@ from typing import Any
 
 from icprl.config import ExperimentConfig, override
 
-ALGO_FIELD = {"darkroom_iprl": "algos", "dueling_bandit": "bandit.algos", "metaworld_iprl": "metaworld.algos"}
+ALGO_FIELD = {
+    "darkroom_iprl": "algos",
+    "darkroom_tprl": "tprl.algos",
+    "dueling_bandit": "bandit.algos",
+    "metaworld_iprl": "metaworld.algos",
+}
 """Where each study keeps its list of algorithms (the files' ``algo`` axis)."""
 
 

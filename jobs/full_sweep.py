@@ -7,7 +7,13 @@ and the final table is printed.
 
 from __future__ import annotations
 
-import argparse
+import os
+
+# Ray folds log lines that differ only in numbers into "[repeated Nx]", which hides all but one
+# expert actor's progress; it reads this when ray is first imported, so it is set before any import
+os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+
+import argparse  # noqa: E402
 import dataclasses
 import sys
 import time

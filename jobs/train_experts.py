@@ -10,7 +10,13 @@ rate of the converged policy over ``--episodes`` stochastic episodes besides the
 
 from __future__ import annotations
 
-import argparse
+import os
+
+# Ray folds log lines that differ only in numbers into "[repeated Nx]", which hides all but one
+# expert actor's progress; it reads this when ray is first imported, so it is set before any import
+os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+
+import argparse  # noqa: E402
 import sys
 from pathlib import Path
 

@@ -131,6 +131,18 @@ def test_gaussian_dpt_loss_closed_form():
         dpt_gaussian_loss(mean, target[:, :1], 0.25)
 
 
+def test_policy_sees_only_the_hand():
+    mask = mw.policy_obs_mask(39, "proprio")
+    assert mask.sum() == 8 and mask[list(mw.PROPRIO)].all() and not mask[36:].any()  # no goal, no object
+    pol = metaworld_study.build_policy(dataclasses.replace(TINY, model=ModelConfig(1, 2, 16)), "icpo", 39, 4)
+    obs = torch.randn(2, 39)
+    moved = obs.clone()
+    moved[:, 4:18] += 5.0  # another object position
+    torch.testing.assert_close(pol.features(obs), pol.features(moved))
+    with pytest.raises(ValueError, match="policy_obs"):
+        mw.policy_obs_mask(39, "goal")
+
+
 def test_gaussian_policy_cache_matches_full_pass():
     torch.manual_seed(0)
     pol = GaussianPolicy("iprl", 5, 2, 6, ModelConfig(n_layer=2, n_head=2, n_embd=16)).eval()
@@ -185,7 +197,7 @@ def test_context_rows_follow_the_preferred_action(tiny_expert):
 def test_icpo_gaussian_objective_prefers_the_preferred_action():
     """One gradient step of eq. 11 moves the policy's mean towards the preferred action."""
     torch.manual_seed(0)
-    m = dataclasses.replace(TINY, model=ModelConfig(n_layer=1, n_head=2, n_embd=16))
+    m = dataclasses.replace(TINY, model=ModelConfig(n_layer=1, n_head=2, n_embd=16), policy_obs="all")
     pol = metaworld_study.build_policy(m, "icpo", 3, 2)
     b, h = 8, 5
     pos, neg = torch.full((b, h, 2), 0.5), torch.full((b, h, 2), -0.5)

@@ -29,7 +29,12 @@ def test_override_by_dotted_path():
 def test_every_shipped_space_expands_against_the_config():
     cfg = preset("smoke")
     files = sorted((ROOT / "tune_spaces").glob("*.json"))
-    assert {spaces.load(f)["study"] for f in files} == {"darkroom_iprl", "dueling_bandit", "metaworld_iprl"}
+    assert {spaces.load(f)["study"] for f in files} == {
+        "darkroom_iprl",
+        "darkroom_tprl",
+        "dueling_bandit",
+        "metaworld_iprl",
+    }
     for f in files:
         ((label, default),) = spaces.variants(cfg, f)
         assert label == "default"
