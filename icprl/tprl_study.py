@@ -78,6 +78,13 @@ class PairBatch(NamedTuple):
     def __len__(self) -> int:
         return self.obs_1.shape[0]
 
+    def select(self, idx: Any) -> PairBatch:
+        """Rows ``idx`` (what :func:`icprl.deploy.deploy_offline` asks of its contexts)."""
+        return select_rows(self, idx)
+
+    def to(self, device: torch.device) -> PairBatch:
+        return to_device(self, device)
+
     def traj(self, k: int) -> Traj:
         return Traj(getattr(self, f"obs_{k}"), getattr(self, f"action_{k}"), getattr(self, f"next_obs_{k}"))
 
@@ -186,10 +193,6 @@ class RewardData(NamedTuple):
 
     def __len__(self) -> int:
         return self.c_pos_obs.shape[0]
-
-
-def _rows(x: Any, idx: Any) -> Any:
-    return select_rows(x, idx.to(x[0].device) if isinstance(idx, torch.Tensor) else idx)
 
 
 def reward_data(b: PairBatch, partner: np.ndarray) -> RewardData:
@@ -316,7 +319,7 @@ def train_icrg(
     )  # fmt: skip
     labelled = {}
     for name, b, m in (("train", tr_b, tr_m), ("val", va_b, va_m)):
-        ctx = _rows(b, torch.as_tensor(m.partner))
+        ctx = select_rows(b, torch.as_tensor(m.partner))
         rhat = {k: estimate_rewards(reward, ctx, b.traj(k)) for k in (1, 2)}
         labelled[name] = value_data(b, m.partner, rhat, t.discount)
     qv = QV(size, dr.N_ACTIONS, horizon, t.model).to(device)
@@ -353,35 +356,6 @@ def train_icrg(
 
 
 # ------------------------------------------------------------------------------------------ DP²T
-class PairContext(NamedTuple):
-    """A pair context for DP²T (training and deployment)."""
-
-    obs_1: torch.Tensor
-    action_1: torch.Tensor
-    next_obs_1: torch.Tensor
-    obs_2: torch.Tensor
-    action_2: torch.Tensor
-    next_obs_2: torch.Tensor
-    label: torch.Tensor
-    query_obs: torch.Tensor
-    query_action: torch.Tensor
-
-    def __len__(self) -> int:
-        return self.obs_1.shape[0]
-
-    def select(self, idx: Any) -> PairContext:
-        return select_rows(self, idx)
-
-    def to(self, device: torch.device) -> PairContext:
-        return to_device(self, device)
-
-
-def pair_context(b: PairBatch) -> PairContext:
-    return PairContext(
-        b.obs_1, b.action_1, b.next_obs_1, b.obs_2, b.action_2, b.next_obs_2, b.label, b.query_obs, b.query_action
-    )
-
-
 class DeployablePair(nn.Module):
     """PairPolicy behind the interface :func:`icprl.deploy.deploy_offline` expects."""
 
@@ -390,7 +364,7 @@ class DeployablePair(nn.Module):
         self.core = core
         self.spec = PolicySpec("iprl", core.size, core.n_actions, core.horizon)
 
-    def context_tokens(self, c: PairContext) -> torch.Tensor:
+    def context_tokens(self, c: PairBatch) -> torch.Tensor:
         return self.core.context_tokens(
             (c.obs_1, c.action_1, c.next_obs_1), (c.obs_2, c.action_2, c.next_obs_2), c.label
         )
@@ -414,10 +388,10 @@ def dp2t_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.
         raise ValueError(f"T-PRL trains dp2t or icrg, not {algo!r}")
     core = DeployablePair(PairPolicy(cfg.env.size, dr.N_ACTIONS, cfg.env.horizon, cfg.tprl.model)).to(device)
 
-    def loss(policy: nn.Module, c: PairContext, _: bool) -> torch.Tensor:
+    def loss(policy: nn.Module, c: PairBatch, _: bool) -> torch.Tensor:
         return dpt_loss(policy(core.context_tokens(c), c.query_obs), c.query_action)
 
-    data = {s: to_device(pair_context(load(dataset, s)[0]), device) for s in ("train", "val")}
+    data = {s: to_device(load(dataset, s)[0], device) for s in ("train", "val")}
     spec = {"algo": "dp2t"}
     return Problem(STUDY, core, spec, data["train"], data["val"], loss, cfg.tprl.train)
 
@@ -452,8 +426,8 @@ def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Meta) -> dict[s
             others = torch.as_tensor(rows[rows != c])
             if len(others) == 0:
                 continue
-            ctx = _rows(b, torch.full((len(others),), int(c)))
-            tgt = _rows(b, others)
+            ctx = select_rows(b, torch.full((len(others),), int(c)))
+            tgt = select_rows(b, others)
             r1 = estimate_rewards(reward, ctx, tgt.traj(1)).sum(1)
             r2 = estimate_rewards(reward, ctx, tgt.traj(2)).sum(1)
             pred = (r1 > r2).long()
@@ -487,7 +461,7 @@ def evaluate_checkpoint(checkpoint: Path, dataset: Path, cfg: ExperimentConfig, 
     t0 = time.perf_counter()
     extra: dict[str, float] = {}
     if ckpt["algo"] == "dp2t":
-        policy, contexts = models["policy"], pair_context(b)
+        policy, contexts = models["policy"], b
     else:
         reward = models["reward"]
         extra = preference_metrics(reward, b, m)  # type: ignore[arg-type]
