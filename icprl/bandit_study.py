@@ -258,7 +258,6 @@ def run(
     jobs = [(a, s) for a in bc.algos for s in cfg.seeds]
     tag = config_hash(cfg.bandit, list(cfg.seeds))
     run_name = lambda job: f"{ENV}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
-    reuse = (lambda job: distributed.finished_checkpoint(storage, run_name(job))) if resume else None  # noqa: E731
     checkpoints, evals = distributed.fit_and_evaluate(
         cfg_d,
         jobs,
@@ -270,7 +269,7 @@ def run(
         run_name,
         progress,
         stamp,
-        reuse,
+        resume,
     )
     dts_refs = {s: distributed.call_remote.remote(evaluate_dts, dataset, bc.dts_alpha, s) for s in cfg.seeds}
     dts = {s: ray.get(r) for s, r in dts_refs.items()}
@@ -303,10 +302,17 @@ def _log(
 ) -> str:
     from icprl import train
 
-    tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-dueling-bandit")
+    tr = Tracker(cfg.tracking, cfg.tracking.experiment)
     params = flatten(cfg)
-    base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": dataset.name, **extra_tags}
-    parent = tr.start(f"{ENV}-{cfg.preset}", {**base, "kind": "study"}, params)
+    base = {
+        "study": STUDY,
+        "env": ENV,
+        "setting": SETTING,
+        "preset": cfg.preset,
+        "dataset_hash": dataset.name,
+        **extra_tags,
+    }
+    parent = tr.start(f"{ENV}-{cfg.preset}", {**base, "kind": "study"}, params, extra_tags.get("sweep_run_id"))
     out = Path(tempfile.mkdtemp(prefix="icprl-bandit-"))
     try:
         train_ids = tr.train_runs(parent, base, params, checkpoints, lambda ck: train.load_policy(ck)[1])

@@ -242,8 +242,9 @@ class TPRLConfig:
 class TrackingConfig:
     tracking_uri: str = "sqlite:///mlflow.db"
     """MLflow store or server; the default is MLflow's local SQLite store in the working directory."""
-    experiment_prefix: str = "icprl"
-    """One MLflow experiment per study: ``<prefix>-darkroom-iprl``, ``<prefix>-dueling-bandit``."""
+    experiment: str = "icprl"
+    """The one MLflow experiment of every study, so nesting shows sweep -> study -> trial runs; studies
+    are told apart by the tag ``study`` (``darkroom_iprl``, ...)."""
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
+import shutil
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import ray
 import torch
+from ray.tune import Callback as TuneCallback
 
 from icprl.config import ExperimentConfig, from_dict, to_dict
 from icprl.data import build, io, schema
@@ -189,9 +193,19 @@ def _train_loop(config: dict[str, Any]) -> None:
 
 
 def fit_policy(
-    cfg: ExperimentConfig, study: str, algo: str, seed: int, dataset: Path, device: str, workers: int, run_name: str
+    cfg: ExperimentConfig,
+    study: str,
+    algo: str,
+    seed: int,
+    dataset: Path,
+    device: str,
+    workers: int,
+    run_name: str,
+    callbacks: list[Any] | None = None,
 ) -> Path:
-    """One TorchTrainer fit; returns the directory of its best (last reported) checkpoint."""
+    """One TorchTrainer fit; returns the directory of its best (last reported) checkpoint.
+
+    Inside a Tune trial, pass ``[TuneReportCallback()]`` so every report reaches Tune as a result."""
     from ray.train import FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
@@ -211,6 +225,7 @@ def fit_policy(
             name=run_name,
             storage_path=str(Path(cfg.storage, "ray_results").resolve()),
             failure_config=FailureConfig(max_failures=1),
+            callbacks=callbacks or [],
         ),
     )
     result = trainer.fit()
@@ -237,17 +252,125 @@ def finished_checkpoint(storage: str | Path, run_name: str) -> str | None:
     return None
 
 
-@ray.remote(num_cpus=0)
-def fit_policy_task(cfg_dict: dict[str, Any], *args: Any) -> str:
-    """A zero-CPU driver task around one fit, so several fits can run side by side."""
-    return str(fit_policy(from_dict(ExperimentConfig, cfg_dict), *args))
-
-
-@ray.remote(num_cpus=1)
+@ray.remote(num_cpus=1, scheduling_strategy="DEFAULT")
 def call_remote(fn: Callable[..., Any], *args: Any) -> Any:
-    """Evaluation work on one CPU (one torch thread): deployment, baselines."""
+    """Evaluation work on one CPU (one torch thread): deployment, baselines. Launched from a Tune
+    trial it must not join the trial's placement group (which books no CPU): hence ``DEFAULT``."""
     torch.set_num_threads(1)
     return fn(*args)
+
+
+# -------------------------------------------------------------------------------------------- tune
+TRIAL_RESULT = "trial.pkl"
+"""A finished trial's checkpoint path and evaluation, under ``<storage>/trials/<run name>/``."""
+
+
+TRIAL_MEMORY = 256 * 2**20
+"""Bytes of Ray's ``memory`` resource one trial's driver books (it holds one evaluation record)."""
+
+
+def trial_dir(storage: str | Path, run_name: str) -> Path:
+    return Path(storage, "trials", run_name).resolve()
+
+
+def read_trial(storage: str | Path, run_name: str) -> dict[str, Any] | None:
+    """A finished trial's record, or None (missing, or cut short by a kill before its rename)."""
+    f = trial_dir(storage, run_name) / TRIAL_RESULT
+    if not f.is_file():
+        return None
+    try:
+        with open(f, "rb") as fh:
+            return pickle.load(fh)
+    except Exception:  # noqa: BLE001 - unreadable: the trial runs again
+        return None
+
+
+def _write_trial(storage: str | Path, run_name: str, record: dict[str, Any]) -> None:
+    d = trial_dir(storage, run_name)
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{TRIAL_RESULT}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as fh:
+        pickle.dump(record, fh)
+    os.replace(tmp, d / TRIAL_RESULT)
+
+
+def _trial(
+    config: dict[str, Any],
+    cfg_dict: dict[str, Any],
+    dataset: str,
+    device: str,
+    study: str,
+    workers: int,
+    launch_eval: Callable[[Job, str], ray.ObjectRef],
+    run_names: dict[str, str],
+    resume: bool,
+    crash_after_fit: tuple[str, ...] = (),
+) -> None:
+    """One Tune trial: fit one (algorithm, seed) on a TorchTrainer, evaluate it on a one-CPU task,
+    record both under ``<storage>/trials/<run name>`` and report the evaluation's scalars to Tune.
+
+    A retried trial (Tune's ``FailureConfig``) or a ``--resume``d one takes the checkpoint its fit
+    already left in storage instead of training again. ``crash_after_fit`` names runs whose first
+    attempt kills its own process after the fit (the fault-tolerance test)."""
+    from ray import tune
+    from ray.tune.integration.ray_train import TuneReportCallback
+
+    cfg = from_dict(ExperimentConfig, cfg_dict)
+    job: Job = (config["job"]["algo"], int(config["job"]["seed"]))
+    name = run_names[f"{job[0]}/{job[1]}"]
+    marker = trial_dir(cfg.storage, name) / "fit_done"
+    retried = marker.is_file()
+    ckpt = finished_checkpoint(cfg.storage, name) if (resume or retried) else None
+    if ckpt is not None:
+        print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
+    else:
+        ckpt = str(fit_policy(cfg, study, job[0], job[1], Path(dataset), device, workers, name, [TuneReportCallback()]))
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(ckpt)
+        if name in crash_after_fit and not retried:
+            print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
+            os._exit(1)
+    ev = ray.get(launch_eval(job, ckpt))
+    _write_trial(cfg.storage, name, {"job": job, "checkpoint": ckpt, "eval": ev})
+    tune.report({"evaluated": 1, **_scalars(ev)})
+
+
+def _scalars(ev: Any) -> dict[str, float]:
+    """The plain numbers of an evaluation record, for Tune's result table."""
+    out: dict[str, float] = {}
+    items = ev.items() if isinstance(ev, dict) else []
+    for k, v in items:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[k] = float(v)
+        elif isinstance(v, dict):
+            out.update({f"{k}.{kk}": float(vv) for kk, vv in v.items() if isinstance(vv, (int, float))})
+    return out
+
+
+class _Progress(TuneCallback):
+    """Tune callback (runs in the driver): one line when a trial starts, ends or fails."""
+
+    def __init__(self, study: str, progress: Callable[[str], None], stamp: Callable[[], str], total: int):
+        self.study, self.progress, self.stamp, self.total, self.done = study, progress, stamp, total, 0
+
+    @staticmethod
+    def _job(trial: Any) -> str:
+        return f"{trial.config['job']['algo']} seed {trial.config['job']['seed']}"
+
+    def on_trial_start(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self.progress(f"{self.stamp()} trial: started {self.study} {self._job(trial)}")
+
+    def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self.done += 1
+        self.progress(
+            f"{self.stamp()} trial: finished {self.study} {self._job(trial)} (fit + eval, {self.done}/{self.total})"
+        )
+
+    def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self.progress(f"{self.stamp()} trial: FAILED {self.study} {self._job(trial)} ({trial.path})")
+
+    def on_trial_recover(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self.progress(f"{self.stamp()} trial: retrying {self.study} {self._job(trial)} after a failure")
 
 
 def fit_and_evaluate(
@@ -261,46 +384,77 @@ def fit_and_evaluate(
     run_name: Callable[[Job], str],
     progress: Callable[[str], None],
     stamp: Callable[[], str],
-    reuse: Callable[[Job], str | None] | None = None,
+    resume: bool = False,
 ) -> tuple[dict[Job, str], dict[Job, Any]]:
-    """Run one fit per job (a zero-CPU task around a TorchTrainer) and, as each ends, its evaluation
-    (``launch_eval(job, checkpoint)``, one CPU), never asking for more CPUs than the cluster has, so
-    Train workers and evaluation never wait on each other (no deadlock on 2 cores).
+    """Run every (algorithm, seed) job as a Ray Tune trial (:func:`_trial`: a TorchTrainer fit, then
+    its evaluation on a one-CPU task) over the one dataset built before; return checkpoints and
+    evaluations per job.
 
-    ``reuse(job)`` may name a finished checkpoint (``--resume``): that job is not trained again."""
+    A trial's driver takes no CPU; each fit takes ``workers`` CPUs and an evaluation one, so at most
+    ``cluster CPUs // workers`` trials run at once and Train workers, evaluation and Ray Data never
+    wait on each other (no deadlock on 2 cores; many trials at once on a cluster). Failed trials are
+    retried twice. With ``resume``, trials that finished before (their record is in storage) are not
+    run again, and a fit that finished before its evaluation is reused.
+
+    Fault injection for the tests: ``ICPRL_CRASH_AFTER_FIT=<study>/<algo>/<seed>`` in the driver's
+    environment makes that trial's first attempt kill its own process right after its fit."""
+    from ray import tune
+
+    storage = Path(cfg_dict["storage"]).resolve()
     slots = cluster_cpus()
     fit_cost = max(1, workers)
     if fit_cost > slots:
         raise ValueError(f"{workers} Train workers per fit exceed the cluster's {slots} CPUs")
-    pending, evals_todo = list(jobs), list[Job]()
-    running: dict[ray.ObjectRef, tuple[str, Job, int]] = {}
+    names = {job: run_name(job) for job in jobs}
+    crash = os.environ.get("ICPRL_CRASH_AFTER_FIT", "")
+    crash_after_fit = tuple(names[j] for j in jobs if crash == f"{study}/{j[0]}/{j[1]}")
     checkpoints: dict[Job, str] = {}
     evals: dict[Job, Any] = {}
-    for job in list(pending):
-        found = reuse(job) if reuse else None
-        if found:
-            pending.remove(job)
-            checkpoints[job] = found
-            evals_todo.append(job)
-            progress(f"{stamp()} train: reused {study} {job[0]} seed {job[1]} from {found}")
-    used = 0
-    while pending or evals_todo or running:
-        while evals_todo and used + 1 <= slots:
-            job = evals_todo.pop(0)
-            running[launch_eval(job, checkpoints[job])], used = ("eval", job, 1), used + 1
-        while pending and used + fit_cost <= slots:
-            job = pending.pop(0)
-            ref = fit_policy_task.remote(cfg_dict, study, job[0], job[1], str(dataset), device, workers, run_name(job))
-            running[ref], used = ("fit", job, fit_cost), used + fit_cost
-            progress(f"{stamp()} train: started {study} {job[0]} seed {job[1]}")
-        done, _ = ray.wait(list(running), num_returns=1)
-        kind, job, cost = running.pop(done[0])
-        used -= cost
-        if kind == "fit":
-            checkpoints[job] = ray.get(done[0])
-            evals_todo.append(job)
-            progress(f"{stamp()} train: finished {study} {job[0]} seed {job[1]} ({len(checkpoints)}/{len(jobs)})")
-        else:
-            evals[job] = ray.get(done[0])
-            progress(f"{stamp()} eval: {study} {job[0]} seed {job[1]} done ({len(evals)}/{len(jobs)})")
+    for job in jobs:
+        rec = read_trial(storage, names[job]) if resume else None
+        if rec is not None:
+            checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
+            progress(f"{stamp()} trial: {study} {job[0]} seed {job[1]} finished before; not run again")
+        elif not resume:
+            shutil.rmtree(trial_dir(storage, names[job]), ignore_errors=True)
+    todo = [job for job in jobs if job not in evals]
+    if todo:
+        trainable = tune.with_resources(
+            tune.with_parameters(
+                _trial,
+                cfg_dict=cfg_dict,
+                dataset=str(dataset),
+                device=device,
+                study=study,
+                workers=workers,
+                launch_eval=launch_eval,
+                run_names={f"{a}/{s}": names[(a, s)] for a, s in todo},
+                resume=resume,
+                crash_after_fit=crash_after_fit,
+            ),
+            # no CPU (the fit's Train workers and the evaluation task hold those); Tune refuses an
+            # all-zero request, so the driver books the memory it needs for evaluation records
+            {"CPU": 0, "memory": TRIAL_MEMORY},
+        )
+        tuner = tune.Tuner(
+            trainable,
+            param_space={"job": tune.grid_search([{"algo": a, "seed": s} for a, s in todo])},
+            tune_config=tune.TuneConfig(max_concurrent_trials=max(1, slots // fit_cost)),
+            run_config=tune.RunConfig(
+                name=f"{study}-{time.strftime('%Y%m%d-%H%M%S')}",
+                storage_path=str(storage / "tune"),
+                failure_config=tune.FailureConfig(max_failures=2),
+                callbacks=[_Progress(study, progress, stamp, len(todo))],
+                verbose=0,
+            ),
+        )
+        grid = tuner.fit()
+        errors = [r.error for r in grid if r.error is not None]
+        for job in todo:
+            rec = read_trial(storage, names[job])
+            if rec is not None:
+                checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
+        missing = [job for job in jobs if job not in evals]
+        if missing:
+            raise RuntimeError(f"{study}: trials {missing} did not finish; first error: {errors[:1]}")
     return checkpoints, evals

@@ -359,7 +359,6 @@ def run(
     jobs = [(a, s) for a in m.algos for s in cfg.seeds]
     tag = config_hash(m, list(cfg.seeds), p.digest)
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
-    reuse = (lambda job: distributed.finished_checkpoint(storage, run_name(job))) if resume else None  # noqa: E731
     checkpoints, evals = distributed.fit_and_evaluate(
         to_dict(cfg),
         jobs,
@@ -371,7 +370,7 @@ def run(
         run_name,
         progress,
         stamp,
-        reuse,
+        resume,
     )
     rows = summarise(cfg, evals, load(dataset, "test")[1], infos, splits)
     parent = _log(cfg, rows, checkpoints, evals, infos, manifest, dataset, time.perf_counter() - t0, tags or {})
@@ -440,10 +439,19 @@ def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, second
     from icprl import train
 
     m = cfg.metaworld
-    tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-metaworld-iprl")
+    tr = Tracker(cfg.tracking, cfg.tracking.experiment)
     params = flatten(cfg)
-    base = {"env": ENV, "setting": SETTING, "preset": cfg.preset, "dataset_hash": manifest["hash"], **extra_tags}
-    parent = tr.start(f"{ENV}-{SETTING}-{cfg.preset}", {**base, "kind": "study"}, params)
+    base = {
+        "study": STUDY,
+        "env": ENV,
+        "setting": SETTING,
+        "preset": cfg.preset,
+        "dataset_hash": manifest["hash"],
+        **extra_tags,
+    }
+    parent = tr.start(
+        f"{ENV}-{SETTING}-{cfg.preset}", {**base, "kind": "study"}, params, extra_tags.get("sweep_run_id")
+    )
     out = Path(tempfile.mkdtemp(prefix="icprl-mw-"))
     try:
         (out / "manifest.json").write_text(json.dumps(manifest, indent=2))

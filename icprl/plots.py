@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import matplotlib
 
@@ -39,18 +39,61 @@ def returns_by_quality(
     fig, axes = plt.subplots(1, len(qualities), figsize=(4 * len(qualities), 3.6), sharey=True)
     axes = list(axes) if len(qualities) > 1 else [axes]
     for ax, q in zip(axes, qualities, strict=True):
-        xs = range(len(algos))
-        means = [results[(a, q)].mean for a in algos]
-        cis = [results[(a, q)].ci95 for a in algos]
-        ax.bar(xs, means, yerr=cis, capsize=4, color=["#4c72b0", "#dd8452", "#55a868", "#c44e52"][: len(algos)])
-        ax.axhline(behavior[q], color="k", ls="--", lw=1.2, label="behavior")
-        ax.axhline(optimum, color="gray", ls=":", lw=1.2, label=optimum_label)
-        for (label, value), color in zip((lines or {}).items(), ("#8172b2", "#937860", "#da8bc3"), strict=False):
-            ax.axhline(value, color=color, ls="-.", lw=1.2, label=label)
-        ax.set_xticks(list(xs), [LABELS.get(a, a) for a in algos], rotation=15)
-        ax.set_title(f"{q} quality context")
+        _bars(ax, q, algos, results, behavior[q], optimum, lines, optimum_label)
     axes[0].set_ylabel("return (mean, 95% CI)")
     axes[-1].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _bars(
+    ax: Any,
+    q: str,
+    algos: Sequence[str],
+    results: dict[tuple[str, str], Summary],
+    behavior: float,
+    optimum: float,
+    lines: dict[str, float] | None = None,
+    optimum_label: str = "optimum",
+) -> None:
+    """One quality's panel: a bar per method with its 95% CI, behavior and optimum as lines."""
+    xs = range(len(algos))
+    means = [results[(a, q)].mean for a in algos]
+    cis = [results[(a, q)].ci95 for a in algos]
+    palette = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b2", "#937860"]
+    ax.bar(xs, means, yerr=cis, capsize=4, color=[palette[i % len(palette)] for i in xs])
+    ax.axhline(behavior, color="k", ls="--", lw=1.2, label="behavior")
+    ax.axhline(optimum, color="gray", ls=":", lw=1.2, label=optimum_label)
+    for (label, value), color in zip((lines or {}).items(), ("#8172b2", "#937860", "#da8bc3"), strict=False):
+        ax.axhline(value, color=color, ls="-.", lw=1.2, label=label)
+    ax.set_xticks(list(xs), [LABELS.get(a, a) for a in algos], rotation=15)
+    ax.set_title(f"{q} quality context")
+
+
+class Panel(NamedTuple):
+    """One row of :func:`quality_grid`: an environment (or ablation) across context qualities."""
+
+    title: str
+    algos: tuple[str, ...]
+    results: dict[tuple[str, str], Summary]
+    behavior: dict[str, float]
+    optimum: float
+    optimum_label: str = "optimum"
+
+
+def quality_grid(path: Path, title: str, qualities: Sequence[str], panels: Sequence[Panel]) -> Path:
+    """The paper's multi-row figures (Figures 2, 3 and 9): a row per panel, a column per quality."""
+    fig, axes = plt.subplots(
+        len(panels), len(qualities), figsize=(4 * len(qualities), 3.4 * len(panels)), squeeze=False
+    )
+    for row, panel in zip(axes, panels, strict=True):
+        for ax, q in zip(row, qualities, strict=True):
+            _bars(ax, q, panel.algos, panel.results, panel.behavior[q], panel.optimum, None, panel.optimum_label)
+        row[0].set_ylabel(f"{panel.title}\nreturn (mean, 95% CI)")
+        row[-1].legend(loc="lower right", fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -126,7 +126,6 @@ def run(
     jobs = [(a, s) for a in cfg.algos for s in cfg.seeds]
     tag = config_hash(cfg)
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
-    reuse = (lambda job: distributed.finished_checkpoint(storage, run_name(job))) if resume else None  # noqa: E731
     checkpoints, evals = distributed.fit_and_evaluate(
         to_dict(cfg),
         jobs,
@@ -138,7 +137,7 @@ def run(
         run_name,
         progress,
         stamp,
-        reuse,
+        resume,
     )
     for job, e in evals.items():
         progress(f"    {job[0]} seed {job[1]}: {e['episodes']} deployment episodes in {e['seconds']:.1f}s")
@@ -225,10 +224,19 @@ def _log(
     The T-PRL study reuses it with ``setting="tprl"``, its own algorithms, extra eval metrics
     (``pref_accuracy``, ...) and figures."""
     algos = algos or cfg.algos
-    tr = Tracker(cfg.tracking, f"{cfg.tracking.experiment_prefix}-darkroom-{setting}")
+    tr = Tracker(cfg.tracking, cfg.tracking.experiment)
     params = flatten(cfg)
-    base = {"env": ENV, "setting": setting, "preset": cfg.preset, "dataset_hash": manifest["hash"], **extra_tags}
-    parent = tr.start(f"{ENV}-{setting}-{cfg.preset}", {**base, "kind": "study"}, params)
+    base = {
+        "study": f"{ENV}_{setting}",
+        "env": ENV,
+        "setting": setting,
+        "preset": cfg.preset,
+        "dataset_hash": manifest["hash"],
+        **extra_tags,
+    }
+    parent = tr.start(
+        f"{ENV}-{setting}-{cfg.preset}", {**base, "kind": "study"}, params, extra_tags.get("sweep_run_id")
+    )
     try:
         (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
         tr.artifact(parent, out / "manifest.json", "dataset")

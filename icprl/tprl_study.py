@@ -516,11 +516,10 @@ def run(
     jobs = [(a, s) for a in t.algos for s in cfg.seeds]
     tag = config_hash(cfg.env, cfg.data, cfg.tprl, list(cfg.seeds))
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
-    reuse = (lambda job: distributed.finished_checkpoint(storage, run_name(job))) if resume else None  # noqa: E731
     checkpoints, evals = distributed.fit_and_evaluate(
         to_dict(cfg), jobs, dataset, device, STUDY, t.train.num_workers,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
-        run_name, progress, stamp, reuse,
+        run_name, progress, stamp, resume,
     )  # fmt: skip
     behavior, optimum = study.reference_returns(manifest, cfg)
     rows, per_seed = study._summarise(cfg, evals, behavior, optimum, algos=t.algos, setting=SETTING)

@@ -16,9 +16,11 @@ os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 import argparse  # noqa: E402
 import dataclasses
 import sys
+import tempfile
 import time
+from pathlib import Path
 
-from icprl import bandit_study, distributed, metaworld_study, spaces, study, tprl_study
+from icprl import bandit_study, distributed, metaworld_study, spaces, study, sweep, tprl_study
 from icprl.config import ExperimentConfig, preset
 from icprl.data import io
 
@@ -77,21 +79,64 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     distributed.init_ray(args.address, args.num_cpus)
     files = {spaces.load(f)["study"]: f for f in args.space}
-    for name in chosen:
-        runs = spaces.variants(cfg, files[name], args.ablation) if name in files else [("default", cfg)]
-        for label, variant in runs:
+    plan = [
+        (name, label, variant)
+        for name in chosen
+        for label, variant in (
+            spaces.variants(cfg, files[name], args.ablation) if name in files else [("default", cfg)]
+        )
+    ]
+    spec = {
+        "preset": cfg.preset,
+        "studies": chosen,
+        "spaces": [str(f) for f in args.space],
+        "ablation": args.ablation,
+        "seeds": list(cfg.seeds),
+        "storage": str(cfg.storage),
+        "device": args.device,
+    }
+    key = sweep.sweep_key(spec)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    sweep_tags = {"preset": cfg.preset, "studies": ",".join(chosen), "ablation": args.ablation or "none"}
+    sweep_id = sweep.open_sweep(
+        cfg.tracking, cfg.tracking.experiment, f"sweep-{cfg.preset}-{stamp}", key, sweep_tags, args.resume
+    )
+    print(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r}, {cfg.tracking.tracking_uri})")
+    rows: list[sweep.SweepRow] = []
+    curves: dict[str, object] = {}
+    status = "FAILED"
+    try:
+        for name, label, variant in plan:
             print(f"=== study {name} (preset {cfg.preset}, variant {label}) ===", flush=True)
-            tags = {"variant": label, "ablation": args.ablation or "none"}
-            print(run_study(name, variant, args.resume, tags), flush=True)
+            tags = {"variant": label, "ablation": args.ablation or "none", "sweep_run_id": sweep_id}
+            result, text = run_study(name, variant, args.resume, tags)
+            print(text, flush=True)
+            rows += sweep.rows_of(name, label, result)
+            if name == "dueling_bandit":
+                curves[label] = result.curves
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        out = Path(tempfile.mkdtemp(prefix="icprl-sweep-"))
+        sweep.close_sweep(
+            cfg.tracking, cfg.tracking.experiment, sweep_id, rows, curves, out, cfg.preset,
+            {"sweep_seconds": time.perf_counter() - t0, "studies_done": len({(r.study, r.variant) for r in rows})},
+            status,
+        )  # fmt: skip
+    print("\nSweep results (mean ± 95% CI; also results.csv in the sweep run)\n" + sweep.format_markdown(rows))
     print(
         f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
-        f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}"
+        f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}  (sweep run {sweep_id})"
     )
     return 0
 
 
-def run_study(name: str, cfg: ExperimentConfig, resume: bool = False, tags: dict[str, str] | None = None) -> str:
-    """Run one study; return its results as printable text."""
+def run_study(
+    name: str, cfg: ExperimentConfig, resume: bool = False, tags: dict[str, str] | None = None
+) -> tuple[object, str]:
+    """Run one study; return its result and the result as printable text."""
     progress = lambda m: print(m, flush=True)  # noqa: E731
     if name == "darkroom_iprl":
         result = study.run(cfg, progress, resume, tags)
@@ -119,7 +164,7 @@ def run_study(name: str, cfg: ExperimentConfig, resume: bool = False, tags: dict
             res,
             "weak regret at h (mean ± 95% CI over problems x seeds)\n" + bandit_study.format_table(res.curves),
         )
-    return (
+    return result, (
         f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
         f"(dataset {result.dataset})\n{table}"
     )

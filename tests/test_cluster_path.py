@@ -170,11 +170,16 @@ def test_mlflow_server_holds_parent_child_runs_and_artifacts(submitted):
     proc, uri = submitted
     assert proc.returncode == 0
     api = f"{uri}/api/2.0/mlflow"
-    exp = _get(f"{api}/experiments/get-by-name?experiment_name=icprl-darkroom-iprl")["experiment"]
+    exp = _get(f"{api}/experiments/get-by-name?experiment_name=icprl")["experiment"]
     runs = _post(f"{api}/runs/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 500})["runs"]
     tags = [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
+    sweeps = [r for r, t in zip(runs, tags, strict=True) if t.get("kind") == "sweep"]
     parents = [r for r, t in zip(runs, tags, strict=True) if t.get("kind") == "study"]
-    assert len(parents) == 1
+    assert len(sweeps) == 1 and len(parents) == 1
+    sweep_id = sweeps[0]["info"]["run_id"]
+    assert tags[runs.index(parents[0])]["mlflow.parentRunId"] == sweep_id  # sweep -> study -> trials
+    sweep_files = _get(f"{api}/artifacts/list?" + urllib.parse.urlencode({"run_id": sweep_id}))["files"]
+    assert {"results.md", "results.csv", "figures"} <= {f["path"] for f in sweep_files}
     parent_id = parents[0]["info"]["run_id"]
     children = [t for t in tags if t.get("mlflow.parentRunId") == parent_id]
     assert {t["kind"] for t in children} == {"train", "eval", "summary"}

@@ -1,8 +1,10 @@
-"""A smoke sweep killed part-way finishes with --resume without retraining what had finished."""
+"""A smoke sweep killed part-way finishes with --resume without redoing the trials that had finished;
+in the resumed sweep one trial's process dies after its fit, and Tune's retry reuses that fit."""
 
 from __future__ import annotations
 
 import os
+import pickle
 import signal
 import subprocess
 import time
@@ -20,27 +22,47 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
     first = subprocess.Popen(
         cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
     )
-    finished, deadline = [], time.time() + 300
-    assert first.stdout is not None
+    deadline, seen = time.time() + 300, []
     for line in first.stdout:
-        if "train: finished" in line:
-            finished.append(line.split("train: finished darkroom_iprl ")[1].split(" (")[0])  # e.g. "dpt seed 0"
+        seen.append(line)
+        if "trial: finished" in line:
             break
-        assert time.time() < deadline, "the first fit never finished"
+        assert time.time() < deadline, "the first trial never finished"
     os.killpg(first.pid, signal.SIGKILL)  # the driver and the Ray it started, mid-sweep
     first.wait(timeout=60)
-    assert finished
+    # the trials whose record was committed before the kill (one, or two that ended together)
+    records = {
+        f: pickle.loads(f.read_bytes())["job"] for f in sorted((tmp_path / "store" / "trials").glob("*/trial.pkl"))
+    }
+    assert 1 <= len(records) < 3, "".join(seen[-60:])
+    finished = [f"{algo} seed {seed}" for algo, seed in records.values()]
+    stamps = {f: f.stat().st_mtime_ns for f in records}
 
-    proc = subprocess.run(cmd + ["--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400)
+    # the resumed sweep: the ICPO trial's first attempt kills its own process right after its fit
+    crash = {**env, "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
+    proc = subprocess.run(cmd + ["--resume"], cwd=tmp_path, env=crash, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
     for job in finished:
-        assert f"train: reused darkroom_iprl {job} from" in out
-        assert f"train: started darkroom_iprl {job}" not in out
+        assert f"trial: darkroom_iprl {job} finished before; not run again" in out
+        assert f"trial: started darkroom_iprl {job}" not in out
+    assert {f: f.stat().st_mtime_ns for f in records} == stamps  # their records were not rewritten
     assert "| darkroom | iprl | icpo | high |" in out
+    assert "icpo seed 0" not in finished  # the grid's third trial: never among the first two
+    assert "crash_after_fit: killing the trial process" in out
+    assert "trial: retrying darkroom_iprl icpo seed 0" in out
+    assert "[darkroom_iprl icpo seed 0] reusing the finished fit" in out
+    icpo_runs = list((tmp_path / "store" / "ray_results").glob("darkroom-iprl-icpo-s0-*"))
+    fits = [d for d in icpo_runs[0].glob("checkpoint_*") if d.is_dir()]
+    assert len(icpo_runs) == 1 and len(fits) == 1  # fitted once, evaluated by the retry
+    assert len(list((tmp_path / "store" / "trials").glob("*/trial.pkl"))) == 3
     client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name("icprl-darkroom-iprl")
+    exp = client.get_experiment_by_name("icprl")
     parents = client.search_runs([exp.experiment_id], "tags.kind = 'study'")
-    assert [p.info.status for p in parents] == ["FINISHED"]  # the killed run logged nothing half-way
+    assert [p.info.status for p in parents] == ["FINISHED"]  # the killed run logged no study half-way
+    sweeps = {r.info.status: r for r in client.search_runs([exp.experiment_id], "tags.kind = 'sweep'")}
+    assert set(sweeps) == {"KILLED", "FINISHED"}  # the killed driver's sweep run, closed by the resume
+    assert sweeps["KILLED"].data.tags["resumed_by"] == sweeps["FINISHED"].info.run_id
+    assert parents[0].data.tags["mlflow.parentRunId"] == sweeps["FINISHED"].info.run_id
     datasets = [d for d in (tmp_path / "store" / "datasets").iterdir() if not d.name.startswith(".")]
     assert len(datasets) == 1

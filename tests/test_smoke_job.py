@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import subprocess
+from pathlib import Path
 
 import pytest
 from conftest import job_env, sweep_command
 from mlflow.tracking import MlflowClient
+
+from icprl import sweep
 
 
 @pytest.mark.slow
@@ -22,15 +25,40 @@ def test_full_sweep_smoke(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "| darkroom | iprl | icpo | high |" in proc.stdout  # the results table is printed
-    assert "train: finished" in proc.stdout and "eval:" in proc.stdout  # progress display
+    assert "trial: started" in proc.stdout and "trial: finished" in proc.stdout  # progress display
+    assert "Sweep results" in proc.stdout and "| metaworld_iprl | default | metaworld | iprl | icpo |" in proc.stdout
 
     client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name("icprl-darkroom-iprl")
-    runs = client.search_runs([exp.experiment_id], max_results=1000)
-    assert all(r.info.status == "FINISHED" for r in runs)
-    parents = [r for r in runs if r.data.tags.get("kind") == "study"]
-    assert len(parents) == 1
-    parent = parents[0]
+    exp = client.get_experiment_by_name("icprl")  # one experiment: sweep -> studies -> trials
+    every = client.search_runs([exp.experiment_id], max_results=5000)
+    assert all(r.info.status == "FINISHED" for r in every)
+    sweeps = [r for r in every if r.data.tags.get("kind") == "sweep"]
+    assert len(sweeps) == 1
+    sweep_id = sweeps[0].info.run_id
+    studies = {r.data.tags["study"]: r for r in every if r.data.tags.get("kind") == "study"}
+    assert set(studies) == {"darkroom_iprl", "darkroom_tprl", "dueling_bandit", "metaworld_iprl"}
+    assert all(r.data.tags["mlflow.parentRunId"] == sweep_id for r in studies.values())
+    sweep_files = {f.path for f in client.list_artifacts(sweep_id)} | {
+        f.path for f in client.list_artifacts(sweep_id, "figures")
+    }
+    assert {"results.csv", "results.md"} <= sweep_files
+    assert {f"figures/{f}" for f in ("fig2_iprl.png", "fig3_tprl.png", "fig7_bandits.png")} <= sweep_files
+    table = Path(client.download_artifacts(sweep_id, "results.csv", str(tmp_path)))
+    rows = sweep.read_csv(table)
+    assert {(r.study, r.metric) for r in rows} >= {
+        ("darkroom_iprl", "return"),
+        ("darkroom_tprl", "pref_accuracy"),
+        ("dueling_bandit", "weak_regret@h200"),
+        ("metaworld_iprl", "success"),
+    }
+    icpo_high = next(r for r in rows if (r.study, r.algo, r.quality) == ("darkroom_iprl", "icpo", "high"))
+    assert icpo_high.n == 20 and icpo_high.optimum > icpo_high.behavior > 0
+
+    def study_runs(name: str) -> list:
+        return [r for r in every if r.data.tags.get("study") == name and r.data.tags.get("kind") != "sweep"]
+
+    runs = study_runs("darkroom_iprl")
+    parent = studies["darkroom_iprl"]
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
     assert {r.data.tags["algo"] for r in evals} == {"dpt", "dp2t", "icpo"}
     assert {r.data.tags["quality"] for r in evals} == {"low", "medium", "high"}
@@ -53,10 +81,8 @@ def test_full_sweep_smoke(tmp_path):
 
     # the dueling-bandit study: ICPO and the DPT oracle against DTS on three context kinds
     assert "| icpo | dts |" in proc.stdout and "| dts | dirichlet |" in proc.stdout
-    exp = client.get_experiment_by_name("icprl-dueling-bandit")
-    runs = client.search_runs([exp.experiment_id], max_results=1000)
-    assert all(r.info.status == "FINISHED" for r in runs)
-    parent = next(r for r in runs if r.data.tags.get("kind") == "study")
+    runs = study_runs("dueling_bandit")
+    parent = studies["dueling_bandit"]
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
     assert {r.data.tags["algo"] for r in evals} == {"icpo", "dpt", "dts"}
     assert {r.data.tags["context"] for r in evals} == {"uniform", "dirichlet", "dts"}
@@ -70,10 +96,8 @@ def test_full_sweep_smoke(tmp_path):
 
     # DarkRoom T-PRL: DP²T and ICRG, the reward estimator's metrics on held-out tasks
     assert "| darkroom | tprl | icrg | high |" in proc.stdout and "pref_accuracy:" in proc.stdout
-    exp = client.get_experiment_by_name("icprl-darkroom-tprl")
-    runs = client.search_runs([exp.experiment_id], max_results=1000)
-    assert all(r.info.status == "FINISHED" for r in runs)
-    parent = next(r for r in runs if r.data.tags.get("kind") == "study")
+    runs = study_runs("darkroom_tprl")
+    parent = studies["darkroom_tprl"]
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
     assert {r.data.tags["algo"] for r in evals} == {"dp2t", "icrg"}
     for r in evals:
@@ -87,10 +111,8 @@ def test_full_sweep_smoke(tmp_path):
 
     # Meta-World reach: SAC experts, then DPT / DP²T / ICPO with return and success rate
     assert "| icpo | high |" in proc.stdout and "| sac_scratch | - |" in proc.stdout
-    exp = client.get_experiment_by_name("icprl-metaworld-iprl")
-    runs = client.search_runs([exp.experiment_id], max_results=1000)
-    assert all(r.info.status == "FINISHED" for r in runs)
-    parent = next(r for r in runs if r.data.tags.get("kind") == "study")
+    runs = study_runs("metaworld_iprl")
+    parent = studies["metaworld_iprl"]
     experts = [r for r in runs if r.data.tags.get("kind") == "expert"]
     assert len(experts) == 4 and client.get_metric_history(experts[0].info.run_id, "return")
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]

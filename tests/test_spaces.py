@@ -75,8 +75,12 @@ def test_ablation_grid_runs_end_to_end(tmp_path):
     proc = subprocess.run(cmd, cwd=tmp_path, env=job_env(), capture_output=True, text=True, timeout=500)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name("icprl-darkroom-iprl")
+    exp = client.get_experiment_by_name("icprl")
     parents = client.search_runs([exp.experiment_id], "tags.kind = 'study'")
+    (sweep_run,) = client.search_runs([exp.experiment_id], "tags.kind = 'sweep'")
+    assert all(p.data.tags["mlflow.parentRunId"] == sweep_run.info.run_id for p in parents)
+    figures = {f.path for f in client.list_artifacts(sweep_run.info.run_id, "figures")}
+    assert "figures/fig9_ablation.png" in figures  # ICPO by lambda, as the paper's Figure 9
     assert sorted(p.data.params["train.lam"] for p in parents) == ["0.1", "1.0", "5.0"]
     assert {p.data.tags["variant"] for p in parents} == {"train.lam=0.1", "train.lam=1.0", "train.lam=5.0"}
     assert all(
