@@ -144,8 +144,15 @@ def read_csv(path: Path) -> list[SweepRow]:
 
 
 def _panel(rows: Sequence[SweepRow], title: str, label_of: Any) -> plots.Panel:
+    # bars for the methods measured at every quality; the behavior is drawn as a line, and rows like
+    # Meta-World's SAC-from-scratch (quality "-") stay in the table only
     results = {(label_of(r), r.quality): Summary(r.mean, r.ci95, r.n) for r in rows}
-    bars = tuple(dict.fromkeys(label_of(r) for r in rows))
+    bars = tuple(
+        b
+        for b in dict.fromkeys(label_of(r) for r in rows)
+        if b != "behavior" and all((b, q) in results for q in QUALITIES)
+    )
+    rows = [r for r in rows if r.quality in QUALITIES]
     behavior = {r.quality: r.behavior for r in rows}
     optimum_label = "expert" if rows[0].env == "metaworld" else "optimum"
     return plots.Panel(title, bars, results, behavior, rows[0].optimum, optimum_label)

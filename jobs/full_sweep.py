@@ -58,6 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.tracking_uri:
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=args.tracking_uri))
     if args.storage:
+        if "://" in args.storage:
+            print(
+                f"--storage {args.storage}: object-store URIs are not supported yet; give a path that every "
+                "node mounts (NFS, EFS, a local path on one machine)",
+                file=sys.stderr,
+            )
+            return 2
         cfg = dataclasses.replace(cfg, storage=args.storage)
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
