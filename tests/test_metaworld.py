@@ -46,8 +46,14 @@ def ray_local():
 @pytest.fixture(scope="module")
 def tiny_expert(tmp_path_factory):
     """A real (barely trained) SAC expert of task 0, trained in-process."""
+    import tempfile
+
     task = mw.task_vectors(TINY.env_name, TINY.n_tasks, TINY.split_seed)[0]
-    return se.train_expert(TINY, 0, task, tmp_path_factory.mktemp("experts"), progress=lambda s: None), task
+    litter = lambda: set(Path(tempfile.gettempdir()).glob("SB3-*"))  # noqa: E731
+    before = litter()
+    path = se.train_expert(TINY, 0, task, tmp_path_factory.mktemp("experts"), progress=lambda s: None)
+    assert litter() <= before, "SB3 left a log folder in the temp directory"
+    return path, task
 
 
 # ------------------------------------------------------------------------------------------- tasks

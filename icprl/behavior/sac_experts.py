@@ -111,6 +111,7 @@ def train_expert(
         progress(f"[expert task {task_id}] cache hit: {final}")
         return final
     from stable_baselines3 import SAC
+    from stable_baselines3.common.logger import Logger
 
     sc: SACConfig = m.sac
     torch.set_num_threads(1)
@@ -130,6 +131,8 @@ def train_expert(
         device=device,
         verbose=0,
     )
+    # SB3 otherwise configures a logger on every learn() call, each making an empty /tmp/SB3-<time> folder
+    model.set_logger(Logger(folder=None, output_formats=[]))
     predict = lambda o: model.predict(o, deterministic=True)[0]  # noqa: E731
     t0 = time.perf_counter()
     ret, succ = evaluate_policy(predict, eval_env)
