@@ -12,9 +12,9 @@ import pickle
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -294,20 +294,42 @@ def _write_trial(storage: str | Path, run_name: str, record: dict[str, Any]) -> 
     os.replace(tmp, d / TRIAL_RESULT)
 
 
-def _trial(
-    config: dict[str, Any],
-    cfg_dict: dict[str, Any],
-    dataset: str,
-    device: str,
-    study: str,
-    workers: int,
-    launch_eval: Callable[[Job, str], ray.ObjectRef],
-    run_names: dict[str, str],
-    resume: bool,
-    crash_after_fit: tuple[str, ...] = (),
-) -> None:
-    """One Tune trial: fit one (algorithm, seed) on a TorchTrainer, evaluate it on a one-CPU task,
-    record both under ``<storage>/trials/<run name>`` and report the evaluation's scalars to Tune.
+class TrialBatch(NamedTuple):
+    """One study's (algorithm, seed) trials over its dataset, as the study hands them to the sweep."""
+
+    cfg_dict: dict[str, Any]
+    jobs: list[Job]
+    dataset: Path
+    device: str
+    study: str
+    workers: int
+    launch_eval: Callable[[Job, str], ray.ObjectRef]
+    run_name: Callable[[Job], str]
+    progress: Callable[[str], None]
+    stamp: Callable[[], str]
+    resume: bool = False
+
+
+Outcome = tuple[dict[Job, str], dict[Job, Any]]
+"""Checkpoints and evaluations per job."""
+
+
+class _TrialSpec(NamedTuple):
+    """What a trial needs of its batch (picklable: no progress callbacks)."""
+
+    cfg_dict: dict[str, Any]
+    dataset: str
+    device: str
+    study: str
+    workers: int
+    launch_eval: Callable[[Job, str], ray.ObjectRef]
+    resume: bool
+
+
+def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tuple[str, ...] = ()) -> None:
+    """One Tune trial: fit one (algorithm, seed) of one study on a TorchTrainer, evaluate it on a
+    one-CPU task, record both under ``<storage>/trials/<run name>`` and report the evaluation's
+    scalars to Tune.
 
     A retried trial (Tune's ``FailureConfig``) or a ``--resume``d one takes the checkpoint its fit
     already left in storage instead of training again. ``crash_after_fit`` names runs whose first
@@ -315,22 +337,26 @@ def _trial(
     from ray import tune
     from ray.tune.integration.ray_train import TuneReportCallback
 
-    cfg = from_dict(ExperimentConfig, cfg_dict)
+    spec = specs[config["job"]["batch"]]
+    cfg = from_dict(ExperimentConfig, spec.cfg_dict)
     job: Job = (config["job"]["algo"], int(config["job"]["seed"]))
-    name = run_names[f"{job[0]}/{job[1]}"]
+    name, study = config["job"]["run_name"], spec.study
     marker = trial_dir(cfg.storage, name) / "fit_done"
     retried = marker.is_file()
-    ckpt = finished_checkpoint(cfg.storage, name) if (resume or retried) else None
+    ckpt = finished_checkpoint(cfg.storage, name) if (spec.resume or retried) else None
     if ckpt is not None:
         print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
     else:
-        ckpt = str(fit_policy(cfg, study, job[0], job[1], Path(dataset), device, workers, name, [TuneReportCallback()]))
+        fitted = fit_policy(
+            cfg, study, job[0], job[1], Path(spec.dataset), spec.device, spec.workers, name, [TuneReportCallback()]
+        )
+        ckpt = str(fitted)
         marker.parent.mkdir(parents=True, exist_ok=True)
         marker.write_text(ckpt)
         if name in crash_after_fit and not retried:
             print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
             os._exit(1)
-    ev = ray.get(launch_eval(job, ckpt))
+    ev = ray.get(spec.launch_eval(job, ckpt))
     _write_trial(cfg.storage, name, {"job": job, "checkpoint": ckpt, "eval": ev})
     tune.report({"evaluated": 1, **_scalars(ev)})
 
@@ -348,113 +374,142 @@ def _scalars(ev: Any) -> dict[str, float]:
 
 
 class _Progress(TuneCallback):
-    """Tune callback (runs in the driver): one line when a trial starts, ends or fails."""
+    """Tune callback (runs in the driver): one line when a trial starts, ends, fails or is retried,
+    through its own study's progress printer and clock."""
 
-    def __init__(self, study: str, progress: Callable[[str], None], stamp: Callable[[], str], total: int):
-        self.study, self.progress, self.stamp, self.total, self.done = study, progress, stamp, total, 0
+    def __init__(self, batches: list[TrialBatch], totals: list[int]):
+        self.batches, self.totals, self.done = batches, totals, [0] * len(batches)
 
-    @staticmethod
-    def _job(trial: Any) -> str:
-        return f"{trial.config['job']['algo']} seed {trial.config['job']['seed']}"
+    def _say(self, trial: Any, what: str, tail: str = "") -> None:
+        j = trial.config["job"]
+        b = self.batches[j["batch"]]
+        b.progress(f"{b.stamp()} trial: {what} {b.study} {j['algo']} seed {j['seed']}{tail}")
 
     def on_trial_start(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self.progress(f"{self.stamp()} trial: started {self.study} {self._job(trial)}")
+        self._say(trial, "started")
 
     def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self.done += 1
-        self.progress(
-            f"{self.stamp()} trial: finished {self.study} {self._job(trial)} (fit + eval, {self.done}/{self.total})"
-        )
+        i = trial.config["job"]["batch"]
+        self.done[i] += 1
+        self._say(trial, "finished", f" (fit + eval, {self.done[i]}/{self.totals[i]})")
 
     def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self.progress(f"{self.stamp()} trial: FAILED {self.study} {self._job(trial)} ({trial.path})")
+        self._say(trial, "FAILED", f" ({trial.path})")
 
     def on_trial_recover(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self.progress(f"{self.stamp()} trial: retrying {self.study} {self._job(trial)} after a failure")
+        self._say(trial, "retrying", " after a failure")
 
 
-def fit_and_evaluate(
-    cfg_dict: dict[str, Any],
-    jobs: list[Job],
-    dataset: Path,
-    device: str,
-    study: str,
-    workers: int,
-    launch_eval: Callable[[Job, str], ray.ObjectRef],
-    run_name: Callable[[Job], str],
-    progress: Callable[[str], None],
-    stamp: Callable[[], str],
-    resume: bool = False,
-) -> tuple[dict[Job, str], dict[Job, Any]]:
-    """Run every (algorithm, seed) job as a Ray Tune trial (:func:`_trial`: a TorchTrainer fit, then
-    its evaluation on a one-CPU task) over the one dataset built before; return checkpoints and
-    evaluations per job.
+def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
+    """Run every job of every batch as a trial of **one** Ray Tune run (:func:`_trial`: a
+    TorchTrainer fit, then its evaluation on a one-CPU task); return each batch's checkpoints and
+    evaluations.
 
-    A trial's driver takes no CPU; each fit takes ``workers`` CPUs and an evaluation one, so at most
-    ``cluster CPUs // workers`` trials run at once and Train workers, evaluation and Ray Data never
-    wait on each other (no deadlock on 2 cores; many trials at once on a cluster). Failed trials are
-    retried twice. With ``resume``, trials that finished before (their record is in storage) are not
-    run again, and a fit that finished before its evaluation is reused.
+    A trial's driver books no CPU; a fit books ``workers`` CPUs and an evaluation one, so at most
+    ``cluster CPUs // max(workers)`` trials run at once: Train workers, evaluation and Ray Data never
+    wait on each other (no deadlock on 2 cores), and on a cluster the trials of every study and
+    variant of a sweep run side by side. Failed trials are retried twice. With ``resume``, trials
+    that finished before (their record is in storage) are not run again, and a fit that finished
+    before its evaluation is reused.
 
     Fault injection for the tests: ``ICPRL_CRASH_AFTER_FIT=<study>/<algo>/<seed>`` in the driver's
     environment makes that trial's first attempt kill its own process right after its fit."""
     from ray import tune
 
-    storage = Path(cfg_dict["storage"]).resolve()
+    if not batches:
+        return []
     slots = cluster_cpus()
-    fit_cost = max(1, workers)
+    fit_cost = max(max(1, b.workers) for b in batches)
     if fit_cost > slots:
-        raise ValueError(f"{workers} Train workers per fit exceed the cluster's {slots} CPUs")
-    names = {job: run_name(job) for job in jobs}
+        raise ValueError(f"{fit_cost} Train workers per fit exceed the cluster's {slots} CPUs")
     crash = os.environ.get("ICPRL_CRASH_AFTER_FIT", "")
-    crash_after_fit = tuple(names[j] for j in jobs if crash == f"{study}/{j[0]}/{j[1]}")
-    checkpoints: dict[Job, str] = {}
-    evals: dict[Job, Any] = {}
-    for job in jobs:
-        rec = read_trial(storage, names[job]) if resume else None
-        if rec is not None:
-            checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
-            progress(f"{stamp()} trial: {study} {job[0]} seed {job[1]} finished before; not run again")
-        elif not resume:
-            shutil.rmtree(trial_dir(storage, names[job]), ignore_errors=True)
-    todo = [job for job in jobs if job not in evals]
-    if todo:
+    outcomes: list[Outcome] = []
+    grid, crash_after_fit, totals = [], [], []
+    for i, b in enumerate(batches):
+        storage = Path(b.cfg_dict["storage"]).resolve()
+        checkpoints: dict[Job, str] = {}
+        evals: dict[Job, Any] = {}
+        todo = 0
+        for job in b.jobs:
+            name = b.run_name(job)
+            rec = read_trial(storage, name) if b.resume else None
+            if rec is not None:
+                checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
+                b.progress(f"{b.stamp()} trial: {b.study} {job[0]} seed {job[1]} finished before; not run again")
+                continue
+            if not b.resume:
+                shutil.rmtree(trial_dir(storage, name), ignore_errors=True)
+            grid.append({"batch": i, "algo": job[0], "seed": job[1], "run_name": name})
+            todo += 1
+            if crash == f"{b.study}/{job[0]}/{job[1]}":
+                crash_after_fit.append(name)
+        outcomes.append((checkpoints, evals))
+        totals.append(todo)
+    if grid:
+        specs = [_TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.workers, b.launch_eval, b.resume)
+                 for b in batches]  # fmt: skip
+        storage = Path(batches[0].cfg_dict["storage"]).resolve()
         trainable = tune.with_resources(
-            tune.with_parameters(
-                _trial,
-                cfg_dict=cfg_dict,
-                dataset=str(dataset),
-                device=device,
-                study=study,
-                workers=workers,
-                launch_eval=launch_eval,
-                run_names={f"{a}/{s}": names[(a, s)] for a, s in todo},
-                resume=resume,
-                crash_after_fit=crash_after_fit,
-            ),
+            tune.with_parameters(_trial, specs=specs, crash_after_fit=tuple(crash_after_fit)),
             # no CPU (the fit's Train workers and the evaluation task hold those); Tune refuses an
             # all-zero request, so the driver books the memory it needs for evaluation records
             {"CPU": 0, "memory": TRIAL_MEMORY},
         )
+        studies = "-".join(dict.fromkeys(b.study for b in batches))
         tuner = tune.Tuner(
             trainable,
-            param_space={"job": tune.grid_search([{"algo": a, "seed": s} for a, s in todo])},
+            param_space={"job": tune.grid_search(grid)},
             tune_config=tune.TuneConfig(max_concurrent_trials=max(1, slots // fit_cost)),
             run_config=tune.RunConfig(
-                name=f"{study}-{time.strftime('%Y%m%d-%H%M%S')}",
+                name=f"{studies}-{time.strftime('%Y%m%d-%H%M%S')}",
                 storage_path=str(storage / "tune"),
                 failure_config=tune.FailureConfig(max_failures=2),
-                callbacks=[_Progress(study, progress, stamp, len(todo))],
+                callbacks=[_Progress(batches, totals)],
                 verbose=0,
             ),
         )
-        grid = tuner.fit()
-        errors = [r.error for r in grid if r.error is not None]
-        for job in todo:
-            rec = read_trial(storage, names[job])
-            if rec is not None:
-                checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
-        missing = [job for job in jobs if job not in evals]
+        results = tuner.fit()
+        errors = [r.error for r in results if r.error is not None]
+        missing = []
+        for g in grid:
+            b = batches[g["batch"]]
+            job = (g["algo"], g["seed"])
+            rec = read_trial(Path(b.cfg_dict["storage"]).resolve(), g["run_name"])
+            if rec is None:
+                missing.append(f"{b.study} {job[0]} seed {job[1]}")
+                continue
+            outcomes[g["batch"]][0][job], outcomes[g["batch"]][1][job] = rec["checkpoint"], rec["eval"]
         if missing:
-            raise RuntimeError(f"{study}: trials {missing} did not finish; first error: {errors[:1]}")
-    return checkpoints, evals
+            raise RuntimeError(f"trials {missing} did not finish; first error: {errors[:1]}")
+    return outcomes
+
+
+def fit_and_evaluate(*args: Any, **kwargs: Any) -> Outcome:
+    """One study's trials on their own (the arguments of :class:`TrialBatch`)."""
+    return run_trials([TrialBatch(*args, **kwargs)])[0]
+
+
+StudySteps = Generator[TrialBatch, Outcome, Any]
+"""A study's ``steps``: data first, then it yields its :class:`TrialBatch`, receives the outcome,
+logs to MLflow and returns its result."""
+
+
+def drive(steps: StudySteps) -> Any:
+    """Run one study's steps with its trials in a Tune run of their own."""
+    return drive_all([steps])[0]
+
+
+def drive_all(studies: list[StudySteps]) -> list[Any]:
+    """Run several studies as one sweep: each builds its data in turn, then the trials of **all** of
+    them run in one Tune run, then each logs its results (from this process only) in turn."""
+    batches = [next(s) for s in studies]
+    outcomes = run_trials(batches)
+    results = []
+    for s, outcome in zip(studies, outcomes, strict=True):
+        try:
+            s.send(outcome)
+        except StopIteration as done:
+            results.append(done.value)
+        else:
+            raise RuntimeError("a study's steps yielded more than one TrialBatch")
+    return results

@@ -10,7 +10,7 @@ import csv
 import json
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -325,6 +325,18 @@ def format_experts(experts: list[dict[str, Any]] | tuple[dict[str, Any], ...], s
 def run(
     cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
 ) -> MWResult:
+    """Run the whole study on the connected Ray cluster (its trials in a Tune run of their own) and log
+    it to MLflow. ``steps`` is the same study as a generator, for sweeps that pool trials."""
+    from icprl import distributed
+
+    return distributed.drive(steps(cfg, progress, resume, tags))
+
+
+def steps(
+    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
+) -> Generator[Any, Any, MWResult]:
+    """The study as a generator: data, then it yields its ``TrialBatch`` and receives the trials'
+    checkpoints and evaluations, then logs to MLflow and returns its result."""
     from icprl import distributed
 
     t0 = time.perf_counter()
@@ -359,7 +371,7 @@ def run(
     jobs = [(a, s) for a in m.algos for s in cfg.seeds]
     tag = config_hash(m, list(cfg.seeds), p.digest)
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
-    checkpoints, evals = distributed.fit_and_evaluate(
+    checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg),
         jobs,
         dataset,

@@ -8,7 +8,7 @@ import csv
 import json
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -106,7 +106,16 @@ def reference_returns(
 def run(
     cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
 ) -> StudyResult:
-    """Run the whole study on the connected Ray cluster and log it to MLflow."""
+    """Run the whole study on the connected Ray cluster (its trials in a Tune run of their own) and log
+    it to MLflow. ``steps`` is the same study as a generator, for sweeps that pool trials."""
+    return distributed.drive(steps(cfg, progress, resume, tags))
+
+
+def steps(
+    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
+) -> Generator[Any, Any, StudyResult]:
+    """The study as a generator: data, then it yields its ``TrialBatch`` and receives the trials'
+    checkpoints and evaluations, then logs to MLflow and returns its result."""
     t0 = time.perf_counter()
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
     device = distributed.resolve_device(cfg.train.device)
@@ -126,7 +135,7 @@ def run(
     jobs = [(a, s) for a in cfg.algos for s in cfg.seeds]
     tag = config_hash(cfg)
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
-    checkpoints, evals = distributed.fit_and_evaluate(
+    checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg),
         jobs,
         dataset,

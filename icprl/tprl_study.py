@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -496,6 +496,18 @@ class TPRLResult:
 def run(
     cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
 ) -> TPRLResult:
+    """Run the whole study on the connected Ray cluster (its trials in a Tune run of their own) and log
+    it to MLflow. ``steps`` is the same study as a generator, for sweeps that pool trials."""
+    from icprl import distributed
+
+    return distributed.drive(steps(cfg, progress, resume, tags))
+
+
+def steps(
+    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
+) -> Generator[Any, Any, TPRLResult]:
+    """The study as a generator: data, then it yields its ``TrialBatch`` and receives the trials'
+    checkpoints and evaluations, then logs to MLflow and returns its result."""
     from icprl import distributed
 
     t0 = time.perf_counter()
@@ -516,7 +528,7 @@ def run(
     jobs = [(a, s) for a in t.algos for s in cfg.seeds]
     tag = config_hash(cfg.env, cfg.data, cfg.tprl, list(cfg.seeds))
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
-    checkpoints, evals = distributed.fit_and_evaluate(
+    checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg), jobs, dataset, device, STUDY, t.train.num_workers,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
         run_name, progress, stamp, resume,

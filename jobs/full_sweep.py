@@ -109,15 +109,18 @@ def main(argv: list[str] | None = None) -> int:
         cfg.tracking, cfg.tracking.experiment, f"sweep-{cfg.preset}-{stamp}", key, sweep_tags, args.resume
     )
     print(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r}, {cfg.tracking.tracking_uri})")
+    tags_of = lambda label: {"variant": label, "ablation": args.ablation or "none"}  # noqa: E731
     rows: list[sweep.SweepRow] = []
     curves: dict[str, object] = {}
     status = "FAILED"
     try:
-        for name, label, variant in plan:
-            print(f"=== study {name} (preset {cfg.preset}, variant {label}) ===", flush=True)
-            tags = {"variant": label, "ablation": args.ablation or "none", "sweep_run_id": sweep_id}
-            result, text = run_study(name, variant, args.resume, tags)
-            print(text, flush=True)
+        # every study builds its data in turn, then the trials of all of them share one Tune run
+        gens = [
+            _announced(name, label, variant, args.resume, {**tags_of(label), "sweep_run_id": sweep_id})
+            for name, label, variant in plan
+        ]
+        for (name, label, variant), result in zip(plan, distributed.drive_all(gens), strict=True):
+            print(describe(name, variant, result), flush=True)
             rows += sweep.rows_of(name, label, result)
             if name == "dueling_bandit":
                 curves[label] = result.curves
@@ -140,38 +143,38 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def run_study(
-    name: str, cfg: ExperimentConfig, resume: bool = False, tags: dict[str, str] | None = None
-) -> tuple[object, str]:
-    """Run one study; return its result and the result as printable text."""
-    progress = lambda m: print(m, flush=True)  # noqa: E731
-    if name == "darkroom_iprl":
-        result = study.run(cfg, progress, resume, tags)
+STEPS = {
+    "darkroom_iprl": study.steps,
+    "darkroom_tprl": tprl_study.steps,
+    "dueling_bandit": bandit_study.steps,
+    "metaworld_iprl": metaworld_study.steps,
+}
+
+
+def _announced(name: str, label: str, cfg: ExperimentConfig, resume: bool, tags: dict[str, str]):
+    """A study's steps, with a header line when its data stage begins."""
+    print(f"=== study {name} (preset {cfg.preset}, variant {label}) ===", flush=True)
+    return (yield from STEPS[name](cfg, lambda m: print(m, flush=True), resume, tags))
+
+
+def describe(name: str, cfg: ExperimentConfig, result) -> str:
+    """One study's results as printable text."""
+    if name in ("darkroom_iprl", "darkroom_tprl"):
         table = study.format_table(result.rows)
-    elif name == "darkroom_tprl":
-        tres = tprl_study.run(cfg, progress, resume, tags)
-        result = tres
-        table = (
-            study.format_table(tres.rows)
-            + "\n\nreward estimator on held-out tasks\n"
-            + (tprl_study.format_reward_metrics(tres.reward_metrics))
-        )
+        if name == "darkroom_tprl":
+            table += "\n\nreward estimator on held-out tasks\n" + tprl_study.format_reward_metrics(
+                result.reward_metrics
+            )
     elif name == "metaworld_iprl":
-        mres = metaworld_study.run(cfg, progress, resume, tags)
-        result = mres
         table = (
             "return and success rate over held-out tasks x seeds (mean ± 95% CI)\n"
-            + metaworld_study.format_table(mres.rows)
+            + metaworld_study.format_table(result.rows)
             + "\n\nSAC experts\n"
-            + metaworld_study.format_experts(mres.experts, io.read_manifest(mres.dataset)["splits"])
+            + metaworld_study.format_experts(result.experts, io.read_manifest(result.dataset)["splits"])
         )
     else:
-        res = bandit_study.run(cfg, progress, resume, tags)
-        result, table = (
-            res,
-            "weak regret at h (mean ± 95% CI over problems x seeds)\n" + bandit_study.format_table(res.curves),
-        )
-    return result, (
+        table = "weak regret at h (mean ± 95% CI over problems x seeds)\n" + bandit_study.format_table(result.curves)
+    return (
         f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
         f"(dataset {result.dataset})\n{table}"
     )
