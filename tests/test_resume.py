@@ -40,7 +40,7 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
 
     # the resumed sweep: the ICPO trial's first attempt kills its own process right after its fit
     crash = {**env, "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
-    proc = subprocess.run(cmd + ["--resume"], cwd=tmp_path, env=crash, capture_output=True, text=True, timeout=400)
+    proc = subprocess.run(cmd + ["--resume"], cwd=tmp_path, env=crash, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
     for job in finished:

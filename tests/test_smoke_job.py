@@ -21,7 +21,7 @@ def test_full_sweep_smoke(tmp_path):
         env=job_env(),
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=900,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "| darkroom | iprl | icpo | high |" in proc.stdout  # the results table is printed

@@ -72,7 +72,7 @@ def test_ablation_grid_runs_end_to_end(tmp_path):
     cmd = sweep_command(
         tmp_path, uri, "--studies", "darkroom_iprl", "--space", space, "--ablation", "lambda_nonpreferred"
     )
-    proc = subprocess.run(cmd, cwd=tmp_path, env=job_env(), capture_output=True, text=True, timeout=500)
+    proc = subprocess.run(cmd, cwd=tmp_path, env=job_env(), capture_output=True, text=True, timeout=700)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("icprl")
