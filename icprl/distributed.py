@@ -484,11 +484,6 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
     return outcomes
 
 
-def fit_and_evaluate(*args: Any, **kwargs: Any) -> Outcome:
-    """One study's trials on their own (the arguments of :class:`TrialBatch`)."""
-    return run_trials([TrialBatch(*args, **kwargs)])[0]
-
-
 StudySteps = Generator[TrialBatch, Outcome, Any]
 """A study's ``steps``: data first, then it yields its :class:`TrialBatch`, receives the outcome,
 logs to MLflow and returns its result."""

@@ -90,39 +90,72 @@ def mlflow_server(tmp_path_factory, env):
         log.close()
 
 
+def _stop_head(temp_dir: str) -> None:
+    """Stop the Ray processes of this test's head only: ``ray stop`` would kill every Ray of the
+    user on the machine (an experiment running beside the tests included)."""
+    import os
+    import signal
+
+    def ours() -> list[int]:
+        pids = []
+        for proc in Path("/proc").iterdir():
+            try:
+                if proc.name.isdigit() and temp_dir.encode() in (proc / "cmdline").read_bytes():
+                    pids.append(int(proc.name))
+            except OSError:
+                continue
+        return pids
+
+    for sig, wait in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
+        for pid in ours():
+            try:
+                os.kill(pid, sig)
+            except OSError:
+                pass
+        deadline = time.time() + wait
+        while ours() and time.time() < deadline:
+            time.sleep(0.2)
+
+
 @pytest.fixture(scope="module")
-def ray_head(tmp_path_factory, env):
+def ray_head(env):
+    import tempfile
+
     port, dash = _free_port(), _free_port()
     ray = shutil.which("ray") or str(Path(sys.executable).parent / "ray")
-    subprocess.run(
-        [
-            ray,
-            "start",
-            "--head",
-            "--node-ip-address",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--num-cpus",
-            "2",
-            "--include-dashboard=true",
-            "--dashboard-host",
-            "127.0.0.1",
-            "--dashboard-port",
-            str(dash),
-            "--disable-usage-stats",
-        ],
-        check=True,
-        env=env,
-        capture_output=True,
-        timeout=120,
-    )
-    address = f"http://127.0.0.1:{dash}"
+    temp_dir = tempfile.mkdtemp(prefix="icprl-ray-", dir="/tmp")  # short: Ray puts sockets under it
     try:
+        subprocess.run(
+            [
+                ray,
+                "start",
+                "--head",
+                "--node-ip-address",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--num-cpus",
+                "2",
+                "--include-dashboard=true",
+                "--dashboard-host",
+                "127.0.0.1",
+                "--dashboard-port",
+                str(dash),
+                "--temp-dir",
+                temp_dir,
+                "--disable-usage-stats",
+            ],
+            check=True,
+            env=env,
+            capture_output=True,
+            timeout=120,
+        )
+        address = f"http://127.0.0.1:{dash}"
         _wait(f"{address}/api/version", 60)
         yield address, ray
     finally:
-        subprocess.run([ray, "stop", "--force"], env=env, capture_output=True, timeout=120)
+        _stop_head(temp_dir)
+        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
@@ -130,32 +163,17 @@ def submitted(ray_head, mlflow_server, tmp_path_factory, env):
     """The smoke DarkRoom study, submitted to the head as a job, logging to the MLflow server."""
     address, ray = ray_head
     store = tmp_path_factory.mktemp("store")
-    proc = subprocess.run(
-        [
-            ray,
-            "job",
-            "submit",
-            "--address",
-            address,
-            "--working-dir",
-            str(ROOT),
-            "--",
-            "python",
-            "jobs/full_sweep.py",
-            "--preset",
-            "smoke",
-            "--studies",
-            "darkroom_iprl",
-            "--storage",
-            str(store),
-            "--tracking-uri",
-            mlflow_server,
-        ],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    cmd = [ray, "job", "submit", "--address", address, "--working-dir", str(ROOT), "--", "python",
+           "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl", "--storage", str(store),
+           "--tracking-uri", mlflow_server]  # fmt: skip
+    # the head answers /api/version before its node's job agent is up; under load that took over a
+    # minute, and until then a submission is refused with "No available agent" (nothing started)
+    deadline = time.time() + 180
+    while True:
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        if "No available agent to submit job" not in proc.stdout + proc.stderr or time.time() > deadline:
+            break
+        time.sleep(3)
     return proc, mlflow_server
 
 
