@@ -276,7 +276,7 @@ def steps(
         dataset,
         device,
         STUDY,
-        bc.train.num_workers,
+        bc.train,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, job[1]),
         run_name,
         progress,

@@ -97,6 +97,9 @@ class TrainConfig:
     """Chosen once by :func:`icprl.distributed.resolve_device`."""
     num_workers: int = 1
     """Ray Train workers per fit; 0 runs Train's in-process local mode."""
+    cpus_per_worker: float = 1.0
+    """CPUs each Train worker books (fractions let several small fits share a core; measured on the
+    smoke sweep on 2 cores, 0.5 did not help: a fit's ~40 s of process start-up is CPU-bound)."""
     torch_threads: int = 1
     """Intra-op threads per training worker (CPU)."""
 
@@ -281,7 +284,9 @@ def preset(name: str) -> ExperimentConfig:
                 n_test=20,
                 n_shards=2,
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
-                train=TrainConfig(batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20),
+                train=TrainConfig(
+                    batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20
+                ),
             ),
             metaworld=MetaWorldConfig(
                 horizon=20,
@@ -295,7 +300,9 @@ def preset(name: str) -> ExperimentConfig:
                 advantage_samples=4,
                 sac_scratch_episodes=15,
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
-                train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10),
+                train=TrainConfig(
+                    batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10
+                ),
             ),
             tprl=TPRLConfig(
                 pairs_per_task=4,

@@ -202,6 +202,7 @@ def fit_policy(
     workers: int,
     run_name: str,
     callbacks: list[Any] | None = None,
+    worker_cpus: float = 1.0,
 ) -> Path:
     """One TorchTrainer fit; returns the directory of its best (last reported) checkpoint.
 
@@ -220,7 +221,9 @@ def fit_policy(
     trainer = TorchTrainer(
         _train_loop,
         train_loop_config=loop_config,
-        scaling_config=ScalingConfig(num_workers=workers, use_gpu=device == "cuda", resources_per_worker={"CPU": 1}),
+        scaling_config=ScalingConfig(
+            num_workers=workers, use_gpu=device == "cuda", resources_per_worker={"CPU": worker_cpus}
+        ),
         run_config=RunConfig(
             name=run_name,
             storage_path=str(Path(cfg.storage, "ray_results").resolve()),
@@ -302,7 +305,8 @@ class TrialBatch(NamedTuple):
     dataset: Path
     device: str
     study: str
-    workers: int
+    train: Any
+    """The study's TrainConfig: ``num_workers`` Train workers of ``cpus_per_worker`` CPUs per fit."""
     launch_eval: Callable[[Job, str], ray.ObjectRef]
     run_name: Callable[[Job], str]
     progress: Callable[[str], None]
@@ -322,6 +326,7 @@ class _TrialSpec(NamedTuple):
     device: str
     study: str
     workers: int
+    worker_cpus: float
     launch_eval: Callable[[Job, str], ray.ObjectRef]
     resume: bool
 
@@ -348,7 +353,16 @@ def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tup
         print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
     else:
         fitted = fit_policy(
-            cfg, study, job[0], job[1], Path(spec.dataset), spec.device, spec.workers, name, [TuneReportCallback()]
+            cfg,
+            study,
+            job[0],
+            job[1],
+            Path(spec.dataset),
+            spec.device,
+            spec.workers,
+            name,
+            [TuneReportCallback()],
+            spec.worker_cpus,
         )
         ckpt = str(fitted)
         marker.parent.mkdir(parents=True, exist_ok=True)
@@ -405,8 +419,8 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
     TorchTrainer fit, then its evaluation on a one-CPU task); return each batch's checkpoints and
     evaluations.
 
-    A trial's driver books no CPU; a fit books ``workers`` CPUs and an evaluation one, so at most
-    ``cluster CPUs // max(workers)`` trials run at once: Train workers, evaluation and Ray Data never
+    A trial's driver books no CPU; a fit books ``num_workers x cpus_per_worker`` CPUs and an
+    evaluation one, so at most ``cluster CPUs // that`` trials run at once: Train workers, evaluation and Ray Data never
     wait on each other (no deadlock on 2 cores), and on a cluster the trials of every study and
     variant of a sweep run side by side. Failed trials are retried twice. With ``resume``, trials
     that finished before (their record is in storage) are not run again, and a fit that finished
@@ -419,9 +433,9 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
     if not batches:
         return []
     slots = cluster_cpus()
-    fit_cost = max(max(1, b.workers) for b in batches)
+    fit_cost = max(max(1, b.train.num_workers) * b.train.cpus_per_worker for b in batches)
     if fit_cost > slots:
-        raise ValueError(f"{fit_cost} Train workers per fit exceed the cluster's {slots} CPUs")
+        raise ValueError(f"a fit's Train workers book {fit_cost} CPUs, more than the cluster's {slots}")
     crash = os.environ.get("ICPRL_CRASH_AFTER_FIT", "")
     outcomes: list[Outcome] = []
     grid, crash_after_fit, totals = [], [], []
@@ -446,8 +460,11 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
         outcomes.append((checkpoints, evals))
         totals.append(todo)
     if grid:
-        specs = [_TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.workers, b.launch_eval, b.resume)
-                 for b in batches]  # fmt: skip
+        specs = [
+            _TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.train.num_workers, b.train.cpus_per_worker,
+                       b.launch_eval, b.resume)
+            for b in batches
+        ]  # fmt: skip
         storage = Path(batches[0].cfg_dict["storage"]).resolve()
         trainable = tune.with_resources(
             tune.with_parameters(_trial, specs=specs, crash_after_fit=tuple(crash_after_fit)),
@@ -459,7 +476,7 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
         tuner = tune.Tuner(
             trainable,
             param_space={"job": tune.grid_search(grid)},
-            tune_config=tune.TuneConfig(max_concurrent_trials=max(1, slots // fit_cost)),
+            tune_config=tune.TuneConfig(max_concurrent_trials=max(1, int(slots // fit_cost)), reuse_actors=True),
             run_config=tune.RunConfig(
                 name=f"{studies}-{time.strftime('%Y%m%d-%H%M%S')}",
                 storage_path=str(storage / "tune"),

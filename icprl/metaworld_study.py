@@ -377,7 +377,7 @@ def steps(
         dataset,
         device,
         STUDY,
-        m.train.num_workers,
+        m.train,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset),
         run_name,
         progress,

@@ -141,7 +141,7 @@ def steps(
         dataset,
         device,
         STUDY,
-        cfg.train.num_workers,
+        cfg.train,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
         run_name,
         progress,

@@ -529,7 +529,7 @@ def steps(
     tag = config_hash(cfg.env, cfg.data, cfg.tprl, list(cfg.seeds))
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
     checkpoints, evals = yield distributed.TrialBatch(
-        to_dict(cfg), jobs, dataset, device, STUDY, t.train.num_workers,
+        to_dict(cfg), jobs, dataset, device, STUDY, t.train,
         lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
         run_name, progress, stamp, resume,
     )  # fmt: skip
