@@ -143,6 +143,20 @@ def ray_head(env):
                 str(dash),
                 "--temp-dir",
                 temp_dir,
+                # the agents' default ports are taken when another Ray runs on this machine (then the
+                # head never gets a job agent: "No available agent to submit job"): free ports
+                *(
+                    f"--{flag}={_free_port()}"
+                    for flag in (
+                        "dashboard-agent-listen-port",
+                        "dashboard-agent-grpc-port",
+                        "runtime-env-agent-port",
+                        "metrics-export-port",
+                        "ray-client-server-port",
+                        "node-manager-port",
+                        "object-manager-port",
+                    )
+                ),
                 "--disable-usage-stats",
             ],
             check=True,

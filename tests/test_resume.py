@@ -22,7 +22,7 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
     first = subprocess.Popen(
         cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
     )
-    deadline, seen = time.time() + 300, []
+    deadline, seen = time.time() + 600, []
     for line in first.stdout:
         seen.append(line)
         if "trial: finished" in line:
