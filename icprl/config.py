@@ -284,9 +284,7 @@ def preset(name: str) -> ExperimentConfig:
                 n_test=20,
                 n_shards=2,
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
-                train=TrainConfig(
-                    batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20
-                ),
+                train=TrainConfig(batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20),
             ),
             metaworld=MetaWorldConfig(
                 horizon=20,
@@ -300,9 +298,7 @@ def preset(name: str) -> ExperimentConfig:
                 advantage_samples=4,
                 sac_scratch_episodes=15,
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
-                train=TrainConfig(
-                    batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10
-                ),
+                train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10),
             ),
             tprl=TPRLConfig(
                 pairs_per_task=4,

@@ -420,11 +420,11 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
     evaluations.
 
     A trial's driver books no CPU; a fit books ``num_workers x cpus_per_worker`` CPUs and an
-    evaluation one, so at most ``cluster CPUs // that`` trials run at once: Train workers, evaluation and Ray Data never
-    wait on each other (no deadlock on 2 cores), and on a cluster the trials of every study and
-    variant of a sweep run side by side. Failed trials are retried twice. With ``resume``, trials
-    that finished before (their record is in storage) are not run again, and a fit that finished
-    before its evaluation is reused.
+    evaluation one, so at most ``cluster CPUs // that`` trials run at once: Train workers,
+    evaluation and Ray Data never wait on each other (no deadlock on 2 cores), and on a cluster the
+    trials of every study and variant of a sweep run side by side. Failed trials are retried twice.
+    With ``resume``, trials that finished before (their record is in storage) are not run again, and
+    a fit that finished before its evaluation is reused.
 
     Fault injection for the tests: ``ICPRL_CRASH_AFTER_FIT=<study>/<algo>/<seed>`` in the driver's
     environment makes that trial's first attempt kill its own process right after its fit."""
