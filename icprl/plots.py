@@ -23,6 +23,15 @@ LABELS = {
 }
 
 
+def _save(fig: Any, title: str, path: Path) -> Path:
+    """Title, lay out, write and close a figure (every figure here ends this way)."""
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def returns_by_quality(
     path: Path,
     title: str,
@@ -42,11 +51,7 @@ def returns_by_quality(
         _bars(ax, q, algos, results, behavior[q], optimum, lines, optimum_label)
     axes[0].set_ylabel("return (mean, 95% CI)")
     axes[-1].legend(loc="lower right", fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, title, path)
 
 
 def _bars(
@@ -94,11 +99,7 @@ def quality_grid(path: Path, title: str, qualities: Sequence[str], panels: Seque
             _bars(ax, q, panel.algos, panel.results, panel.behavior[q], panel.optimum, None, panel.optimum_label)
         row[0].set_ylabel(f"{panel.title}\nreturn (mean, 95% CI)")
         row[-1].legend(loc="lower right", fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, title, path)
 
 
 def regret_curves(
@@ -126,11 +127,7 @@ def regret_curves(
         ax.set_xlabel("h (comparisons in context)")
     axes[0].set_ylabel("weak regret (mean, 95% CI)")
     axes[-1].legend(fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, title, path)
 
 
 def reward_estimates(path: Path, title: str, per_seed: dict[int, dict[str, float]]) -> Path:
@@ -151,8 +148,4 @@ def reward_estimates(path: Path, title: str, per_seed: dict[int, dict[str, float
     ax2.set_xticks(list(x), [f"seed {s}" for s in seeds])
     ax2.set_ylim(0, 1)
     ax2.legend(fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, title, path)
