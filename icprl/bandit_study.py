@@ -377,3 +377,12 @@ def _log(
         tr.finish(parent, "FAILED")
         raise
     return parent
+
+
+def describe(cfg: ExperimentConfig, result: BanditResult) -> str:
+    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
+    table = "weak regret at h (mean ± 95% CI over problems x seeds)\n" + format_table(result.curves)
+    return (
+        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
+        f"(dataset {result.dataset})\n{table}"
+    )

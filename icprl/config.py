@@ -242,6 +242,40 @@ class TPRLConfig:
 
 
 @dataclass(frozen=True)
+class MWTPRLConfig:
+    """The Meta-World reach T-PRL study (section 7, appendices F, H, J): pairs of rollouts of each
+    task's 50 %-return SAC checkpoint, labelled by Bradley-Terry on their true returns; ICRG and DP²T.
+    Tasks, split, experts, horizon and what the policies see are ``metaworld``'s (the experts are
+    shared with the I-PRL study)."""
+
+    pair_fraction: float = 0.5
+    """Pretraining pairs: both trajectories from this checkpoint (appendix F); one of
+    ``metaworld.checkpoint_fractions``."""
+    pairs_per_task: int = 5000
+    eval_pairs_per_task: int = 3
+    """Deployment pairs per held-out task and quality (``metaworld.quality_fractions``' checkpoints)."""
+    bt_temperature: float = 1.0
+    """P(tau1 > tau2) = sigmoid((R(tau1) - R(tau2)) / temperature) on true returns (eq. 4)."""
+    discount: float = 0.95
+    """gamma of DIT's in-trajectory returns-to-go (eq. 12)."""
+    eta: float = 1.0
+    """DIT's temperature: weights exp(A / eta) (eq. 14)."""
+    weight_clip: float = 20.0
+    """DIT weights are normalised to mean 1 over each batch, then clipped at this value."""
+    queries_per_context: int = 16
+    """DP²T: query states (from another trajectory of the task) with the converged expert's action."""
+    gamma: float = 0.1
+    """Fixed variance of the Gaussian policies N(a; T(s, D), gamma I) (DP²T's and DIT's likelihoods)."""
+    reward_scale: float = 1.0
+    """Estimated rewards enter the DIT policy's context tokens multiplied by this."""
+    algos: tuple[str, ...] = ("dp2t", "icrg")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Every transformer of the study (reward estimator, Q, V, policies); appendix G: 8 x 256 x 8."""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1000, patience=4))
+    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings."""
+
+
+@dataclass(frozen=True)
 class TrackingConfig:
     tracking_uri: str = "sqlite:///mlflow.db"
     """MLflow store or server; the default is MLflow's local SQLite store in the working directory."""
@@ -262,6 +296,7 @@ class ExperimentConfig:
     bandit: BanditConfig = field(default_factory=BanditConfig)
     metaworld: MetaWorldConfig = field(default_factory=MetaWorldConfig)
     tprl: TPRLConfig = field(default_factory=TPRLConfig)
+    metaworld_tprl: MWTPRLConfig = field(default_factory=MWTPRLConfig)
     algos: tuple[str, ...] = ALGOS
     seeds: tuple[int, ...] = (0, 1, 2)
     """Pretraining seeds; results are reported over tasks and these seeds."""
@@ -306,6 +341,13 @@ def preset(name: str) -> ExperimentConfig:
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
                 train=TrainConfig(batch_size=8, max_steps=20, eval_every=10, patience=2),
             ),
+            metaworld_tprl=MWTPRLConfig(
+                pairs_per_task=4,
+                eval_pairs_per_task=1,
+                queries_per_context=4,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2),
+            ),
             seeds=(0,),
         )
     if name == "laptop":
@@ -332,6 +374,10 @@ def preset(name: str) -> ExperimentConfig:
             tprl=TPRLConfig(
                 pairs_per_task=100,
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1500, eval_every=100, patience=4),
+            ),
+            metaworld_tprl=MWTPRLConfig(
+                pairs_per_task=100,
+                train=TrainConfig(lr=1e-3, batch_size=16, max_steps=600, eval_every=100, patience=3),
             ),
         )
     if name == "paper":
@@ -363,6 +409,12 @@ def preset(name: str) -> ExperimentConfig:
             tprl=TPRLConfig(
                 model=ModelConfig(n_layer=4, n_head=4, n_embd=32),
                 train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10),
+            ),
+            metaworld_tprl=MWTPRLConfig(
+                eval_pairs_per_task=10,
+                queries_per_context=150,
+                model=ModelConfig(n_layer=8, n_head=8, n_embd=256),
+                train=TrainConfig(batch_size=32, lr=3e-4, max_steps=100_000, eval_every=1000, patience=10),
             ),
             seeds=(0, 1, 2, 3, 4),
         )
@@ -414,20 +466,9 @@ def config_hash(*parts: Any) -> str:
 
 
 _CONFIG_CLASSES: dict[str, type] = {
-    c.__name__: c
-    for c in (
-        EnvConfig,
-        DataConfig,
-        ModelConfig,
-        TrainConfig,
-        EvalConfig,
-        TrackingConfig,
-        BanditConfig,
-        SACConfig,
-        MetaWorldConfig,
-        TPRLConfig,
-    )
+    name: c for name, c in list(globals().items()) if isinstance(c, type) and dataclasses.is_dataclass(c)
 }
+"""Every config dataclass of this module by name (how :func:`from_dict` finds nested types)."""
 
 
 def override(cfg: ExperimentConfig, changes: dict[str, Any]) -> ExperimentConfig:

@@ -225,17 +225,27 @@ def deploy_offline(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return and success ``(N,)`` of one episode per context on its task, acting with the mean action
     of T(a | s, D) (deterministic; reach-v3 is deterministic given its task)."""
+    tokens = lambda ids: tokens_of(policy, MWBatch(*(x[ids] for x in contexts)))  # noqa: E731
+    return deploy_tokens(policy, tokens, len(contexts), tasks, m, chunk)
+
+
+@torch.no_grad()
+def deploy_tokens(
+    policy: nn.Module, tokens: Callable[[list[int]], torch.Tensor], n: int, tasks: np.ndarray, m: MetaWorldConfig,
+    chunk: int = 32,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The deployment loop of any policy with ``encode_context`` / ``mean_cached``: context ``i``'s
+    tokens come from ``tokens([i, ...])``; one episode each on ``tasks[i]``."""
     policy.eval()
-    returns, success = np.zeros(len(contexts)), np.zeros(len(contexts))
-    for lo in range(0, len(contexts), chunk):
-        ids = list(range(lo, min(lo + chunk, len(contexts))))
-        b = MWBatch(*(x[ids] for x in contexts))
-        cache = policy.encode_context(tokens_of(policy, b))
+    returns, success = np.zeros(n), np.zeros(n)
+    for lo in range(0, n, chunk):
+        ids = list(range(lo, min(lo + chunk, n)))
+        cache = policy.encode_context(tokens(ids))  # type: ignore[operator]
         envs = [mw.make_env(m.env_name, tasks[i], m.horizon) for i in ids]
         obs = np.stack([e.reset(seed=0)[0] for e in envs]).astype(np.float32)
-        ro = mwdata.Rollout(len(ids), m.horizon, obs.shape[1], policy.act_dim)
+        ro = mwdata.Rollout(len(ids), m.horizon, obs.shape[1], envs[0].action_space.shape[0])
         for t in range(m.horizon):
-            act = policy.mean_cached(cache, torch.from_numpy(obs)[:, None, :])[:, 0].numpy()
+            act = policy.mean_cached(cache, torch.from_numpy(obs)[:, None, :])[:, 0].numpy()  # type: ignore[operator]
             obs = mwdata._step(envs, act, ro, t)
         returns[ids], success[ids] = ro.reward.sum(1), ro.success
         for e in envs:
@@ -413,10 +423,12 @@ def references(
     return out
 
 
-def summarise(cfg, evals, meta, experts, splits) -> list[Row]:
+def summarise(cfg, evals, meta, experts, splits, algos: tuple[str, ...] | None = None) -> list[Row]:
+    """Rows per algorithm (default: ``metaworld.algos``) and quality, then behavior and SAC from
+    scratch. ``meta`` is any per-context record with the fields :func:`references` reads."""
     ref = references(cfg.metaworld, meta, experts, splits)
     rows = []
-    for algo in cfg.metaworld.algos:
+    for algo in algos or cfg.metaworld.algos:
         for q in QUALITIES:
             rets, succs = [], []
             for seed in cfg.seeds:
@@ -447,22 +459,32 @@ def summarise(cfg, evals, meta, experts, splits) -> list[Row]:
     return rows
 
 
-def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, seconds: float, extra_tags) -> str:
+def _log(
+    cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, seconds: float, extra_tags, *,
+    study: str = STUDY, setting: str = SETTING, algos: tuple[str, ...] | None = None,
+    load_ckpt: Callable[[Path], dict[str, Any]] | None = None, eval_extra: dict[tuple[str, int], dict] | None = None,
+    parent_metrics: dict[str, float] | None = None, figures: tuple[Path, ...] = (),
+) -> str:  # fmt: skip
+    """The study's MLflow runs (parent, experts, train, eval, summary) and artifacts. The T-PRL study
+    passes its own ``study``/``setting``/``algos``, checkpoint loader, per-fit extra eval metrics
+    (the reward estimator's), parent metrics and figures."""
     from icprl import train
 
     m = cfg.metaworld
+    algos = algos or m.algos
+    load_ckpt = load_ckpt or (lambda ck: train.load_policy(ck)[1])
     tr = Tracker(cfg.tracking, cfg.tracking.experiment)
     params = flatten(cfg)
     base = {
-        "study": STUDY,
+        "study": study,
         "env": ENV,
-        "setting": SETTING,
+        "setting": setting,
         "preset": cfg.preset,
         "dataset_hash": manifest["hash"],
         **extra_tags,
     }
     parent = tr.start(
-        f"{ENV}-{SETTING}-{cfg.preset}", {**base, "kind": "study"}, params, extra_tags.get("sweep_run_id")
+        f"{ENV}-{setting}-{cfg.preset}", {**base, "kind": "study"}, params, extra_tags.get("sweep_run_id")
     )
     out = Path(tempfile.mkdtemp(prefix="icprl-mw-"))
     try:
@@ -487,7 +509,7 @@ def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, second
                 },
             )
             tr.finish(rid)
-        train_ids = tr.train_runs(parent, base, params, checkpoints, lambda ck: train.load_policy(ck)[1])
+        train_ids = tr.train_runs(parent, base, params, checkpoints, load_ckpt)
         for (algo, seed), e in evals.items():
             for q in QUALITIES:
                 sel = e["quality"] == q
@@ -505,6 +527,7 @@ def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, second
                         "success_rate_ci95": suc.ci95,
                         "n_tasks": ret.n,
                         "deploy_episodes_per_s": e["episodes"] / e["seconds"],
+                        **(eval_extra or {}).get((algo, seed), {}),
                     },
                 )
                 tr.finish(rid)
@@ -542,7 +565,7 @@ def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, second
             )  # fmt: skip
             for r in rows:
                 w.writerow(
-                    [ENV, SETTING, r.algo, r.quality, r.return_.mean, r.return_.ci95, r.success.mean, r.success.ci95,
+                    [ENV, setting, r.algo, r.quality, r.return_.mean, r.return_.ci95, r.success.mean, r.success.ci95,
                      r.return_.n, r.behavior_return, r.behavior_success, r.context_return, r.expert_return,
                      r.sac_scratch_return]
                 )  # fmt: skip
@@ -550,9 +573,9 @@ def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, second
         first = rows[0]
         plots.returns_by_quality(
             out / "returns_by_quality.png",
-            f"Meta-World {m.env_name} I-PRL ({cfg.preset})",
+            f"Meta-World {m.env_name} {setting.upper().replace('PRL', '-PRL')} ({cfg.preset})",
             QUALITIES,
-            m.algos,
+            algos,
             results,
             {q: results[("behavior", q)].mean for q in QUALITIES},
             first.expert_return,
@@ -561,6 +584,10 @@ def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, second
         )
         for name in ("results.md", "results.csv", "returns_by_quality.png"):
             tr.artifact(parent, out / name)
+        for fig in figures:
+            tr.artifact(parent, fig)
+        if parent_metrics:
+            tr.metrics(parent, parent_metrics)
         tr.metrics(parent, {f"return_mean.{r.algo}.{r.quality}": r.return_.mean for r in rows if r.quality != "-"})
         tr.metrics(parent, {"study_seconds": seconds})
         tr.finish(parent)
@@ -568,3 +595,17 @@ def _log(cfg, rows, checkpoints, evals, experts, manifest, dataset: Path, second
         tr.finish(parent, "FAILED")
         raise
     return parent
+
+
+def describe(cfg: ExperimentConfig, result: MWResult) -> str:
+    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
+    table = (
+        "return and success rate over held-out tasks x seeds (mean ± 95% CI)\n"
+        + format_table(result.rows)
+        + "\n\nSAC experts\n"
+        + format_experts(result.experts, io.read_manifest(result.dataset)["splits"])
+    )
+    return (
+        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
+        f"(dataset {result.dataset})\n{table}"
+    )

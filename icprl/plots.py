@@ -149,3 +149,27 @@ def reward_estimates(path: Path, title: str, per_seed: dict[int, dict[str, float
     ax2.set_ylim(0, 1)
     ax2.legend(fontsize=8)
     return _save(fig, title, path)
+
+
+def reward_scatter(
+    path: Path, title: str, points: dict[int, dict[str, Any]], per_seed: dict[int, dict[str, float]]
+) -> Path:
+    """Dense rewards (Meta-World): the reward estimator's output (centred per trajectory: eq. 10 fixes
+    rewards up to a constant) against the true reward on held-out behavior trajectories, per seed,
+    beside its preference accuracy and reward correlation."""
+    import numpy as np
+
+    seeds = sorted(per_seed)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for s in seeds:
+        ax1.scatter(points[s]["true"], points[s]["estimated"], s=3, alpha=0.4, label=f"seed {s}")
+    ax1.set_xlabel("true reward")
+    ax1.set_ylabel("estimated reward (centred)")
+    ax1.legend(fontsize=8, markerscale=4)
+    x = np.arange(len(seeds))
+    ax2.bar(x - 0.2, [per_seed[s]["pref_accuracy"] for s in seeds], 0.4, label="preference accuracy")
+    ax2.bar(x + 0.2, [per_seed[s]["reward_pearson"] for s in seeds], 0.4, label="reward Pearson r")
+    ax2.set_xticks(list(x), [f"seed {s}" for s in seeds])
+    ax2.set_ylim(min(0.0, float(np.nanmin([0.0] + [per_seed[s]["reward_pearson"] for s in seeds]))), 1)
+    ax2.legend(fontsize=8)
+    return _save(fig, title, path)

@@ -7,15 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from icprl import studies
 from icprl.config import ExperimentConfig, override
-
-ALGO_FIELD = {
-    "darkroom_iprl": "algos",
-    "darkroom_tprl": "tprl.algos",
-    "dueling_bandit": "bandit.algos",
-    "metaworld_iprl": "metaworld.algos",
-}
-"""Where each study keeps its list of algorithms (the files' ``algo`` axis)."""
 
 
 def load(path: str | Path) -> dict[str, Any]:
@@ -27,8 +20,8 @@ def load(path: str | Path) -> dict[str, Any]:
     for key in ("study", "axes"):
         if key not in space:
             raise ValueError(f"{file}: missing field {key!r}")
-    if space["study"] not in ALGO_FIELD:
-        raise ValueError(f"{file}: field 'study' is {space['study']!r}, expected one of {sorted(ALGO_FIELD)}")
+    if space["study"] not in studies.REGISTRY:
+        raise ValueError(f"{file}: field 'study' is {space['study']!r}, expected one of {sorted(studies.NAMES)}")
     return space
 
 
@@ -55,7 +48,7 @@ def variants(
     for combo in itertools.product(*(grid[k] for k in keys)):
         changes: dict[str, Any] = dict(zip(keys, combo, strict=True))
         if algos:
-            changes[ALGO_FIELD[study]] = list(algos)
+            changes[studies.get(study).algo_field] = list(algos)
         try:
             variant = override(cfg, changes)
         except ValueError as e:

@@ -349,3 +349,12 @@ def _log(
         tr.finish(parent, "FAILED")
         raise
     return parent
+
+
+def describe(cfg: ExperimentConfig, result: StudyResult) -> str:
+    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
+    table = format_table(result.rows)
+    return (
+        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
+        f"(dataset {result.dataset})\n{table}"
+    )

@@ -18,19 +18,14 @@ from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from icprl import plots
+from icprl import plots, studies
 from icprl.config import QUALITIES, TrackingConfig
 from icprl.stats import Summary
 from icprl.tracking import Tracker
 
-IPRL_STUDIES = ("darkroom_iprl", "metaworld_iprl")
-TPRL_STUDIES = ("darkroom_tprl",)
-TITLES = {
-    "darkroom_iprl": "DarkRoom I-PRL",
-    "darkroom_tprl": "DarkRoom T-PRL",
-    "metaworld_iprl": "Meta-World reach I-PRL",
-    "dueling_bandit": "dueling bandits",
-}
+IPRL_STUDIES = tuple(n for n, s in studies.REGISTRY.items() if s.setting == "iprl" and s.env != "dueling_bandit")
+TPRL_STUDIES = tuple(n for n, s in studies.REGISTRY.items() if s.setting == "tprl")
+TITLES = {n: s.title for n, s in studies.REGISTRY.items()}
 
 
 @dataclass(frozen=True)
@@ -57,7 +52,10 @@ FIELDS = tuple(f.name for f in fields(SweepRow))
 
 def rows_of(study: str, variant: str, result: Any) -> list[SweepRow]:
     """The table lines of one study's result (the object its ``run`` returns)."""
-    if study in ("darkroom_iprl", "darkroom_tprl"):
+    info = studies.get(study)
+    env, setting = info.env, info.setting
+    out: list[SweepRow] = []
+    if env == "darkroom":
         out = [
             SweepRow(
                 study,
@@ -75,27 +73,21 @@ def rows_of(study: str, variant: str, result: Any) -> list[SweepRow]:
             )  # fmt: skip
             for r in result.rows
         ]
-        # T-PRL: the reward estimator's figures on held-out pairs (over seeds), quality "all"
-        for metric, s in getattr(result, "reward_metrics", {}).items():
-            out.append(SweepRow(study, variant, "darkroom", "tprl", "icrg", "all", metric, *s, math.nan, 1.0))
-        return out
-    if study == "metaworld_iprl":
-        out = []
+    elif env == "metaworld":
         for r in result.rows:
             for metric, s, beh, opt in (
                 ("return", r.return_, r.behavior_return, r.expert_return),
                 ("success", r.success, r.behavior_success, 1.0),
             ):
-                out.append(SweepRow(study, variant, "metaworld", "iprl", r.algo, r.quality, metric, *s, beh, opt))
-        return out
-    if study == "dueling_bandit":
+                out.append(SweepRow(study, variant, env, setting, r.algo, r.quality, metric, *s, beh, opt))
+    elif env == "dueling_bandit":
         behavior = {c.kind: float(c.mean[-1]) for c in result.curves if c.algo == "behavior"}
-        return [
+        out = [
             SweepRow(
                 study,
                 variant,
-                "dueling_bandit",
-                "iprl",
+                env,
+                setting,
                 c.algo,
                 c.kind,
                 f"weak_regret@h{len(c.mean)}",
@@ -108,7 +100,10 @@ def rows_of(study: str, variant: str, result: Any) -> list[SweepRow]:
             for c in result.curves
             if c.algo != "behavior"
         ]
-    raise ValueError(f"unknown study {study!r}")
+    # T-PRL: the reward estimator's figures on held-out pairs (over seeds), quality "all"
+    for metric, s in getattr(result, "reward_metrics", {}).items():
+        out.append(SweepRow(study, variant, env, setting, "icrg", "all", metric, *s, math.nan, 1.0))
+    return out
 
 
 def format_markdown(rows: Sequence[SweepRow]) -> str:
@@ -169,13 +164,13 @@ def figures(rows: Sequence[SweepRow], bandit_curves: Mapping[str, Any], out: Pat
     for r in returns:
         by_study.setdefault(r.study, []).append(r)
     first = {s: rs[0].variant for s, rs in by_study.items()}
-    for name, studies, title in (
+    for name, names, title in (
         ("fig2_iprl.png", IPRL_STUDIES, "I-PRL: return by context quality"),
         ("fig3_tprl.png", TPRL_STUDIES, "T-PRL: return by context quality"),
     ):
         panels = [
             _panel([r for r in by_study[s] if r.variant == first[s]], TITLES[s], lambda r: r.algo)
-            for s in studies
+            for s in names
             if s in by_study
         ]
         if panels:

@@ -19,6 +19,7 @@ ICPO's leave-one-out mask did in I-PRL), which says nothing about rewards. Deplo
 
 from __future__ import annotations
 
+import copy
 import tempfile
 import time
 from collections.abc import Callable, Generator
@@ -38,7 +39,7 @@ from icprl.data.loader import ContextBatch, select_rows, to_device
 from icprl.envs import darkroom as dr
 from icprl.models import transformer as tfm
 from icprl.models.policy import DiscretePolicy, PolicySpec
-from icprl.models.tprl import PairPolicy, RewardEstimator, ValueNet
+from icprl.models.tprl import Codec, GridCodec, PairPolicy, RewardEstimator, ValueNet
 from icprl.objectives import icrg
 from icprl.objectives.dpt import dpt_loss
 from icprl.stats import Summary, mean_ci95
@@ -260,10 +261,10 @@ def value_data(b: PairBatch, partner: np.ndarray, rhat: dict[int, torch.Tensor],
 
 
 class QV(nn.Module):
-    def __init__(self, size: int, n_actions: int, horizon: int, cfg):
+    def __init__(self, codec: Codec, horizon: int, cfg):
         super().__init__()
-        self.q = ValueNet(size, n_actions, horizon, cfg, with_action=True)
-        self.v = ValueNet(size, n_actions, horizon, cfg, with_action=False)
+        self.q = ValueNet(codec, horizon, cfg, with_action=True)
+        self.v = ValueNet(codec, horizon, cfg, with_action=False)
 
     def forward(self, d: ValueData) -> tuple[torch.Tensor, torch.Tensor]:
         tokens = self.q.context_tokens(d.c_obs, d.c_action, d.c_next, d.c_reward)
@@ -280,29 +281,57 @@ def advantages(qv: QV, d: ValueData, chunk: int = 256) -> torch.Tensor:
     return torch.cat(out)
 
 
-def dit_policy(cfg: ExperimentConfig) -> DiscretePolicy:
-    spec = PolicySpec("dpt", cfg.env.size, dr.N_ACTIONS, cfg.env.horizon)
-    return DiscretePolicy(spec, cfg.tprl.model)
+@dataclass(frozen=True)
+class Domain:
+    """What ICRG and DP²T need to know of an environment (DarkRoom here, Meta-World in
+    :mod:`icprl.mw_tprl_study`); everything else about the T-PRL pipeline is shared."""
+
+    study: str
+    horizon: int
+    t: Any
+    """The study's T-PRL settings (``model``, ``train``, ``discount``, ``eta``, ``weight_clip``)."""
+    load: Callable[[Path, str], tuple[PairBatch, Any]]
+    codec: Callable[[PairBatch | None], Codec]
+    """A step codec; given the training pairs it fits its normalisation (no-op for grids)."""
+    dit_policy: Callable[[PairBatch | None], nn.Module]
+    """DIT's policy over reward-labelled trajectories (DPT-style context tokens)."""
+    dit_loss: Callable[[nn.Module, nn.Module, ValueData, torch.Tensor], torch.Tensor]
+    """Eq. 14: ``(policy, core, data, weights)`` -> weighted negative log-likelihood."""
+    dp2t_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    """DP²T: ``(policy output at the queries, optimal actions)`` -> negative log-likelihood."""
+    spec: dict[str, Any]
+    """Saved in checkpoints (dimensions needed to rebuild the models)."""
 
 
-def dit_loss(policy: nn.Module, core: DiscretePolicy, d: ValueData, eta: float, clip: float) -> torch.Tensor:
-    ctx = ContextBatch(d.c_obs, d.c_next, d.t_obs, d.t_action, action=d.c_action, reward=d.c_reward)
-    tokens = core.context_tokens(ctx)
-    logits = policy(tokens, d.t_obs, tfm.full_visible(d.t_obs.shape[1], tokens.shape[1], tokens.device))
-    return icrg.weighted_nll(logits, d.t_action, icrg.dit_weights(d.t_adv, eta, clip))
+def darkroom_domain(cfg: ExperimentConfig) -> Domain:
+    t = cfg.tprl
+    size, horizon = cfg.env.size, cfg.env.horizon
+
+    def policy(_: PairBatch | None) -> nn.Module:
+        return DiscretePolicy(PolicySpec("dpt", size, dr.N_ACTIONS, horizon), t.model)
+
+    def loss(policy: nn.Module, core: nn.Module, d: ValueData, w: torch.Tensor) -> torch.Tensor:
+        ctx = ContextBatch(d.c_obs, d.c_next, d.t_obs, d.t_action, action=d.c_action, reward=d.c_reward)
+        tokens = core.context_tokens(ctx)
+        logits = policy(tokens, d.t_obs, tfm.full_visible(d.t_obs.shape[1], tokens.shape[1], tokens.device))
+        return icrg.weighted_nll(logits, d.t_action, w)
+
+    return Domain(
+        STUDY, horizon, t, load, lambda _: GridCodec(size, dr.N_ACTIONS), policy, loss, dpt_loss, {"size": size}
+    )
 
 
 def train_icrg(
-    cfg: ExperimentConfig, seed: int, dataset: Path, device: torch.device, report: Callable, rank: int = 0
+    dom: Domain, cfg: ExperimentConfig, seed: int, dataset: Path, device: torch.device, report: Callable, rank: int = 0
 ) -> dict[str, Any]:
     """The three ICRG stages; one checkpoint with the reward estimator, Q/V and the DIT policy."""
     from icprl import train
 
     t0 = time.perf_counter()
-    t = cfg.tprl
-    size, horizon = cfg.env.size, cfg.env.horizon
-    tr_b, tr_m = load(dataset, "train")
-    va_b, va_m = load(dataset, "val")
+    t = dom.t
+    tr_b, tr_m = dom.load(dataset, "train")
+    va_b, va_m = dom.load(dataset, "val")
+    codec = dom.codec(tr_b)
     tr_b, va_b = to_device(tr_b, device), to_device(va_b, device)
     torch.manual_seed(seed)
 
@@ -312,7 +341,7 @@ def train_icrg(
 
         return rep
 
-    reward = RewardEstimator(size, dr.N_ACTIONS, horizon, t.model).to(device)
+    reward = RewardEstimator(codec, dom.horizon, t.model).to(device)
     r_state, r_sum, r_hist = train.fit_module(
         reward, lambda m, d, _: reward_loss(m, reward, d), reward_data(tr_b, tr_m.partner),
         reward_data(va_b, va_m.partner), t.train, seed, device, staged("reward"), rank,
@@ -322,7 +351,7 @@ def train_icrg(
         ctx = select_rows(b, torch.as_tensor(m.partner))
         rhat = {k: estimate_rewards(reward, ctx, b.traj(k)) for k in (1, 2)}
         labelled[name] = value_data(b, m.partner, rhat, t.discount)
-    qv = QV(size, dr.N_ACTIONS, horizon, t.model).to(device)
+    qv = QV(copy.deepcopy(codec), dom.horizon, t.model).to(device)
 
     def qv_loss(model: nn.Module, d: ValueData, _: bool) -> torch.Tensor:
         return icrg.value_loss(*model(d), d.t_return)
@@ -333,17 +362,21 @@ def train_icrg(
     for name in labelled:
         d = labelled[name]
         labelled[name] = ValueData(*d[:-1], advantages(qv, d))  # (NamedTuple._replace trips on our __len__)
-    policy = dit_policy(cfg).to(device)
+    policy = dom.dit_policy(tr_b).to(device)
+
+    def pol_loss(m: nn.Module, d: ValueData, _: bool) -> torch.Tensor:
+        return dom.dit_loss(m, policy, d, icrg.dit_weights(d.t_adv, t.eta, t.weight_clip))
+
     p_state, p_sum, p_hist = train.fit_module(
-        policy, lambda m, d, _: dit_loss(m, policy, d, t.eta, t.weight_clip), labelled["train"], labelled["val"],
-        t.train, seed + 2, device, staged("policy"), rank,
-    )  # fmt: skip
+        policy, pol_loss, labelled["train"], labelled["val"], t.train, seed + 2, device, staged("policy"), rank
+    )
     adv = labelled["train"].t_adv
     return {
-        "study": STUDY,
+        "study": dom.study,
         "algo": "icrg",
         "seed": seed,
         "config": to_dict(cfg),
+        "spec": dom.spec,
         "state_dict": {"reward": r_state, "qv": v_state, "policy": p_state},
         "stages": {"reward": r_sum, "values": v_sum, "policy": p_sum},
         "advantage_train": {"mean": float(adv.mean()), "std": float(adv.std()), "max": float(adv.max())},
@@ -357,12 +390,16 @@ def train_icrg(
 
 # ------------------------------------------------------------------------------------------ DP²T
 class DeployablePair(nn.Module):
-    """PairPolicy behind the interface :func:`icprl.deploy.deploy_offline` expects."""
+    """PairPolicy behind the interface the deployment loops expect (a context's tokens, then cached
+    queries)."""
 
     def __init__(self, core: PairPolicy):
         super().__init__()
         self.core = core
-        self.spec = PolicySpec("iprl", core.size, core.n_actions, core.horizon)
+        if core.codec.discrete:
+            assert isinstance(core.codec, GridCodec)
+            self.spec = PolicySpec("iprl", core.codec.size, core.codec.n_actions, core.horizon)
+        self.act_dim = core.codec.action_dim
 
     def context_tokens(self, c: PairBatch) -> torch.Tensor:
         return self.core.context_tokens(
@@ -380,40 +417,46 @@ class DeployablePair(nn.Module):
     def logits_cached(self, cache, query_obs):
         return self.core.logits_cached(cache, query_obs)
 
+    mean_cached = logits_cached
 
-def dp2t_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device):
+
+def dp2t_problem(dom: Domain, algo: str, dataset: Path, device: torch.device):
     from icprl.train import Problem
 
     if algo != "dp2t":
         raise ValueError(f"T-PRL trains dp2t or icrg, not {algo!r}")
-    core = DeployablePair(PairPolicy(cfg.env.size, dr.N_ACTIONS, cfg.env.horizon, cfg.tprl.model)).to(device)
+    data = {s: dom.load(dataset, s)[0] for s in ("train", "val")}
+    core = DeployablePair(PairPolicy(dom.codec(data["train"]), dom.horizon, dom.t.model)).to(device)
 
     def loss(policy: nn.Module, c: PairBatch, _: bool) -> torch.Tensor:
-        return dpt_loss(policy(core.context_tokens(c), c.query_obs), c.query_action)
+        return dom.dp2t_loss(policy(core.context_tokens(c), c.query_obs), c.query_action)
 
-    data = {s: to_device(load(dataset, s)[0], device) for s in ("train", "val")}
-    spec = {"algo": "dp2t"}
-    return Problem(STUDY, core, spec, data["train"], data["val"], loss, cfg.tprl.train)
+    data = {s: to_device(b, device) for s, b in data.items()}
+    return Problem(dom.study, core, {"algo": "dp2t", **dom.spec}, data["train"], data["val"], loss, dom.t.train)
 
 
-def load_checkpoint_models(ckpt: dict[str, Any]) -> dict[str, nn.Module]:
-    from icprl.config import ExperimentConfig, from_dict
-
-    cfg = from_dict(ExperimentConfig, ckpt["config"])
-    size, horizon, model = cfg.env.size, cfg.env.horizon, cfg.tprl.model
+def load_models(dom: Domain, ckpt: dict[str, Any]) -> dict[str, nn.Module]:
+    """The deployable models of a T-PRL checkpoint (DP²T: ``policy``; ICRG: ``reward`` and ``policy``);
+    normalisation buffers come back with the state dicts."""
     if ckpt["algo"] == "dp2t":
-        pol = DeployablePair(PairPolicy(size, dr.N_ACTIONS, horizon, model))
+        pol = DeployablePair(PairPolicy(dom.codec(None), dom.horizon, dom.t.model))
         pol.load_state_dict(ckpt["state_dict"])
         return {"policy": pol.eval()}
-    reward = RewardEstimator(size, dr.N_ACTIONS, horizon, model)
+    reward = RewardEstimator(dom.codec(None), dom.horizon, dom.t.model)
     reward.load_state_dict(ckpt["state_dict"]["reward"])
-    policy = dit_policy(cfg)
+    policy = dom.dit_policy(None)
     policy.load_state_dict(ckpt["state_dict"]["policy"])
     return {"reward": reward.eval(), "policy": policy.eval()}
 
 
+def load_checkpoint_models(ckpt: dict[str, Any]) -> dict[str, nn.Module]:
+    from icprl.config import from_dict
+
+    return load_models(darkroom_domain(from_dict(ExperimentConfig, ckpt["config"])), ckpt)
+
+
 # ------------------------------------------------------------------------------------- evaluation
-def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Meta) -> dict[str, float]:
+def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Any) -> dict[str, float]:
     """R_psi conditioned on each held-out pair, scoring every *other* pair of the same task:
     ``pref_accuracy`` over pairs with unequal true returns (ties carry no preference), and with
     ties counted (``pref_accuracy_all``, ties scored against their BT label); ``reward_pearson``
@@ -438,17 +481,20 @@ def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Meta) -> dict[s
             correct_all += int((pred == tgt.label.long()).sum())
             n_all += len(others)
     rhat = estimate_rewards(reward, b, b.traj(3))
-    centred = (rhat - rhat.mean(1, keepdim=True)).flatten().numpy()
-    true = b.reward_3.flatten().numpy()
+    centred = (rhat - rhat.mean(1, keepdim=True)).flatten().cpu().numpy()
+    true = b.reward_3.flatten().cpu().numpy()
     pearson = float(np.corrcoef(centred, true)[0, 1]) if true.std() > 0 and centred.std() > 0 else float("nan")
-    return {
+    out = {
         "pref_accuracy": correct / max(n, 1),
         "pref_accuracy_all": correct_all / max(n_all, 1),
         "pref_pairs": float(n),
         "reward_pearson": pearson,
-        "reward_hat_goal": float(rhat[b.reward_3 > 0].mean()) if (b.reward_3 > 0).any() else float("nan"),
-        "reward_hat_other": float(rhat[b.reward_3 == 0].mean()),
     }
+    if bool(((b.reward_3 == 0) | (b.reward_3 == 1)).all()):  # sparse goal rewards (DarkRoom)
+        on_goal = b.reward_3 > 0
+        out["reward_hat_goal"] = float(rhat[on_goal].mean()) if on_goal.any() else float("nan")
+        out["reward_hat_other"] = float(rhat[~on_goal].mean())
+    return out
 
 
 def evaluate_checkpoint(checkpoint: Path, dataset: Path, cfg: ExperimentConfig, seed: int) -> dict[str, Any]:
@@ -564,3 +610,13 @@ def steps(
 
 def format_reward_metrics(metrics: dict[str, Summary]) -> str:
     return "\n".join(f"{k}: {v.mean:.3f} ± {v.ci95:.3f} (over {v.n} seeds)" for k, v in metrics.items())
+
+
+def describe(cfg: ExperimentConfig, result: TPRLResult) -> str:
+    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
+    table = study.format_table(result.rows)
+    table += "\n\nreward estimator on held-out tasks\n" + format_reward_metrics(result.reward_metrics)
+    return (
+        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
+        f"(dataset {result.dataset})\n{table}"
+    )

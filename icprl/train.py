@@ -134,13 +134,32 @@ PROBLEMS: dict[str, Callable[[ExperimentConfig, str, Path, torch.device], Proble
     "dueling_bandit": bandit_problem,
     "metaworld_iprl": metaworld_problem,
     "darkroom_tprl": lambda cfg, algo, dataset, device: _tprl_problem(cfg, algo, dataset, device),
+    "metaworld_tprl": lambda cfg, algo, dataset, device: _mw_tprl_problem(cfg, algo, dataset, device),
 }
+TPRL_STUDIES = ("darkroom_tprl", "metaworld_tprl")
 
 
 def _tprl_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
     from icprl import tprl_study
 
-    return tprl_study.dp2t_problem(cfg, algo, dataset, device)
+    return tprl_study.dp2t_problem(tprl_study.darkroom_domain(cfg), algo, dataset, device)
+
+
+def _mw_tprl_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    from icprl import mw_tprl_study, tprl_study
+
+    return tprl_study.dp2t_problem(mw_tprl_study.dataset_domain(cfg, dataset), algo, dataset, device)
+
+
+def tprl_domain(study: str, cfg: ExperimentConfig, dataset: Path):
+    """The T-PRL :class:`~icprl.tprl_study.Domain` of a study."""
+    if study == "darkroom_tprl":
+        from icprl import tprl_study
+
+        return tprl_study.darkroom_domain(cfg)
+    from icprl import mw_tprl_study
+
+    return mw_tprl_study.dataset_domain(cfg, dataset)
 
 
 def evaluate_loss(policy: nn.Module, problem: Problem, data: Any, chunk: int = 256) -> float:
@@ -229,10 +248,10 @@ def train_policy(
     """Pretrain one policy with early stopping on the validation tasks; return the best checkpoint."""
     t0 = time.perf_counter()
     torch.manual_seed(seed)
-    if study == "darkroom_tprl" and algo == "icrg":  # three models in sequence (section 6.2)
+    if study in TPRL_STUDIES and algo == "icrg":  # three models in sequence (section 6.2)
         from icprl import tprl_study
 
-        ckpt = tprl_study.train_icrg(cfg, seed, dataset, device, report, rank)
+        ckpt = tprl_study.train_icrg(tprl_domain(study, cfg, dataset), cfg, seed, dataset, device, report, rank)
         report({k: ckpt[k] for k in ("best_val_loss", "best_step", "steps")}, ckpt)
         return TrainOutcome(ckpt, ckpt["history"])
     if study not in PROBLEMS:

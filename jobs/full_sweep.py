@@ -20,11 +20,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from icprl import bandit_study, distributed, metaworld_study, spaces, study, sweep, tprl_study
-from icprl.config import ExperimentConfig, preset
-from icprl.data import io
+from icprl import distributed, spaces, studies, sweep
+from icprl.config import ExperimentConfig, override, preset
 
-STUDIES = ("darkroom_iprl", "darkroom_tprl", "dueling_bandit", "metaworld_iprl")
+STUDIES = studies.NAMES
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -68,16 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg, storage=args.storage)
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
-    if args.device:
-        cfg = dataclasses.replace(
-            cfg,
-            train=dataclasses.replace(cfg.train, device=args.device),
-            bandit=dataclasses.replace(cfg.bandit, train=dataclasses.replace(cfg.bandit.train, device=args.device)),
-            tprl=dataclasses.replace(cfg.tprl, train=dataclasses.replace(cfg.tprl.train, device=args.device)),
-            metaworld=dataclasses.replace(
-                cfg.metaworld, train=dataclasses.replace(cfg.metaworld.train, device=args.device)
-            ),
-        )
+    if args.device:  # every study's TrainConfig
+        cfg = override(cfg, {f"{s.train_field}.device": args.device for s in studies.REGISTRY.values()})
     chosen = [s.strip() for s in args.studies.split(",") if s.strip()]
     unknown = sorted(set(chosen) - set(STUDIES))
     if unknown:
@@ -120,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, label, variant in plan
         ]
         for (name, label, variant), result in zip(plan, distributed.drive_all(gens), strict=True):
-            print(describe(name, variant, result), flush=True)
+            print(studies.get(name).describe(variant, result), flush=True)
             rows += sweep.rows_of(name, label, result)
             if name == "dueling_bandit":
                 curves[label] = result.curves
@@ -143,41 +134,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-STEPS = {
-    "darkroom_iprl": study.steps,
-    "darkroom_tprl": tprl_study.steps,
-    "dueling_bandit": bandit_study.steps,
-    "metaworld_iprl": metaworld_study.steps,
-}
-
-
 def _announced(name: str, label: str, cfg: ExperimentConfig, resume: bool, tags: dict[str, str]):
     """A study's steps, with a header line when its data stage begins."""
     print(f"=== study {name} (preset {cfg.preset}, variant {label}) ===", flush=True)
-    return (yield from STEPS[name](cfg, lambda m: print(m, flush=True), resume, tags))
-
-
-def describe(name: str, cfg: ExperimentConfig, result) -> str:
-    """One study's results as printable text."""
-    if name in ("darkroom_iprl", "darkroom_tprl"):
-        table = study.format_table(result.rows)
-        if name == "darkroom_tprl":
-            table += "\n\nreward estimator on held-out tasks\n" + tprl_study.format_reward_metrics(
-                result.reward_metrics
-            )
-    elif name == "metaworld_iprl":
-        table = (
-            "return and success rate over held-out tasks x seeds (mean ± 95% CI)\n"
-            + metaworld_study.format_table(result.rows)
-            + "\n\nSAC experts\n"
-            + metaworld_study.format_experts(result.experts, io.read_manifest(result.dataset)["splits"])
-        )
-    else:
-        table = "weak regret at h (mean ± 95% CI over problems x seeds)\n" + bandit_study.format_table(result.curves)
-    return (
-        f"\nResults: {name}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
-        f"(dataset {result.dataset})\n{table}"
-    )
+    return (yield from studies.get(name).steps()(cfg, lambda m: print(m, flush=True), resume, tags))
 
 
 if __name__ == "__main__":

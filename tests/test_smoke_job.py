@@ -36,7 +36,7 @@ def test_full_sweep_smoke(tmp_path):
     assert len(sweeps) == 1
     sweep_id = sweeps[0].info.run_id
     studies = {r.data.tags["study"]: r for r in every if r.data.tags.get("kind") == "study"}
-    assert set(studies) == {"darkroom_iprl", "darkroom_tprl", "dueling_bandit", "metaworld_iprl"}
+    assert set(studies) == {"darkroom_iprl", "darkroom_tprl", "dueling_bandit", "metaworld_iprl", "metaworld_tprl"}
     assert all(r.data.tags["mlflow.parentRunId"] == sweep_id for r in studies.values())
     sweep_files = {f.path for f in client.list_artifacts(sweep_id)} | {
         f.path for f in client.list_artifacts(sweep_id, "figures")
@@ -50,6 +50,8 @@ def test_full_sweep_smoke(tmp_path):
         ("darkroom_tprl", "pref_accuracy"),
         ("dueling_bandit", "weak_regret@h200"),
         ("metaworld_iprl", "success"),
+        ("metaworld_tprl", "success"),
+        ("metaworld_tprl", "pref_accuracy"),
     }
     icpo_high = next(r for r in rows if (r.study, r.algo, r.quality) == ("darkroom_iprl", "icpo", "high"))
     assert icpo_high.n == 20 and icpo_high.optimum > icpo_high.behavior > 0
@@ -126,9 +128,26 @@ def test_full_sweep_smoke(tmp_path):
     assert {"results.md", "results.csv", "returns_by_quality.png"} <= {
         f.path for f in client.list_artifacts(parent.info.run_id)
     }
+
+    # Meta-World T-PRL: ICRG and DP²T deployed in MuJoCo, on the I-PRL study's experts (trained once)
+    assert "| metaworld_tprl | default | metaworld | tprl | icrg | high | return |" in proc.stdout
+    runs = study_runs("metaworld_tprl")
+    parent = studies["metaworld_tprl"]
+    evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
+    assert {(r.data.tags["algo"], r.data.tags["quality"]) for r in evals} == {
+        (a, q) for a in ("dp2t", "icrg") for q in ("low", "medium", "high")
+    }
+    for r in evals:
+        assert r.data.tags["setting"] == "tprl" and r.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        if r.data.tags["algo"] == "icrg":
+            assert 0.0 <= r.data.metrics["pref_accuracy"] <= 1.0 and "reward_pearson" in r.data.metrics
+    assert {"results.md", "returns_by_quality.png", "reward_estimates.png"} <= {
+        f.path for f in client.list_artifacts(parent.info.run_id)
+    }
+    assert parent.data.params["metaworld_tprl.pair_fraction"] == "0.5" and "pref_accuracy_mean" in parent.data.metrics
     experts_dir = tmp_path / "store" / "experts"
     assert len([d for d in experts_dir.iterdir() if (d / "manifest.json").is_file()]) == 4
 
     # one dataset folder per study, complete, with no staging folder left behind
     datasets = list((tmp_path / "store" / "datasets").iterdir())
-    assert len(datasets) == 4 and all((d / "manifest.json").is_file() for d in datasets)
+    assert len(datasets) == 5 and all((d / "manifest.json").is_file() for d in datasets)

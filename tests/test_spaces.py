@@ -34,6 +34,7 @@ def test_every_shipped_space_expands_against_the_config():
         "darkroom_tprl",
         "dueling_bandit",
         "metaworld_iprl",
+        "metaworld_tprl",
     }
     for f in files:
         ((label, default),) = spaces.variants(cfg, f)

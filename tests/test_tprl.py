@@ -16,7 +16,7 @@ from icprl.config import ModelConfig, TrainConfig, preset
 from icprl.data import build
 from icprl.data import tprl as tdata
 from icprl.envs import darkroom as dr
-from icprl.models.tprl import RewardEstimator
+from icprl.models.tprl import GridCodec, RewardEstimator
 from icprl.objectives import icrg
 
 
@@ -78,7 +78,7 @@ def test_reward_estimator_learns_a_two_task_toy():
         rows = np.flatnonzero(task == t)
         partner[rows] = np.roll(rows, -1)
     torch.manual_seed(0)
-    model = RewardEstimator(5, dr.N_ACTIONS, 20, ModelConfig(n_layer=2, n_head=2, n_embd=32))
+    model = RewardEstimator(GridCodec(5, dr.N_ACTIONS), 20, ModelConfig(n_layer=2, n_head=2, n_embd=32))
     data = ts.reward_data(b, partner)
     tc = TrainConfig(lr=2e-3, batch_size=32, max_steps=400, eval_every=400, patience=1)
     train.fit_module(

@@ -110,12 +110,22 @@ def policy_rollout(
     act: Callable[[np.ndarray], np.ndarray], envs: list[Any], horizon: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Returns and successes ``(N,)`` of lock-step episodes of ``act(obs (N, o)) -> (N, d)``."""
+    ro = trajectories(act, envs, horizon)
+    return ro.reward.sum(1), ro.success
+
+
+def trajectories(act: Callable[[np.ndarray], np.ndarray], envs: list[Any], horizon: int) -> Rollout:
+    """Lock-step episodes of ``act(obs (N, o)) -> (N, d)``, every step recorded (``action`` = taken;
+    ``first`` / ``second`` / ``label`` unused)."""
     n = len(envs)
     obs = np.stack([e.reset(seed=0)[0] for e in envs]).astype(np.float32)
     ro = Rollout(n, horizon, obs.shape[1], envs[0].action_space.shape[0])
     for t in range(horizon):
-        obs = _step(envs, act(obs), ro, t)
-    return ro.reward.sum(1), ro.success
+        ro.obs[:, t] = obs
+        ro.action[:, t] = a = act(obs)
+        obs = _step(envs, a, ro, t)
+        ro.next_obs[:, t] = obs
+    return ro
 
 
 def _step(envs: list[Any], actions: np.ndarray, ro: Rollout, t: int) -> np.ndarray:

@@ -47,3 +47,16 @@ def weighted_nll(logits: torch.Tensor, actions: torch.Tensor, weights: torch.Ten
     """Eq. 14 as a loss: ``-mean w * log T(a | s, D)``; logits ``(B, Q, A)``, actions/weights ``(B, Q)``."""
     logp = torch.log_softmax(logits, -1).gather(-1, actions[..., None])[..., 0]
     return -(weights * logp).mean()
+
+
+def weighted_gaussian_nll(
+    mean: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """Eq. 14 for a Gaussian policy N(a; mean, gamma I): ``mean w * ||a - mean||^2 / (2 gamma)`` (the
+    negative log-likelihood up to a constant); mean/actions ``(B, Q, d)``, weights ``(B, Q)``."""
+    if mean.shape != actions.shape or weights.shape != mean.shape[:-1]:
+        raise ValueError(f"shapes disagree: means {tuple(mean.shape)}, actions {tuple(actions.shape)}, "
+                         f"weights {tuple(weights.shape)}")  # fmt: skip
+    if gamma <= 0:
+        raise ValueError(f"gamma must be > 0, got {gamma}")
+    return (weights * (actions - mean).pow(2).sum(-1)).mean() / (2 * gamma)

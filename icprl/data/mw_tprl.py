@@ -1,0 +1,106 @@
+"""Meta-World reach T-PRL contexts (appendix F): pairs of rollouts of one SAC checkpoint, labelled by
+Bradley-Terry on their true returns (eq. 4). Table ``mwtprl``, one row per pair.
+
+Pretraining rows (train / validation tasks): both trajectories from the checkpoint at
+``pair_fraction`` (50 % of the converged return). Held-out rows at quality q: from the checkpoint of
+that quality. Every row also holds a third rollout of the same checkpoint (the *behavior trajectory*
+ICRG labels with its reward estimator at deployment, Algorithm 2; its return is the behavior
+policy's return) and query states from another row's behavior trajectory with the converged
+expert's deterministic action (DP²T). True per-step rewards are stored for the metrics
+(``reward_pearson``, returns) and are never model input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from icprl.behavior.sac_experts import Expert
+from icprl.config import MetaWorldConfig, MWTPRLConfig
+from icprl.data import labels, schema
+from icprl.data.metaworld import trajectories
+from icprl.envs import metaworld_reach as mw
+
+TABLE = "mwtprl"
+TRAJS = ("1", "2", "3")
+"""Trajectory 1 and 2 form the pair; 3 is the behavior trajectory."""
+
+
+def mw_tprl_schema(horizon: int, n_queries: int, obs_dim: int, act_dim: int, task_dim: int = 6) -> pa.Schema:
+    obs_seq = pa.list_(pa.list_(pa.float32(), obs_dim), horizon)
+    act_seq = pa.list_(pa.list_(pa.float32(), act_dim), horizon)
+    fields = [
+        pa.field("split", pa.string()),
+        pa.field("task_id", pa.int32()),
+        pa.field("task", pa.list_(pa.float32(), task_dim)),
+        pa.field("context_idx", pa.int32()),
+        pa.field("quality", pa.string()),
+        pa.field("fraction", pa.float32()),
+        pa.field("label", pa.int8()),
+        pa.field("query_obs", pa.list_(pa.list_(pa.float32(), obs_dim), n_queries)),
+        pa.field("query_action", pa.list_(pa.list_(pa.float32(), act_dim), n_queries)),
+    ]
+    for k in TRAJS:
+        fields += [
+            pa.field(f"obs_{k}", obs_seq),
+            pa.field(f"action_{k}", act_seq),
+            pa.field(f"next_obs_{k}", obs_seq),
+            pa.field(f"reward_{k}", pa.list_(pa.float32(), horizon)),
+            pa.field(f"return_{k}", pa.float32()),
+            pa.field(f"success_{k}", pa.float32()),
+        ]
+    return pa.schema(fields)
+
+
+@dataclass(frozen=True)
+class MWTPRLShard:
+    split: str
+    task_id: int
+    quality: str
+    """``mixed`` for pretraining rows (named as in the I-PRL table), else low / medium / high."""
+    fraction: float
+    """The checkpoint every trajectory of the shard comes from."""
+    n_pairs: int
+    seed: tuple[int, ...]
+
+
+def shard_table(
+    shard: MWTPRLShard, m: MetaWorldConfig, t: MWTPRLConfig, expert_path: str, task: np.ndarray, chunk: int = 32
+) -> pa.Table:
+    """Generate one shard's pairs (pure given the shard's seed and the expert on disk)."""
+    torch.manual_seed(int(np.random.SeedSequence(shard.seed).generate_state(1)[0]))
+    rng = np.random.default_rng(np.random.SeedSequence(shard.seed))
+    expert = Expert.load(expert_path)
+    envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(min(chunk, shard.n_pairs))]
+    obs_dim, act_dim = mw.spaces(m.env_name)
+    parts: list[dict[str, np.ndarray]] = []
+    for lo in range(0, shard.n_pairs, len(envs)):
+        k = min(len(envs), shard.n_pairs - lo)
+        cols: dict[str, np.ndarray] = {}
+        for name in TRAJS:
+            ro = trajectories(lambda o: expert.sample(shard.fraction, o), envs[:k], m.horizon)
+            cols[f"obs_{name}"], cols[f"action_{name}"], cols[f"next_obs_{name}"] = ro.obs, ro.action, ro.next_obs
+            cols[f"reward_{name}"], cols[f"return_{name}"] = ro.reward, ro.reward.sum(1)
+            cols[f"success_{name}"] = ro.success.copy()
+        cols["label"] = labels.bt_labels(cols["return_1"], cols["return_2"], t.bt_temperature, rng)
+        src = np.roll(np.arange(k), -1) if k > 1 else np.zeros(1, np.int64)  # another row's behavior states
+        times = rng.integers(0, m.horizon, size=(k, t.queries_per_context))
+        query_obs = cols["obs_3"][src[:, None], times]  # (k, Q, o)
+        cols["query_obs"] = query_obs
+        cols["query_action"] = expert.act(query_obs.reshape(-1, obs_dim)).reshape(k, -1, act_dim).astype(np.float32)
+        cols.update(
+            split=np.array([shard.split] * k, dtype=object),
+            task_id=np.full(k, shard.task_id, np.int32),
+            task=np.repeat(np.asarray(task, np.float32)[None], k, 0),
+            context_idx=np.arange(lo, lo + k, dtype=np.int32),
+            quality=np.array([shard.quality] * k, dtype=object),
+            fraction=np.full(k, shard.fraction, np.float32),
+        )
+        parts.append(cols)
+    for e in envs:
+        e.close()
+    out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return schema.to_arrow(out, mw_tprl_schema(m.horizon, t.queries_per_context, obs_dim, act_dim, len(task)))
