@@ -235,16 +235,6 @@ def format_table(curves: list[Curve] | tuple[Curve, ...]) -> str:
     return "\n".join(lines)
 
 
-def run(
-    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
-) -> BanditResult:
-    """Run the whole study on the connected Ray cluster (its trials in a Tune run of their own) and log
-    it to MLflow. ``steps`` is the same study as a generator, for sweeps that pool trials."""
-    from icprl import distributed
-
-    return distributed.drive(steps(cfg, progress, resume, tags))
-
-
 def steps(
     cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
 ) -> Generator[Any, Any, BanditResult]:

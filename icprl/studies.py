@@ -1,6 +1,7 @@
 """The one registry of studies: what ``jobs/full_sweep.py``, the search spaces and the sweep table
 need to know of each. A new study is a module with ``steps(cfg, progress, resume, tags)`` (a
-generator, see :mod:`icprl.distributed`) and ``describe(cfg, result) -> str``, plus one entry here.
+generator, see :mod:`icprl.distributed`) and ``describe(cfg, result) -> str``, plus one entry here;
+``studies.get(name).run(cfg)`` runs one study alone.
 
 Modules are imported on first use, so reading the registry costs nothing.
 """
@@ -33,6 +34,15 @@ class Study:
 
     def describe(self, cfg: Any, result: Any) -> str:
         return importlib.import_module(self.module).describe(cfg, result)
+
+    def run(
+        self, cfg: Any, progress: Callable[[str], None] = print, resume: bool = False, tags: dict | None = None
+    ) -> Any:
+        """Run the whole study alone on the connected Ray cluster (its trials in a Tune run of their
+        own) and log it to MLflow; ``jobs/full_sweep.py`` pools several studies' trials instead."""
+        from icprl import distributed
+
+        return distributed.drive(self.steps()(cfg, progress, resume, tags))
 
 
 REGISTRY: dict[str, Study] = {

@@ -103,14 +103,6 @@ def reference_returns(
     return behavior, optimum
 
 
-def run(
-    cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
-) -> StudyResult:
-    """Run the whole study on the connected Ray cluster (its trials in a Tune run of their own) and log
-    it to MLflow. ``steps`` is the same study as a generator, for sweeps that pool trials."""
-    return distributed.drive(steps(cfg, progress, resume, tags))
-
-
 def steps(
     cfg: ExperimentConfig, progress: Progress = print, resume: bool = False, tags: dict[str, str] | None = None
 ) -> Generator[Any, Any, StudyResult]:

@@ -1,5 +1,7 @@
 """The cluster path as a user takes it: a real Ray head (`ray start --head` on loopback), the smoke
-study submitted with `ray job submit`, logging to a real `mlflow server`, read back over REST."""
+study submitted with `ray job submit`, logging to a real `mlflow server`, read back over REST. The
+submitted sweep is an ablation grid (appendix L's λ), so the same job also checks that a grid runs
+end to end: one study run per variant under the sweep run, one dataset, the Figure 9 equivalent."""
 
 from __future__ import annotations
 
@@ -174,12 +176,13 @@ def ray_head(env):
 
 @pytest.fixture(scope="module")
 def submitted(ray_head, mlflow_server, tmp_path_factory, env):
-    """The smoke DarkRoom study, submitted to the head as a job, logging to the MLflow server."""
+    """The smoke DarkRoom study's λ grid, submitted to the head as a job, logging to the MLflow server."""
     address, ray = ray_head
     store = tmp_path_factory.mktemp("store")
     cmd = [ray, "job", "submit", "--address", address, "--working-dir", str(ROOT), "--", "python",
            "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl", "--storage", str(store),
-           "--tracking-uri", mlflow_server]  # fmt: skip
+           "--tracking-uri", mlflow_server, "--space", "tune_spaces/darkroom_iprl.json",
+           "--ablation", "lambda_nonpreferred"]  # fmt: skip
     # the head answers /api/version before its node's job agent is up; under load that took over a
     # minute, and until then a submission is refused with "No available agent" (nothing started)
     deadline = time.time() + 180
@@ -188,37 +191,60 @@ def submitted(ray_head, mlflow_server, tmp_path_factory, env):
         if "No available agent to submit job" not in proc.stdout + proc.stderr or time.time() > deadline:
             break
         time.sleep(3)
-    return proc, mlflow_server
+    return proc, mlflow_server, store
 
 
 def test_ray_job_submit_smoke_sweep_succeeds(submitted):
-    proc, _ = submitted
+    proc, _, _ = submitted
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "succeeded" in proc.stdout + proc.stderr
     assert "| darkroom | iprl | icpo | high |" in proc.stdout
 
 
-def test_mlflow_server_holds_parent_child_runs_and_artifacts(submitted):
-    proc, uri = submitted
-    assert proc.returncode == 0
+def _runs(uri: str) -> tuple[list[dict], list[dict]]:
     api = f"{uri}/api/2.0/mlflow"
     exp = _get(f"{api}/experiments/get-by-name?experiment_name=icprl")["experiment"]
     runs = _post(f"{api}/runs/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 500})["runs"]
-    tags = [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
+    return runs, [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
+
+
+def _files(uri: str, run_id: str, path: str = "") -> set[str]:
+    query = {"run_id": run_id, **({"path": path} if path else {})}
+    return {f["path"] for f in _get(f"{uri}/api/2.0/mlflow/artifacts/list?" + urllib.parse.urlencode(query))["files"]}
+
+
+def test_mlflow_server_holds_parent_child_runs_and_artifacts(submitted):
+    proc, uri, _ = submitted
+    assert proc.returncode == 0
+    runs, tags = _runs(uri)
     sweeps = [r for r, t in zip(runs, tags, strict=True) if t.get("kind") == "sweep"]
     parents = [r for r, t in zip(runs, tags, strict=True) if t.get("kind") == "study"]
-    assert len(sweeps) == 1 and len(parents) == 1
+    assert len(sweeps) == 1 and len(parents) == 3  # one study run per grid variant
     sweep_id = sweeps[0]["info"]["run_id"]
-    assert tags[runs.index(parents[0])]["mlflow.parentRunId"] == sweep_id  # sweep -> study -> trials
-    sweep_files = _get(f"{api}/artifacts/list?" + urllib.parse.urlencode({"run_id": sweep_id}))["files"]
-    assert {"results.md", "results.csv", "figures"} <= {f["path"] for f in sweep_files}
+    assert all(tags[runs.index(p)]["mlflow.parentRunId"] == sweep_id for p in parents)  # sweep -> study -> trials
+    assert {"results.md", "results.csv", "figures"} <= _files(uri, sweep_id)
     parent_id = parents[0]["info"]["run_id"]
     children = [t for t in tags if t.get("mlflow.parentRunId") == parent_id]
     assert {t["kind"] for t in children} == {"train", "eval", "summary"}
-    assert {t["algo"] for t in children if t["kind"] == "eval"} == {"dpt", "dp2t", "icpo"}
-    files = _get(f"{api}/artifacts/list?" + urllib.parse.urlencode({"run_id": parent_id}))["files"]
-    assert {"results.md", "results.csv", "returns_by_quality.png"} <= {f["path"] for f in files}
+    assert {t["algo"] for t in children if t["kind"] == "eval"} == {"icpo"}
+    assert {"results.md", "results.csv", "returns_by_quality.png"} <= _files(uri, parent_id)
     with urllib.request.urlopen(
         f"{uri}/get-artifact?" + urllib.parse.urlencode({"path": "results.md", "run_uuid": parent_id}), timeout=10
     ) as r:
-        assert "| darkroom | iprl | dpt | low |" in r.read().decode()
+        assert "| darkroom | iprl | icpo | low |" in r.read().decode()
+
+
+def test_ablation_grid_variants_share_one_dataset_and_get_figure_9(submitted):
+    proc, uri, store = submitted
+    assert proc.returncode == 0
+    runs, tags = _runs(uri)
+    parents = [(r, t) for r, t in zip(runs, tags, strict=True) if t.get("kind") == "study"]
+    params = [{p["key"]: p["value"] for p in r["data"].get("params", [])} for r, _ in parents]
+    assert sorted(p["train.lam"] for p in params) == ["0.1", "1.0", "5.0"]
+    assert all(p["algos"] == '["icpo"]' for p in params)
+    assert {t["variant"] for _, t in parents} == {"train.lam=0.1", "train.lam=1.0", "train.lam=5.0"}
+    assert all(t["ablation"] == "lambda_nonpreferred" for _, t in parents)
+    (sweep_id,) = [r["info"]["run_id"] for r, t in zip(runs, tags, strict=True) if t.get("kind") == "sweep"]
+    assert "figures/fig9_ablation.png" in _files(uri, sweep_id, "figures")  # ICPO by lambda (Figure 9)
+    datasets = [d for d in (store / "datasets").iterdir() if not d.name.startswith(".")]
+    assert len(datasets) == 1  # built once, reused by every variant

@@ -61,31 +61,4 @@ def test_bad_space_files_name_the_file_and_field(tmp_path):
         spaces.load(bad)
 
 
-@pytest.mark.slow
-def test_ablation_grid_runs_end_to_end(tmp_path):
-    import subprocess
-
-    from conftest import job_env, sweep_command
-    from mlflow.tracking import MlflowClient
-
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    space = str(ROOT / "tune_spaces" / "darkroom_iprl.json")
-    cmd = sweep_command(
-        tmp_path, uri, "--studies", "darkroom_iprl", "--space", space, "--ablation", "lambda_nonpreferred"
-    )
-    proc = subprocess.run(cmd, cwd=tmp_path, env=job_env(), capture_output=True, text=True, timeout=700)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name("icprl")
-    parents = client.search_runs([exp.experiment_id], "tags.kind = 'study'")
-    (sweep_run,) = client.search_runs([exp.experiment_id], "tags.kind = 'sweep'")
-    assert all(p.data.tags["mlflow.parentRunId"] == sweep_run.info.run_id for p in parents)
-    figures = {f.path for f in client.list_artifacts(sweep_run.info.run_id, "figures")}
-    assert "figures/fig9_ablation.png" in figures  # ICPO by lambda, as the paper's Figure 9
-    assert sorted(p.data.params["train.lam"] for p in parents) == ["0.1", "1.0", "5.0"]
-    assert {p.data.tags["variant"] for p in parents} == {"train.lam=0.1", "train.lam=1.0", "train.lam=5.0"}
-    assert all(
-        p.data.tags["ablation"] == "lambda_nonpreferred" and p.data.params["algos"] == '["icpo"]' for p in parents
-    )
-    datasets = [d for d in (tmp_path / "store" / "datasets").iterdir() if not d.name.startswith(".")]
-    assert len(datasets) == 1  # built once, reused by every variant
+# the ablation grid end to end (variants, one dataset, Figure 9) runs as the cluster-path test's job

@@ -18,6 +18,13 @@ from icprl.config import ModelConfig
 from icprl.models.transformer import ContextQueryTransformer
 
 
+def obs_statistics(obs: torch.Tensor, obs_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-entry mean and std of ``obs`` ``(..., obs_dim)``; constant entries get std 1."""
+    flat = obs.reshape(-1, obs_dim).float()
+    std = flat.std(0)
+    return flat.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
+
+
 class GaussianPolicy(nn.Module):
     def __init__(
         self,
@@ -44,10 +51,9 @@ class GaussianPolicy(nn.Module):
 
     def set_normalisation(self, obs: torch.Tensor) -> None:
         """Standardise with the mean and std of ``obs`` ``(..., obs_dim)`` (constant entries: std 1)."""
-        flat = obs.reshape(-1, self.obs_dim).float()
-        std = flat.std(0)
-        self.obs_mean.copy_(flat.mean(0))
-        self.obs_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        mean, std = obs_statistics(obs, self.obs_dim)
+        self.obs_mean.copy_(mean)
+        self.obs_std.copy_(std)
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """Standardised observations; entries outside ``obs_mask`` are zeroed (never seen)."""

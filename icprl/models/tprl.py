@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from icprl.config import ModelConfig
+from icprl.models.gaussian import obs_statistics
 from icprl.models.transformer import ContextQueryTransformer, full_visible
 
 
@@ -64,10 +65,9 @@ class BoxCodec(nn.Module):
 
     def set_normalisation(self, obs: torch.Tensor) -> BoxCodec:
         """Standardise with the mean and std of ``obs`` ``(..., obs_dim)`` (constant entries: std 1)."""
-        flat = obs.reshape(-1, self.state_dim).float()
-        std = flat.std(0)
-        self.obs_mean.copy_(flat.mean(0))
-        self.obs_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        mean, std = obs_statistics(obs, self.state_dim)
+        self.obs_mean.copy_(mean)
+        self.obs_std.copy_(std)
         return self
 
     def state(self, obs: torch.Tensor) -> torch.Tensor:
