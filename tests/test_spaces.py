@@ -62,3 +62,18 @@ def test_bad_space_files_name_the_file_and_field(tmp_path):
 
 
 # the ablation grid end to end (variants, one dataset, Figure 9) runs as the cluster-path test's job
+
+
+def test_registry_fields_name_real_config_paths():
+    from icprl import studies
+
+    cfg = preset("smoke")
+    for s in studies.REGISTRY.values():
+        out = override(cfg, {f"{s.train_field}.device": "cpu", s.algo_field: ["x"]})
+        node = out
+        for key in s.train_field.split("."):
+            node = getattr(node, key)
+        assert node.device == "cpu", s.name
+        assert callable(s.steps()) and s.setting in ("iprl", "tprl")
+    with pytest.raises(ValueError, match="unknown study 'nope'"):
+        studies.get("nope")
