@@ -35,7 +35,7 @@ from icprl.models.gaussian import GaussianPolicy
 from icprl.models.tprl import BoxCodec
 from icprl.objectives import icrg
 from icprl.objectives.dpt import dpt_gaussian_loss
-from icprl.stats import Summary, mean_ci95
+from icprl.stats import Summary
 
 ENV, SETTING, STUDY = "metaworld_reach", "tprl", "metaworld_tprl"
 Progress = Callable[[str], None]
@@ -137,10 +137,7 @@ def load(path: Path, split: str) -> tuple[ts.PairBatch, Meta]:
     col = lambda n: schema.column_numpy(tab, n)  # noqa: E731
     batch = ts.PairBatch(**{f: torch.from_numpy(np.array(col(f), dtype=np.float32)) for f in ts.PairBatch._fields})
     task_id = col("task_id").astype(np.int64)
-    partner = np.empty(len(task_id), np.int64)
-    for task in np.unique(task_id):
-        rows = np.flatnonzero(task_id == task)
-        partner[rows] = np.roll(rows, -1) if len(rows) > 1 else rows
+    partner = ts.same_task_partners(task_id)
     f64 = lambda n: col(n).astype(np.float64)  # noqa: E731
     meta = Meta(
         task_id, f64("task"), col("quality").astype(str), partner, (f64("return_1") + f64("return_2")) / 2,
@@ -280,11 +277,7 @@ def steps(
     )  # fmt: skip
     meta = load(dataset, "test")[1]
     rows = mws.summarise(cfg, evals, meta, infos, splits, algos=t.algos)
-    reward_metrics = {
-        k: mean_ci95(np.array([evals[("icrg", s)]["metrics"][k] for s in cfg.seeds]))
-        for k in ("pref_accuracy", "pref_accuracy_all", "reward_pearson")
-        if "icrg" in t.algos
-    }
+    reward_metrics = ts.reward_summaries(evals, cfg.seeds, t.algos)
     out = Path(tempfile.mkdtemp(prefix="icprl-mwtprl-"))
     figures: tuple[Path, ...] = ()
     if "icrg" in t.algos:

@@ -156,6 +156,26 @@ def plan(cfg: ExperimentConfig) -> tuple[TPRLPlan, Callable[[tdata.TPRLShard], A
     return p, make
 
 
+def same_task_partners(task_id: np.ndarray) -> np.ndarray:
+    """For each row, the next row of the same task (cyclically; itself when it is its task's only
+    row): the pair that conditions R_psi and DIT when this row is scored."""
+    partner = np.empty(len(task_id), np.int64)
+    for t in np.unique(task_id):
+        rows = np.flatnonzero(task_id == t)
+        partner[rows] = np.roll(rows, -1) if len(rows) > 1 else rows
+    return partner
+
+
+def reward_summaries(evals: dict[tuple[str, int], Any], seeds: Any, algos: Any) -> dict[str, Summary]:
+    """ICRG's reward-estimator metrics on held-out pairs, mean and 95% CI over seeds (empty without ICRG)."""
+    if "icrg" not in algos:
+        return {}
+    return {
+        k: mean_ci95(np.array([evals[("icrg", s)]["metrics"][k] for s in seeds]))
+        for k in ("pref_accuracy", "pref_accuracy_all", "reward_pearson")
+    }
+
+
 def load(path: Path, split: str) -> tuple[PairBatch, Meta]:
     manifest = io.read_manifest(path)
     expected = tdata.tprl_schema(manifest["env"]["horizon"], manifest["tprl"]["queries"])
@@ -168,10 +188,7 @@ def load(path: Path, split: str) -> tuple[PairBatch, Meta]:
         fields[name] = col(name, torch.long if name.startswith(("action", "query_action")) else torch.float32)
     batch = PairBatch(**fields)
     task_id = schema.column_numpy(tab, "task_id").astype(np.int64)
-    partner = np.empty(len(task_id), np.int64)
-    for t in np.unique(task_id):
-        rows = np.flatnonzero(task_id == t)
-        partner[rows] = np.roll(rows, -1) if len(rows) > 1 else rows
+    partner = same_task_partners(task_id)
     ret = (schema.column_numpy(tab, "return_1") + schema.column_numpy(tab, "return_2")) / 2
     return batch, Meta(task_id, schema.column_numpy(tab, "quality").astype(str), partner, ret.astype(np.float64))
 
@@ -319,6 +336,12 @@ def darkroom_domain(cfg: ExperimentConfig) -> Domain:
     return Domain(
         STUDY, horizon, t, load, lambda _: GridCodec(size, dr.N_ACTIONS), policy, loss, dpt_loss, {"size": size}
     )
+
+
+def dataset_domain(cfg: ExperimentConfig, dataset: Path) -> Domain:
+    """The study's Domain (the same signature as every T-PRL study module's; DarkRoom needs no
+    dimensions from the dataset)."""
+    return darkroom_domain(cfg)
 
 
 def train_icrg(
@@ -571,11 +594,7 @@ def steps(
     )  # fmt: skip
     behavior, optimum = study.reference_returns(manifest, cfg)
     rows, per_seed = study._summarise(cfg, evals, behavior, optimum, algos=t.algos, setting=SETTING)
-    reward_metrics = {
-        k: mean_ci95(np.array([evals[("icrg", s)]["metrics"][k] for s in cfg.seeds]))
-        for k in ("pref_accuracy", "pref_accuracy_all", "reward_pearson")
-        if "icrg" in t.algos
-    }
+    reward_metrics = reward_summaries(evals, cfg.seeds, t.algos)
     out = Path(tempfile.mkdtemp(prefix="icprl-tprl-"))
     extra_eval = {job: e["metrics"] for job, e in evals.items()}
     figures = []

@@ -133,33 +133,24 @@ PROBLEMS: dict[str, Callable[[ExperimentConfig, str, Path, torch.device], Proble
     "darkroom_iprl": darkroom_problem,
     "dueling_bandit": bandit_problem,
     "metaworld_iprl": metaworld_problem,
-    "darkroom_tprl": lambda cfg, algo, dataset, device: _tprl_problem(cfg, algo, dataset, device),
-    "metaworld_tprl": lambda cfg, algo, dataset, device: _mw_tprl_problem(cfg, algo, dataset, device),
+    "darkroom_tprl": lambda cfg, algo, dataset, device: _tprl_problem("darkroom_tprl", cfg, algo, dataset, device),
+    "metaworld_tprl": lambda cfg, algo, dataset, device: _tprl_problem("metaworld_tprl", cfg, algo, dataset, device),
 }
-TPRL_STUDIES = ("darkroom_tprl", "metaworld_tprl")
-
-
-def _tprl_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
-    from icprl import tprl_study
-
-    return tprl_study.dp2t_problem(tprl_study.darkroom_domain(cfg), algo, dataset, device)
-
-
-def _mw_tprl_problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
-    from icprl import mw_tprl_study, tprl_study
-
-    return tprl_study.dp2t_problem(mw_tprl_study.dataset_domain(cfg, dataset), algo, dataset, device)
 
 
 def tprl_domain(study: str, cfg: ExperimentConfig, dataset: Path):
-    """The T-PRL :class:`~icprl.tprl_study.Domain` of a study."""
-    if study == "darkroom_tprl":
-        from icprl import tprl_study
+    """The :class:`~icprl.tprl_study.Domain` of a T-PRL study, from its module in the registry."""
+    import importlib
 
-        return tprl_study.darkroom_domain(cfg)
-    from icprl import mw_tprl_study
+    from icprl import studies
 
-    return mw_tprl_study.dataset_domain(cfg, dataset)
+    return importlib.import_module(studies.get(study).module).dataset_domain(cfg, dataset)
+
+
+def _tprl_problem(study: str, cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    from icprl import tprl_study
+
+    return tprl_study.dp2t_problem(tprl_domain(study, cfg, dataset), algo, dataset, device)
 
 
 def evaluate_loss(policy: nn.Module, problem: Problem, data: Any, chunk: int = 256) -> float:
@@ -248,8 +239,10 @@ def train_policy(
     """Pretrain one policy with early stopping on the validation tasks; return the best checkpoint."""
     t0 = time.perf_counter()
     torch.manual_seed(seed)
-    if study in TPRL_STUDIES and algo == "icrg":  # three models in sequence (section 6.2)
-        from icprl import tprl_study
+    from icprl import studies
+
+    if study in studies.REGISTRY and studies.get(study).setting == "tprl" and algo == "icrg":
+        from icprl import tprl_study  # three models in sequence (section 6.2)
 
         ckpt = tprl_study.train_icrg(tprl_domain(study, cfg, dataset), cfg, seed, dataset, device, report, rank)
         report({k: ckpt[k] for k in ("best_val_loss", "best_step", "steps")}, ckpt)
