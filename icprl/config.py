@@ -96,7 +96,8 @@ class TrainConfig:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Chosen once by :func:`icprl.distributed.resolve_device`."""
     num_workers: int = 1
-    """Ray Train workers per fit; 0 runs Train's in-process local mode."""
+    """Ray Train workers per fit (at least 1: Train's in-process local mode, 0, cannot run inside a
+    Tune trial, where ``ray.train.get_context`` raises; measured with ray 2.60)."""
     cpus_per_worker: float = 1.0
     """CPUs each Train worker books (fractions let several small fits share a core; measured on the
     smoke sweep on 2 cores, 0.5 did not help: a fit's ~40 s of process start-up is CPU-bound)."""
@@ -232,6 +233,9 @@ class TPRLConfig:
     """DIT's temperature: weights exp(A / eta) (eq. 14)."""
     weight_clip: float = 20.0
     """DIT weights are normalised to mean 1 over each batch, then clipped at this value."""
+    resample_contexts: bool = True
+    """Eq. 10: every scored pair of every batch is conditioned on a freshly drawn other pair of its
+    task (False: always the same partner row, ``same_task_partners``)."""
     queries_per_context: int = 26
     """DP²T: query states with optimal actions per pair."""
     algos: tuple[str, ...] = ("dp2t", "icrg")
@@ -262,6 +266,9 @@ class MWTPRLConfig:
     """DIT's temperature: weights exp(A / eta) (eq. 14)."""
     weight_clip: float = 20.0
     """DIT weights are normalised to mean 1 over each batch, then clipped at this value."""
+    resample_contexts: bool = True
+    """Eq. 10: every scored pair of every batch is conditioned on a freshly drawn other pair of its
+    task (False: always the same partner row)."""
     queries_per_context: int = 16
     """DP²T: query states (from another trajectory of the task) with the converged expert's action."""
     gamma: float = 0.1

@@ -52,6 +52,9 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
     if address:
         ray.init(address=address, runtime_env=env, log_to_driver=True)
     else:
+        # One machine has no node that can be drained: Train's preemption watcher (an actor process
+        # per fit, polling for node drains) only costs start-up CPU here. Clusters keep it.
+        env["env_vars"]["RAY_TRAIN_ENABLE_PREEMPTION_WATCHER"] = "0"
         # "local": a new Ray of our own, even where `ray start` left a cluster running on this machine
         ray.init(address="local", num_cpus=num_cpus, runtime_env=env, include_dashboard=False, log_to_driver=True)
 
@@ -432,8 +435,14 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
 
     if not batches:
         return []
+    for b in batches:
+        if b.train.num_workers < 1:
+            raise ValueError(
+                f"{b.study}: train.num_workers = {b.train.num_workers}; a sweep's fits need at least one Ray "
+                "Train worker (Train's local mode, 0, does not run inside a Tune trial)"
+            )
     slots = cluster_cpus()
-    fit_cost = max(max(1, b.train.num_workers) * b.train.cpus_per_worker for b in batches)
+    fit_cost = max(b.train.num_workers * b.train.cpus_per_worker for b in batches)
     if fit_cost > slots:
         raise ValueError(f"a fit's Train workers book {fit_cost} CPUs, more than the cluster's {slots}")
     crash = os.environ.get("ICPRL_CRASH_AFTER_FIT", "")

@@ -6,12 +6,20 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import matplotlib
+from icprl.stats import Summary
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+# matplotlib is imported on first use (``_plt``): every Ray Train worker and evaluation task imports
+# the study modules, which import this one, and none of them draws a figure.
 
-from icprl.stats import Summary  # noqa: E402
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
 
 LABELS = {
     "dpt": "DPT (reward oracle)",
@@ -25,6 +33,7 @@ LABELS = {
 
 def _save(fig: Any, title: str, path: Path) -> Path:
     """Title, lay out, write and close a figure (every figure here ends this way)."""
+    plt = _plt()
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -45,6 +54,7 @@ def returns_by_quality(
 ) -> Path:
     """One panel per quality: a bar per method with its 95% CI, behavior and optimum (and any other
     reference in ``lines``, label -> value) as horizontal lines."""
+    plt = _plt()
     fig, axes = plt.subplots(1, len(qualities), figsize=(4 * len(qualities), 3.6), sharey=True)
     axes = list(axes) if len(qualities) > 1 else [axes]
     for ax, q in zip(axes, qualities, strict=True):
@@ -91,6 +101,7 @@ class Panel(NamedTuple):
 
 def quality_grid(path: Path, title: str, qualities: Sequence[str], panels: Sequence[Panel]) -> Path:
     """The paper's multi-row figures (Figures 2, 3 and 9): a row per panel, a column per quality."""
+    plt = _plt()
     fig, axes = plt.subplots(
         len(panels), len(qualities), figsize=(4 * len(qualities), 3.4 * len(panels)), squeeze=False
     )
@@ -109,6 +120,7 @@ def regret_curves(
     curves: dict[tuple[str, str], tuple[Any, Any]],
 ) -> Path:
     """Figure 7 style: one panel per context kind, weak regret by h per method with a 95% CI band."""
+    plt = _plt()
     import numpy as np
 
     fig, axes = plt.subplots(1, len(kinds), figsize=(4.5 * len(kinds), 3.6), sharey=True)
@@ -133,6 +145,7 @@ def regret_curves(
 def reward_estimates(path: Path, title: str, per_seed: dict[int, dict[str, float]]) -> Path:
     """Figure 8 style: the reward estimator's mean output on goal steps vs other steps of held-out
     behavior trajectories, and its preference accuracy and reward correlation, per seed."""
+    plt = _plt()
     import numpy as np
 
     seeds = sorted(per_seed)
@@ -157,6 +170,7 @@ def reward_scatter(
     """Dense rewards (Meta-World): the reward estimator's output (centred per trajectory: eq. 10 fixes
     rewards up to a constant) against the true reward on held-out behavior trajectories, per seed,
     beside its preference accuracy and reward correlation."""
+    plt = _plt()
     import numpy as np
 
     seeds = sorted(per_seed)

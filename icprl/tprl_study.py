@@ -166,6 +166,31 @@ def same_task_partners(task_id: np.ndarray) -> np.ndarray:
     return partner
 
 
+class PartnerSampler:
+    """Draws, for rows of the training split, a uniformly random *other* row of the same task: a
+    fresh conditioning pair for every scored pair of every eq. 10 batch (``resample_contexts``).
+    With n pairs per task this gives n (n - 1) (context, scored) combinations per task instead of
+    the n of the fixed ``same_task_partners``; rows alone in their task get themselves."""
+
+    def __init__(self, task_id: np.ndarray, seed: int):
+        order = np.argsort(task_id, kind="stable")
+        _, start, count = np.unique(task_id[order], return_index=True, return_counts=True)
+        seg = np.repeat(np.arange(len(start)), count)  # segment of order[j]
+        pos = np.empty(len(task_id), np.int64)
+        pos[order] = np.arange(len(task_id)) - start[seg]
+        first, n = np.empty_like(pos), np.empty_like(pos)
+        first[order], n[order] = start[seg], count[seg]
+        self.order, self.first, self.pos, self.n = (torch.from_numpy(a) for a in (order, first, pos, n))
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def __call__(self, rows: torch.Tensor) -> torch.Tensor:
+        rows = rows.cpu()
+        n, pos = self.n[rows], self.pos[rows]
+        step = torch.randint(1 << 30, rows.shape, generator=self.gen) % (n - 1).clamp(min=1) + 1
+        picked = self.order[self.first[rows] + (pos + step) % n]
+        return torch.where(n > 1, picked, rows)
+
+
 def reward_summaries(evals: dict[tuple[str, int], Any], seeds: Any, algos: Any) -> dict[str, Summary]:
     """ICRG's reward-estimator metrics on held-out pairs, mean and 95% CI over seeds (empty without ICRG)."""
     if "icrg" not in algos:
@@ -213,13 +238,25 @@ class RewardData(NamedTuple):
         return self.c_pos_obs.shape[0]
 
 
-def reward_data(b: PairBatch, partner: np.ndarray) -> RewardData:
+def reward_data(b: PairBatch, partner: np.ndarray | torch.Tensor, rows: torch.Tensor | None = None) -> RewardData:
+    """Eq. 10 examples scoring ``rows`` of ``b`` (all rows by default), row ``rows[i]`` conditioned on
+    ``partner[i]``."""
     pos, neg = b.ordered()
     idx = torch.as_tensor(partner, device=b.obs_1.device)
+    tgt = slice(None) if rows is None else rows.to(b.obs_1.device)
     return RewardData(
         pos.obs[idx], pos.action[idx], pos.next_obs[idx], neg.obs[idx], neg.action[idx], neg.next_obs[idx],
-        pos.obs, pos.action, neg.obs, neg.action,
+        pos.obs[tgt], pos.action[tgt], neg.obs[tgt], neg.action[tgt],
     )  # fmt: skip
+
+
+class Rows(NamedTuple):
+    """Row indices as a batchable dataset (eq. 10 with a conditioning pair drawn per batch)."""
+
+    row: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.row.shape[0]
 
 
 def reward_loss(model: nn.Module, core: RewardEstimator, d: RewardData) -> torch.Tensor:
@@ -365,10 +402,20 @@ def train_icrg(
         return rep
 
     reward = RewardEstimator(codec, dom.horizon, t.model).to(device)
+    va_reward = reward_data(va_b, va_m.partner)  # validation: fixed partners, the same every time
+    if t.resample_contexts:
+        draw = PartnerSampler(tr_m.task_id, seed * 1000 + 7 + rank)
+        tr_reward: Any = Rows(torch.arange(len(tr_b)))
+
+        def r_loss(m: nn.Module, d: Any, training: bool) -> torch.Tensor:
+            d = reward_data(tr_b, draw(d.row), d.row) if isinstance(d, Rows) else d
+            return reward_loss(m, reward, d)
+    else:
+        tr_reward = reward_data(tr_b, tr_m.partner)
+        r_loss = lambda m, d, _: reward_loss(m, reward, d)  # noqa: E731
     r_state, r_sum, r_hist = train.fit_module(
-        reward, lambda m, d, _: reward_loss(m, reward, d), reward_data(tr_b, tr_m.partner),
-        reward_data(va_b, va_m.partner), t.train, seed, device, staged("reward"), rank,
-    )  # fmt: skip
+        reward, r_loss, tr_reward, va_reward, t.train, seed, device, staged("reward"), rank
+    )
     labelled = {}
     for name, b, m in (("train", tr_b, tr_m), ("val", va_b, va_m)):
         ctx = select_rows(b, torch.as_tensor(m.partner))
@@ -520,6 +567,22 @@ def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Any) -> dict[st
     return out
 
 
+def bayes_reference(dataset: Path, cfg: ExperimentConfig) -> tuple[float, int]:
+    """``pref_accuracy`` of the Bayes-optimal in-context estimator on the held-out pairs
+    (:mod:`icprl.tprl_bound`) and the number of pairs it scored: the ceiling for R_psi's."""
+    from icprl import tprl_bound
+
+    b, m = load(dataset, "test")
+    calibration = io.read_manifest(dataset)["calibration"]
+    n = lambda x: x.numpy()  # noqa: E731
+    post = tprl_bound.goal_posterior(
+        (n(b.obs_1), n(b.obs_2)), (n(b.action_1), n(b.action_2)), (n(b.next_obs_1), n(b.next_obs_2)), n(b.label),
+        [calibration[q]["p"] for q in QUALITIES], cfg.env.size, cfg.tprl.bt_temperature,
+    )  # fmt: skip
+    r1, r2 = (tprl_bound.goal_returns(n(x), cfg.env.size) for x in (b.next_obs_1, b.next_obs_2))
+    return tprl_bound.bayes_pref_accuracy(post, r1, r2, n(b.reward_1.sum(1)), n(b.reward_2.sum(1)), m.task_id)
+
+
 def evaluate_checkpoint(checkpoint: Path, dataset: Path, cfg: ExperimentConfig, seed: int) -> dict[str, Any]:
     from icprl import train
 
@@ -560,6 +623,8 @@ class TPRLResult:
     parent_run_id: str
     dataset: Path
     seconds: float
+    pref_accuracy_bayes: float = float("nan")
+    """The Bayes-optimal in-context estimator's ``pref_accuracy`` on the same held-out pairs."""
 
 
 def steps(
@@ -584,6 +649,8 @@ def steps(
     )
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} tprl data: {dataset} ({manifest['row_counts']} rows)")
+    bound, bound_pairs = bayes_reference(dataset, cfg)
+    progress(f"{stamp()} tprl data: Bayes-optimal in-context pref_accuracy {bound:.3f} on {bound_pairs} held-out pairs")
     jobs = [(a, s) for a in t.algos for s in cfg.seeds]
     tag = config_hash(cfg.env, cfg.data, cfg.tprl, list(cfg.seeds))
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
@@ -609,12 +676,12 @@ def steps(
     parent = study._log(
         cfg, rows, per_seed, checkpoints, evals, manifest, behavior, optimum, out, dataset,
         time.perf_counter() - t0, tags or {}, setting=SETTING, algos=t.algos, eval_extra=extra_eval,
-        parent_metrics={f"{k}_mean": v.mean for k, v in reward_metrics.items()},
+        parent_metrics={**{f"{k}_mean": v.mean for k, v in reward_metrics.items()}, "pref_accuracy_bayes": bound},
         load_ckpt=lambda ck: torch.load(Path(ck) / "policy.pt", map_location="cpu", weights_only=False),
         figures=figures,
     )  # fmt: skip
     progress(f"{stamp()} tprl done: MLflow parent run {parent}")
-    return TPRLResult(tuple(rows), reward_metrics, parent, dataset, time.perf_counter() - t0)
+    return TPRLResult(tuple(rows), reward_metrics, parent, dataset, time.perf_counter() - t0, bound)
 
 
 def format_reward_metrics(metrics: dict[str, Summary]) -> str:
@@ -625,6 +692,7 @@ def describe(cfg: ExperimentConfig, result: TPRLResult) -> str:
     """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
     table = study.format_table(result.rows)
     table += "\n\nreward estimator on held-out tasks\n" + format_reward_metrics(result.reward_metrics)
+    table += f"\npref_accuracy of the Bayes-optimal in-context estimator: {result.pref_accuracy_bayes:.3f}"
     return (
         f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
         f"(dataset {result.dataset})\n{table}"

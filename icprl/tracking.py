@@ -12,16 +12,18 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from mlflow.entities import Metric, Param, RunTag
-from mlflow.tracking import MlflowClient
-
 from icprl.config import TrackingConfig
+
+# mlflow is imported where it is used: the study modules import this one, and Ray Train workers and
+# evaluation tasks, which import the study modules, never log (about 0.8 s of import per process).
 
 _BATCH = 100
 
 
 class Tracker:
     def __init__(self, cfg: TrackingConfig, experiment: str):
+        from mlflow.tracking import MlflowClient
+
         self.client = MlflowClient(tracking_uri=cfg.tracking_uri)
         exp = self.client.get_experiment_by_name(experiment)
         self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(experiment)
@@ -39,23 +41,31 @@ class Tracker:
         return run.info.run_id
 
     def params(self, run_id: str, params: Mapping[str, str]) -> None:
+        from mlflow.entities import Param
+
         items = [Param(k, str(v)) for k, v in params.items()]
         for i in range(0, len(items), _BATCH):
             self.client.log_batch(run_id, params=items[i : i + _BATCH])
 
     def metrics(self, run_id: str, values: Mapping[str, float], step: int = 0) -> None:
+        from mlflow.entities import Metric
+
         now = int(time.time() * 1000)
         items = [Metric(k, float(v), now, step) for k, v in values.items()]
         for i in range(0, len(items), _BATCH):
             self.client.log_batch(run_id, metrics=items[i : i + _BATCH])
 
     def history(self, run_id: str, rows: Iterable[Mapping[str, float]], step_key: str = "step") -> None:
+        from mlflow.entities import Metric
+
         now = int(time.time() * 1000)
         items = [Metric(k, float(v), now, int(r[step_key])) for r in rows for k, v in r.items() if k != step_key]
         for i in range(0, len(items), 1000):
             self.client.log_batch(run_id, metrics=items[i : i + 1000])
 
     def tags(self, run_id: str, tags: Mapping[str, str]) -> None:
+        from mlflow.entities import RunTag
+
         self.client.log_batch(run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
 
     def artifact(self, run_id: str, path: Path, artifact_path: str | None = None) -> None:

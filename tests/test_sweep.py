@@ -112,3 +112,17 @@ def test_sweep_cli_refuses_bad_input_before_starting_anything(tmp_path):
         proc = subprocess.run(job + extra, cwd=tmp_path, env=job_env(), capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and message in proc.stderr
     assert list(tmp_path.iterdir()) == []  # no store, no MLflow database written
+
+
+def test_trials_refuse_a_fit_without_train_workers():
+    """Train's local mode (num_workers=0) raises inside a Tune trial: refused up front, by study."""
+    import pytest
+
+    from icprl import distributed
+    from icprl.config import TrainConfig
+
+    batch = distributed.TrialBatch(
+        {}, [("dpt", 0)], Path("nowhere"), "cpu", "darkroom_iprl", TrainConfig(num_workers=0), None, str, print, str
+    )
+    with pytest.raises(ValueError, match=r"darkroom_iprl: train.num_workers = 0"):
+        distributed.run_trials([batch])

@@ -92,6 +92,20 @@ def test_reward_estimator_learns_a_two_task_toy():
     assert metrics["reward_hat_goal"] > metrics["reward_hat_other"]
 
 
+def test_partner_sampler_draws_uniformly_from_the_other_rows_of_the_task():
+    task = np.array([3, 1, 3, 2, 1, 3, 3])  # rows need not be grouped; task 2 has a single row
+    rows = torch.arange(len(task)).repeat(300)
+    got = ts.PartnerSampler(task, seed=0)(rows).numpy()
+    r = rows.numpy()
+    assert (task[got] == task[r]).all()
+    alone = task[r] == 2
+    assert (got[~alone] != r[~alone]).all() and (got[alone] == 3).all()
+    counts = np.bincount(got[r == 0], minlength=len(task))  # row 0's task-mates: rows 2, 5 and 6
+    assert set(np.flatnonzero(counts)) == {2, 5, 6} and counts[[2, 5, 6]].min() > 70, counts
+    assert (np.bincount(got[r == 1], minlength=len(task)) == np.eye(len(task))[4] * 300).all()
+    np.testing.assert_array_equal(ts.PartnerSampler(task, seed=0)(rows).numpy(), got)  # seeded
+
+
 @pytest.fixture(scope="module")
 def smoke_tprl(tmp_path_factory):
     cfg = preset("smoke")
@@ -133,3 +147,43 @@ def test_icrg_stages_and_deployment_run(smoke_tprl, tmp_path):
     e = ts.evaluate_checkpoint(tmp_path, ds, cfg, 0)
     assert e["returns"].shape == (len(e["task_id"]), cfg.eval.episodes_per_context)
     assert 0.0 <= e["metrics"]["pref_accuracy"] <= 1.0 and -1.0 <= e["metrics"]["reward_pearson"] <= 1.0
+
+
+def test_bayes_bound_closed_form_pieces():
+    from icprl import tprl_bound as tb
+
+    # returns under every goal of a 3x3 grid: next cells (0,0), (1,1), (1,1)
+    r = tb.goal_returns(np.array([[[0, 0], [1, 1], [1, 1]]]), 3)
+    assert r.shape == (1, 9) and r[0, 4] == 2 and r[0, 0] == 1 and r[0].sum() == 3
+    # one step from (0, 0) moving +x on a 2x2 grid, p = 0.5: +x is optimal for goals (1, 0), (1, 1)
+    ll = tb.action_log_likelihood(np.array([[[0, 0]]]), np.array([[0]]), [0.5], 2)
+    np.testing.assert_allclose(np.exp(ll[0]), [0.1, 0.1, 0.6, 0.6])  # goals (0,0), (0,1), (1,0), (1,1)
+    # p unknown: the mean of the likelihoods over the mixtures
+    ll2 = tb.action_log_likelihood(np.array([[[0, 0]]]), np.array([[0]]), [0.5, 0.0], 2)
+    np.testing.assert_allclose(np.exp(ll2[0]), [(0.1 + 0.2) / 2] * 2 + [(0.6 + 0.2) / 2] * 2)
+
+
+def test_bayes_bound_finds_the_goal_a_pair_dwells_on():
+    from icprl import tprl_bound as tb
+
+    size, h = 5, 12
+    stay = lambda cell: (np.tile(cell, (1, h, 1)), np.full((1, h), 4), np.tile(cell, (1, h, 1)))  # noqa: E731
+    o1, a1, n1 = stay([3, 2])  # preferred: stays on one cell
+    o2, a2, n2 = stay([0, 0])
+    post = tb.goal_posterior((o1, o2), (a1, a2), (n1, n2), np.array([1]), [0.8], size, 1.0)
+    assert post.shape == (1, size * size) and post[0, 3 * size + 2] > 0.999
+    # ranking other pairs by that posterior: the trajectory ending on (3, 2) wins; a tie is skipped
+    nxt = np.array([[[3, 2]] * h, [[1, 1]] * h, [[1, 1]] * h])  # rows 1-3: trajectory 1
+    nxt2 = np.array([[[1, 1]] * h, [[3, 2]] * h, [[1, 1]] * h])  # trajectory 2
+    posterior = np.vstack([post, post, post, post])
+    r1 = tb.goal_returns(np.vstack([n1, nxt]), size)
+    r2 = tb.goal_returns(np.vstack([n2, nxt2]), size)
+    true1, true2 = r1[:, 3 * size + 2], r2[:, 3 * size + 2]
+    acc, n = tb.bayes_pref_accuracy(posterior, r1, r2, true1, true2, np.zeros(4, np.int64))
+    assert (acc, n) == (1.0, 9)  # 4 conditioning rows x 3 others, minus the 3 scorings of the tie row
+
+
+def test_bayes_reference_on_the_smoke_data(smoke_tprl):
+    cfg, ds = smoke_tprl
+    acc, n = ts.bayes_reference(ds, cfg)
+    assert n > 0 and 0.8 <= acc <= 1.0  # the context's actions all but give the goal away
