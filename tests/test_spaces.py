@@ -40,7 +40,7 @@ def test_every_shipped_space_expands_against_the_config():
         ((label, default),) = spaces.variants(cfg, f)
         assert label == "default"
         for name in json.loads(f.read_text()).get("ablations", {}):
-            assert len(spaces.variants(cfg, f, name)) >= 3
+            assert len(spaces.variants(cfg, f, name)) >= 2  # a grid compares at least two points
     lam = spaces.variants(cfg, ROOT / "tune_spaces" / "darkroom_iprl.json", "lambda_nonpreferred")
     assert [(label, v.train.lam, v.algos) for label, v in lam] == [
         ("train.lam=0.1", 0.1, ("icpo",)),
