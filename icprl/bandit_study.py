@@ -267,7 +267,7 @@ def steps(
         device,
         STUDY,
         bc.train,
-        lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, job[1]),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset, job[1]),
         run_name,
         progress,
         stamp,

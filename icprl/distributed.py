@@ -266,6 +266,35 @@ def call_remote(fn: Callable[..., Any], *args: Any) -> Any:
     return fn(*args)
 
 
+_eval_actor: str | None = None
+"""Name of the evaluation actor of the trial running in this process (set by :func:`_trial`)."""
+
+
+@ray.remote(num_cpus=0, max_restarts=1, scheduling_strategy="DEFAULT")
+class Evaluator:
+    """A sweep's evaluation actor: one per concurrent trial, alive for the whole Tune run, so the
+    process that deploys a checkpoint (torch and the study modules imported) serves every trial
+    instead of a new one-CPU task process per trial (about 5 s of start-up CPU each, measured on the
+    smoke sweep on 2 cores). It books no CPU: a trial evaluates after its fit has released its
+    Train worker's, and the next fit's may start meanwhile (two fits and an evaluation share 2
+    cores for the evaluation's seconds; nothing waits on anything)."""
+
+    def run(self, fn: Callable[..., Any], *args: Any) -> Any:
+        torch.set_num_threads(1)
+        return fn(*args)
+
+
+def evaluate(fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
+    """``fn(*args)`` on this trial's evaluation actor, or on a one-CPU task outside a sweep (or
+    when that actor is gone): evaluation and baselines."""
+    if _eval_actor is not None:
+        try:
+            return ray.get_actor(_eval_actor).run.remote(fn, *args)
+        except ValueError:  # no such actor (not started by this sweep, or killed)
+            pass
+    return call_remote.remote(fn, *args)
+
+
 # -------------------------------------------------------------------------------------------- tune
 TRIAL_RESULT = "trial.pkl"
 """A finished trial's checkpoint path and evaluation, under ``<storage>/trials/<run name>/``."""
@@ -373,7 +402,12 @@ def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tup
         if name in crash_after_fit and not retried:
             print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
             os._exit(1)
-    ev = ray.get(spec.launch_eval(job, ckpt))
+    global _eval_actor
+    _eval_actor = config["job"].get("evaluator")
+    try:
+        ev = ray.get(spec.launch_eval(job, ckpt))
+    finally:
+        _eval_actor = None
     _write_trial(cfg.storage, name, {"job": job, "checkpoint": ckpt, "eval": ev})
     tune.report({"evaluated": 1, **_scalars(ev)})
 
@@ -469,6 +503,11 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
         outcomes.append((checkpoints, evals))
         totals.append(todo)
     if grid:
+        concurrent = max(1, int(slots // fit_cost))
+        names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(concurrent)]
+        evaluators = [Evaluator.options(name=n).remote() for n in names]
+        for k, g in enumerate(grid):  # trials launched one after another get different evaluators
+            g["evaluator"] = names[k % concurrent]
         specs = [
             _TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.train.num_workers, b.train.cpus_per_worker,
                        b.launch_eval, b.resume)
@@ -485,7 +524,7 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
         tuner = tune.Tuner(
             trainable,
             param_space={"job": tune.grid_search(grid)},
-            tune_config=tune.TuneConfig(max_concurrent_trials=max(1, int(slots // fit_cost)), reuse_actors=True),
+            tune_config=tune.TuneConfig(max_concurrent_trials=concurrent, reuse_actors=True),
             run_config=tune.RunConfig(
                 name=f"{studies}-{time.strftime('%Y%m%d-%H%M%S')}",
                 storage_path=str(storage / "tune"),
@@ -494,7 +533,11 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
                 verbose=0,
             ),
         )
-        results = tuner.fit()
+        try:
+            results = tuner.fit()
+        finally:
+            for e in evaluators:
+                ray.kill(e)
         errors = [r.error for r in results if r.error is not None]
         missing = []
         for g in grid:

@@ -378,7 +378,7 @@ def steps(
         device,
         STUDY,
         m.train,
-        lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset),
         run_name,
         progress,
         stamp,

@@ -134,7 +134,7 @@ def steps(
         device,
         STUDY,
         cfg.train,
-        lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
         run_name,
         progress,
         stamp,

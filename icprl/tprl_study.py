@@ -656,7 +656,7 @@ def steps(
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
     checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg), jobs, dataset, device, STUDY, t.train,
-        lambda job, ck: distributed.call_remote.remote(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
         run_name, progress, stamp, resume,
     )  # fmt: skip
     behavior, optimum = study.reference_returns(manifest, cfg)
