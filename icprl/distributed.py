@@ -268,6 +268,8 @@ def call_remote(fn: Callable[..., Any], *args: Any) -> Any:
 
 _eval_actor: str | None = None
 """Name of the evaluation actor of the trial running in this process (set by :func:`_trial`)."""
+_evaluated_on: str | None = None
+"""Where :func:`evaluate` last sent work: an evaluation actor's name, or ``task`` (for the record)."""
 
 
 @ray.remote(num_cpus=0, max_restarts=1, scheduling_strategy="DEFAULT")
@@ -287,11 +289,15 @@ class Evaluator:
 def evaluate(fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
     """``fn(*args)`` on this trial's evaluation actor, or on a one-CPU task outside a sweep (or
     when that actor is gone): evaluation and baselines."""
+    global _evaluated_on
     if _eval_actor is not None:
         try:
-            return ray.get_actor(_eval_actor).run.remote(fn, *args)
+            ref = ray.get_actor(_eval_actor).run.remote(fn, *args)
+            _evaluated_on = _eval_actor
+            return ref
         except ValueError:  # no such actor (not started by this sweep, or killed)
             pass
+    _evaluated_on = "task"
     return call_remote.remote(fn, *args)
 
 
@@ -408,7 +414,7 @@ def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tup
         ev = ray.get(spec.launch_eval(job, ckpt))
     finally:
         _eval_actor = None
-    _write_trial(cfg.storage, name, {"job": job, "checkpoint": ckpt, "eval": ev})
+    _write_trial(cfg.storage, name, {"job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": _evaluated_on})
     tune.report({"evaluated": 1, **_scalars(ev)})
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import subprocess
 from pathlib import Path
 
@@ -27,6 +28,12 @@ def test_full_sweep_smoke(tmp_path):
     assert "| darkroom | iprl | icpo | high |" in proc.stdout  # the results table is printed
     assert "trial: started" in proc.stdout and "trial: finished" in proc.stdout  # progress display
     assert "Sweep results" in proc.stdout and "| metaworld_iprl | default | metaworld | iprl | icpo |" in proc.stdout
+
+    # every trial evaluated on one of the sweep's two evaluation actors (2 CPUs: two trials at once)
+    records = [pickle.loads(f.read_bytes()) for f in tmp_path.glob("**/trials/*/trial.pkl")]
+    assert len(records) == 12
+    on = {r["evaluated_on"] for r in records}
+    assert len(on) == 2 and all(n.startswith("icprl-evaluator-") for n in on), on
 
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("icprl")  # one experiment: sweep -> studies -> trials
