@@ -649,8 +649,6 @@ def steps(
     )
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} tprl data: {dataset} ({manifest['row_counts']} rows)")
-    bound, bound_pairs = bayes_reference(dataset, cfg)
-    progress(f"{stamp()} tprl data: Bayes-optimal in-context pref_accuracy {bound:.3f} on {bound_pairs} held-out pairs")
     jobs = [(a, s) for a in t.algos for s in cfg.seeds]
     tag = config_hash(cfg.env, cfg.data, cfg.tprl, list(cfg.seeds))
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
@@ -662,6 +660,9 @@ def steps(
     behavior, optimum = study.reference_returns(manifest, cfg)
     rows, per_seed = study._summarise(cfg, evals, behavior, optimum, algos=t.algos, setting=SETTING)
     reward_metrics = reward_summaries(evals, cfg.seeds, t.algos)
+    # after the trials, not before: the driver computes it while nothing waits on it
+    bound, bound_pairs = bayes_reference(dataset, cfg)
+    progress(f"{stamp()} tprl: Bayes-optimal in-context pref_accuracy {bound:.3f} on {bound_pairs} held-out pairs")
     out = Path(tempfile.mkdtemp(prefix="icprl-tprl-"))
     extra_eval = {job: e["metrics"] for job, e in evals.items()}
     figures = []
