@@ -8,11 +8,12 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 from mlflow.tracking import MlflowClient
 
-from icprl import metaworld_study, study, sweep
+from icprl import distributed, metaworld_study, study, sweep
 from icprl.bandit_study import Curve
-from icprl.config import QUALITIES, TrackingConfig
+from icprl.config import QUALITIES, TrackingConfig, TrainConfig
 from icprl.stats import Summary
 
 
@@ -116,11 +117,6 @@ def test_sweep_cli_refuses_bad_input_before_starting_anything(tmp_path):
 
 def test_trials_refuse_a_fit_without_train_workers():
     """Train's local mode (num_workers=0) raises inside a Tune trial: refused up front, by study."""
-    import pytest
-
-    from icprl import distributed
-    from icprl.config import TrainConfig
-
     batch = distributed.TrialBatch(
         {}, [("dpt", 0)], Path("nowhere"), "cpu", "darkroom_iprl", TrainConfig(num_workers=0), None, str, print, str
     )
