@@ -1,7 +1,9 @@
 # Ray cluster launcher config for icprl: a CPU head (Ray head, MLflow server, the job driver) and GPU
 # workers that scale from zero. `ray up cluster.yaml`, then from the repo root:
 #   ray job submit --address http://<head>:8265 --working-dir . -- python jobs/full_sweep.py --preset paper \
-#       --tracking-uri http://<head>:5000 --storage /mnt/shared/icprl_store
+#       --tracking-uri http://<head>:5000 --storage s3://<bucket>/icprl_store
+# Every node reads and writes <bucket> (datasets, experts, checkpoints): give the nodes an IAM instance
+# profile that allows it (node_config: IamInstanceProfile), or use a path every node mounts (EFS).
 # Validated against the schema inside the ray package by tests/test_cluster_yaml.py.
 cluster_name: icprl
 max_workers: 8

@@ -19,7 +19,7 @@ import ray
 import torch
 from torch import nn
 
-from icprl import plots
+from icprl import plots, storage
 from icprl.baselines.dts import DoubleThompsonSampling
 from icprl.config import BanditConfig, ExperimentConfig, TrainConfig, config_hash, flatten, to_dict
 from icprl.data import bandit as bdata
@@ -178,7 +178,7 @@ def behavior_regret(b: BanditBatch, thetas: np.ndarray, phi: np.ndarray) -> np.n
     return db.weak_regret(db.arm_rewards(thetas, phi), b.first.numpy(), b.second.numpy())
 
 
-def evaluate_checkpoint(checkpoint: Path, dataset: Path, seed: int) -> dict[str, np.ndarray]:
+def evaluate_checkpoint(checkpoint: str | Path, dataset: str | Path, seed: int) -> dict[str, np.ndarray]:
     """Weak-regret curves ``(B, H)`` of one pretrained policy on each held-out context kind."""
     from icprl import train
 
@@ -246,14 +246,19 @@ def steps(
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
     bc = cfg.bandit
     device = distributed.resolve_device(bc.train.device)
-    storage = Path(cfg.storage).resolve()
+    root = storage.root(cfg.storage)
     progress(
         f"{stamp()} bandit data: {bc.n_train} uniform pretraining contexts, {bc.n_test} held-out problems "
         f"x {len(bdata.KINDS)} kinds (H = {bc.horizon}, |A| = {bc.n_arms}, d = {bc.dim})"
     )
     p = plan(bc)
     dataset = distributed.build_tables(
-        p.digest, storage / "datasets", {"bandit": list(p.shards)}, p.table, p.manifest, distributed.cluster_cpus()
+        p.digest,
+        storage.join(root, "datasets"),
+        {"bandit": list(p.shards)},
+        p.table,
+        p.manifest,
+        distributed.cluster_cpus(),
     )
     progress(f"{stamp()} bandit data: {dataset}")
     cfg_d = to_dict(cfg)
@@ -267,7 +272,7 @@ def steps(
         device,
         STUDY,
         bc.train,
-        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset, job[1]),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, job[1]),
         run_name,
         progress,
         stamp,
@@ -311,7 +316,7 @@ def _log(
         "env": ENV,
         "setting": SETTING,
         "preset": cfg.preset,
-        "dataset_hash": dataset.name,
+        "dataset_hash": storage.name(dataset),
         **extra_tags,
     }
     parent = tr.start(f"{ENV}-{cfg.preset}", {**base, "kind": "study"}, params, extra_tags.get("sweep_run_id"))

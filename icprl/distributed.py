@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import os
 import pickle
-import shutil
 import tempfile
 import time
 from collections.abc import Callable, Generator
@@ -22,6 +21,7 @@ import ray
 import torch
 from ray.tune import Callback as TuneCallback
 
+from icprl import storage
 from icprl.config import ExperimentConfig, from_dict, to_dict
 from icprl.data import build, io, schema
 
@@ -71,11 +71,12 @@ def build_tables(
     make_table: Callable[[Any], pa.Table],
     manifest: Callable[[dict[str, int], float], dict[str, Any]],
     workers: int = 2,
-) -> Path:
+) -> str:
     """Generate each table's shards with Ray Data (one block per shard), write them as Parquet and
-    commit the dataset atomically. A complete dataset of the same hash is reused as is."""
+    commit the dataset atomically; return its ref (:mod:`icprl.storage`). A complete dataset of the
+    same hash is reused as is. On an object store the write tasks upload their shards themselves."""
 
-    def write(tmp: Path) -> dict[str, int]:
+    def write(tmp: Path | str) -> dict[str, int]:
         counts: dict[str, int] = {}
         # Ray Data reserves half of the CPUs for each operator by default; with 2 CPUs that left the
         # generator one task at a time while the cheap Parquet writer held the other CPU idle
@@ -93,14 +94,17 @@ def build_tables(
                 num_cpus=1,
                 compute=ray.data.TaskPoolStrategy(size=workers),
             )
-            rows.write_parquet(str(tmp / table))
-            counts[table] = sum(pq.ParquetFile(f).metadata.num_rows for f in (tmp / table).glob("*.parquet"))
+            rows.write_parquet(storage.join(tmp, table))
+            counts[table] = 0
+            for f in storage.files(storage.join(tmp, table), ".parquet"):
+                fs, path = storage.filesystem(f)
+                counts[table] += pq.read_metadata(path, filesystem=fs).num_rows
         return counts
 
-    return io.write_atomically(root, digest, write, manifest)
+    return str(io.write_atomically(root, digest, write, manifest, remote_staging=True))
 
 
-def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -> Path:
+def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -> str:
     """The DarkRoom context dataset of ``plan`` (tables ``iprl`` and ``dpt``)."""
     tables = {t: [s for s in plan.specs if s.table == t] for t in schema.TABLES}
     return build_tables(plan.digest, root, tables, lambda spec: build.run_spec(plan, spec), plan.manifest, workers)
@@ -124,7 +128,7 @@ class ExpertActor:
         return task_id, str(path)
 
 
-def train_experts(m: Any, tasks: Any, root: Path, progress: Callable[[str], None]) -> dict[int, str]:
+def train_experts(m: Any, tasks: Any, root: str | Path, progress: Callable[[str], None]) -> dict[int, str]:
     """Every task's expert folder: cached ones as they are, the others trained by parallel actors
     (``sac.max_actors`` of them, default one per cluster CPU), each asking for 1 CPU and
     ``sac.gpus_per_expert`` GPUs."""
@@ -191,7 +195,15 @@ def _train_loop(config: dict[str, Any]) -> None:
 
     wrap = ray.train.torch.prepare_model if world > 1 else None
     train.train_policy(
-        cfg, config["algo"], config["seed"], Path(config["dataset"]), device, report, rank, wrap, config["study"]
+        cfg,
+        config["algo"],
+        config["seed"],
+        storage.local(config["dataset"], last=io.MANIFEST),
+        device,
+        report,
+        rank,
+        wrap,
+        config["study"],
     )
 
 
@@ -200,14 +212,14 @@ def fit_policy(
     study: str,
     algo: str,
     seed: int,
-    dataset: Path,
+    dataset: str | Path,
     device: str,
     workers: int,
     run_name: str,
     callbacks: list[Any] | None = None,
     worker_cpus: float = 1.0,
-) -> Path:
-    """One TorchTrainer fit; returns the directory of its best (last reported) checkpoint.
+) -> str:
+    """One TorchTrainer fit; returns the ref of its best (last reported) checkpoint folder.
 
     Inside a Tune trial, pass ``[TuneReportCallback()]`` so every report reaches Tune as a result."""
     from ray.train import FailureConfig, RunConfig, ScalingConfig
@@ -229,7 +241,7 @@ def fit_policy(
         ),
         run_config=RunConfig(
             name=run_name,
-            storage_path=str(Path(cfg.storage, "ray_results").resolve()),
+            storage_path=storage.join(storage.root(cfg.storage), "ray_results"),
             failure_config=FailureConfig(max_failures=1),
             callbacks=callbacks or [],
         ),
@@ -237,24 +249,25 @@ def fit_policy(
     result = trainer.fit()
     if result.checkpoint is None:
         raise RuntimeError(f"training run {run_name} reported no checkpoint")
-    return Path(result.checkpoint.path)
+    path = result.checkpoint.path
+    # an object store's checkpoint path comes without its scheme (``bucket/key``)
+    return f"{storage.root(cfg.storage).split('://')[0]}://{path}" if storage.is_uri(cfg.storage) else path
 
 
-def finished_checkpoint(storage: str | Path, run_name: str) -> str | None:
+def finished_checkpoint(store: str | Path, run_name: str) -> str | None:
     """The checkpoint a completed fit of ``run_name`` left in storage, or None.
 
     Training reports a checkpoint only once, at its end, so any readable one is a finished fit's.
     """
     from icprl import train
 
-    for ck in sorted(
-        Path(storage, "ray_results", run_name).glob(f"checkpoint_*/{train.CHECKPOINT_FILE}"), reverse=True
-    ):
+    base = storage.join(storage.root(store), "ray_results", run_name)
+    for d in sorted((d for d in storage.subdirs(base) if d.startswith("checkpoint_")), reverse=True):
         try:
-            torch.load(ck, map_location="cpu", weights_only=False)
-        except Exception:  # noqa: BLE001 - a half-copied file of a killed run
+            storage.torch_load(storage.join(base, d, train.CHECKPOINT_FILE), map_location="cpu", weights_only=False)
+        except Exception:  # noqa: BLE001 - a half-copied file of a killed run, or none
             continue
-        return str(ck.parent)
+        return storage.join(base, d)
     return None
 
 
@@ -310,29 +323,21 @@ TRIAL_MEMORY = 256 * 2**20
 """Bytes of Ray's ``memory`` resource one trial's driver books (it holds one evaluation record)."""
 
 
-def trial_dir(storage: str | Path, run_name: str) -> Path:
-    return Path(storage, "trials", run_name).resolve()
+def trial_dir(store: str | Path, run_name: str) -> str:
+    return storage.join(storage.root(store), "trials", run_name)
 
 
-def read_trial(storage: str | Path, run_name: str) -> dict[str, Any] | None:
+def read_trial(store: str | Path, run_name: str) -> dict[str, Any] | None:
     """A finished trial's record, or None (missing, or cut short by a kill before its rename)."""
-    f = trial_dir(storage, run_name) / TRIAL_RESULT
-    if not f.is_file():
-        return None
+    f = storage.join(trial_dir(store, run_name), TRIAL_RESULT)
     try:
-        with open(f, "rb") as fh:
-            return pickle.load(fh)
-    except Exception:  # noqa: BLE001 - unreadable: the trial runs again
+        return pickle.loads(storage.read_bytes(f))
+    except Exception:  # noqa: BLE001 - missing or unreadable: the trial runs again
         return None
 
 
-def _write_trial(storage: str | Path, run_name: str, record: dict[str, Any]) -> None:
-    d = trial_dir(storage, run_name)
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".{TRIAL_RESULT}.{os.getpid()}.tmp"
-    with open(tmp, "wb") as fh:
-        pickle.dump(record, fh)
-    os.replace(tmp, d / TRIAL_RESULT)
+def _write_trial(store: str | Path, run_name: str, record: dict[str, Any]) -> None:
+    storage.write_bytes(storage.join(trial_dir(store, run_name), TRIAL_RESULT), pickle.dumps(record))
 
 
 class TrialBatch(NamedTuple):
@@ -340,7 +345,8 @@ class TrialBatch(NamedTuple):
 
     cfg_dict: dict[str, Any]
     jobs: list[Job]
-    dataset: Path
+    dataset: str
+    """The dataset's ref (:mod:`icprl.storage`): a path, or a URI every node reads its own copy of."""
     device: str
     study: str
     train: Any
@@ -384,8 +390,8 @@ def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tup
     cfg = from_dict(ExperimentConfig, spec.cfg_dict)
     job: Job = (config["job"]["algo"], int(config["job"]["seed"]))
     name, study = config["job"]["run_name"], spec.study
-    marker = trial_dir(cfg.storage, name) / "fit_done"
-    retried = marker.is_file()
+    marker = storage.join(trial_dir(cfg.storage, name), "fit_done")
+    retried = storage.exists(marker)
     ckpt = finished_checkpoint(cfg.storage, name) if (spec.resume or retried) else None
     if ckpt is not None:
         print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
@@ -395,16 +401,15 @@ def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tup
             study,
             job[0],
             job[1],
-            Path(spec.dataset),
+            spec.dataset,
             spec.device,
             spec.workers,
             name,
             [TuneReportCallback()],
             spec.worker_cpus,
         )
-        ckpt = str(fitted)
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        marker.write_text(ckpt)
+        ckpt = fitted
+        storage.write_bytes(marker, ckpt.encode())
         if name in crash_after_fit and not retried:
             print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
             os._exit(1)
@@ -489,19 +494,19 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
     outcomes: list[Outcome] = []
     grid, crash_after_fit, totals = [], [], []
     for i, b in enumerate(batches):
-        storage = Path(b.cfg_dict["storage"]).resolve()
+        store = storage.root(b.cfg_dict["storage"])
         checkpoints: dict[Job, str] = {}
         evals: dict[Job, Any] = {}
         todo = 0
         for job in b.jobs:
             name = b.run_name(job)
-            rec = read_trial(storage, name) if b.resume else None
+            rec = read_trial(store, name) if b.resume else None
             if rec is not None:
                 checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
                 b.progress(f"{b.stamp()} trial: {b.study} {job[0]} seed {job[1]} finished before; not run again")
                 continue
             if not b.resume:
-                shutil.rmtree(trial_dir(storage, name), ignore_errors=True)
+                storage.delete(trial_dir(store, name))
             grid.append({"batch": i, "algo": job[0], "seed": job[1], "run_name": name})
             todo += 1
             if crash == f"{b.study}/{job[0]}/{job[1]}":
@@ -519,7 +524,7 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
                        b.launch_eval, b.resume)
             for b in batches
         ]  # fmt: skip
-        storage = Path(batches[0].cfg_dict["storage"]).resolve()
+        store = storage.root(batches[0].cfg_dict["storage"])
         trainable = tune.with_resources(
             tune.with_parameters(_trial, specs=specs, crash_after_fit=tuple(crash_after_fit)),
             # no CPU (the fit's Train workers and the evaluation task hold those); Tune refuses an
@@ -533,7 +538,7 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
             tune_config=tune.TuneConfig(max_concurrent_trials=concurrent, reuse_actors=True),
             run_config=tune.RunConfig(
                 name=f"{studies}-{time.strftime('%Y%m%d-%H%M%S')}",
-                storage_path=str(storage / "tune"),
+                storage_path=storage.join(store, "tune"),
                 failure_config=tune.FailureConfig(max_failures=2),
                 callbacks=[_Progress(batches, totals)],
                 verbose=0,
@@ -549,7 +554,7 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
         for g in grid:
             b = batches[g["batch"]]
             job = (g["algo"], g["seed"])
-            rec = read_trial(Path(b.cfg_dict["storage"]).resolve(), g["run_name"])
+            rec = read_trial(b.cfg_dict["storage"], g["run_name"])
             if rec is None:
                 missing.append(f"{b.study} {job[0]} seed {job[1]}")
                 continue

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from icprl import plots
+from icprl import plots, storage
 from icprl.behavior import sac_experts
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, flatten, from_dict, to_dict
 from icprl.data import io, schema
@@ -90,7 +90,7 @@ class MWPlan:
             "metaworld": to_dict(self.cfg),
             "tasks": self.tasks.tolist(),
             "splits": self.splits,
-            "experts": {str(k): Path(v).name for k, v in self.experts.items()},
+            "experts": {str(k): storage.name(v) for k, v in self.experts.items()},
             "obs_dim": self.dims[0],
             "act_dim": self.dims[1],
             "row_counts": row_counts,
@@ -120,7 +120,7 @@ def plan(m: MetaWorldConfig, experts: dict[int, str]) -> MWPlan:
     for t in splits["test"]:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
             shards.append(mwdata.MWShard("test", t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, 2, t, qi)))
-    expert_hashes = [Path(experts[t]).name for t in range(len(tasks))]
+    expert_hashes = [storage.name(experts[t]) for t in range(len(tasks))]
     data_part = {k: v for k, v in to_dict(m).items() if k in DATA_FIELDS}
     digest = config_hash(
         data_part, {"schema_version": schema.SCHEMA_VERSION, "table": mwdata.TABLE, "experts": expert_hashes}
@@ -253,7 +253,12 @@ def deploy_tokens(
     return returns, success
 
 
-def evaluate_checkpoint(checkpoint: Path, dataset: Path) -> dict[str, Any]:
+def _history(expert: str) -> list[dict[str, float]]:
+    """An expert's SAC evaluation history (read from this node's copy of an object-store expert)."""
+    return json.loads((storage.local(expert) / sac_experts.HISTORY_FILE).read_text())
+
+
+def evaluate_checkpoint(checkpoint: str | Path, dataset: str | Path) -> dict[str, Any]:
     from icprl import train
 
     policy, ckpt = train.load_policy(checkpoint)
@@ -342,19 +347,19 @@ def steps(
     t0 = time.perf_counter()
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
     m = cfg.metaworld
-    storage = Path(cfg.storage).resolve()
+    root = storage.root(cfg.storage)
     tasks, splits = tasks_and_split(m)
     progress(
         f"{stamp()} metaworld: {m.env_name}, {len(tasks)} tasks ({len(splits['train'])} pretraining, "
         f"{len(splits['val'])} validation, {len(splits['test'])} held out), SAC up to {m.sac.max_steps} steps each"
     )
-    experts = distributed.train_experts(m, tasks, storage / "experts", progress)
+    experts = distributed.train_experts(m, tasks, storage.join(root, "experts"), progress)
     if m.sac_scratch_episodes * m.horizon > m.sac.max_steps:
         raise ValueError(
             f"metaworld.sac_scratch_episodes={m.sac_scratch_episodes} needs {m.sac_scratch_episodes * m.horizon} "
             f"SAC steps, more than metaworld.sac.max_steps={m.sac.max_steps}"
         )
-    infos = [{**io.read_manifest(Path(experts[t])), "path": experts[t]} for t in range(len(tasks))]
+    infos = [{**io.read_manifest(experts[t]), "path": experts[t]} for t in range(len(tasks))]
     for e in infos:
         progress(
             f"{stamp()}   expert task {e['task_id']}: {e['steps']} steps, {e['train_seconds']:.0f}s, converged "
@@ -362,7 +367,12 @@ def steps(
         )
     p = plan(m, experts)
     dataset = distributed.build_tables(
-        p.digest, storage / "datasets", {mwdata.TABLE: list(p.shards)}, p.table, p.manifest, distributed.cluster_cpus()
+        p.digest,
+        storage.join(root, "datasets"),
+        {mwdata.TABLE: list(p.shards)},
+        p.table,
+        p.manifest,
+        distributed.cluster_cpus(),
     )
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} metaworld data: {dataset} ({manifest['row_counts']} rows)")
@@ -378,7 +388,7 @@ def steps(
         device,
         STUDY,
         m.train,
-        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset),
         run_name,
         progress,
         stamp,
@@ -404,10 +414,7 @@ def references(
     by_id = {e["task_id"]: e for e in experts}
     out["expert"] = mean_ci95(np.array([by_id[t]["converged_return"] for t in test]))
     budget = m.sac_scratch_episodes * m.horizon
-    scratch = [
-        sac_experts.scratch_baseline(json.loads(Path(e["path"], sac_experts.HISTORY_FILE).read_text()), budget)
-        for e in (by_id[t] for t in test)
-    ]
+    scratch = [sac_experts.scratch_baseline(_history(e["path"]), budget) for e in (by_id[t] for t in test)]
     out["sac_scratch"] = mean_ci95(np.array([s["return"] for s in scratch]))
     out["sac_scratch_success"] = mean_ci95(np.array([s["success"] for s in scratch]))
     return out
@@ -487,7 +494,7 @@ def _log(
                 {**params, "task_id": str(e["task_id"])},
                 parent,
             )
-            tr.history(rid, json.loads(Path(e["path"], sac_experts.HISTORY_FILE).read_text()))
+            tr.history(rid, _history(e["path"]))
             tr.metrics(
                 rid,
                 {

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from icprl import metaworld_study as mws
-from icprl import plots
+from icprl import plots, storage
 from icprl import tprl_study as ts
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, to_dict
 from icprl.data import io, schema
@@ -85,7 +85,7 @@ class Plan:
             "metaworld_tprl": to_dict(self.cfg.metaworld_tprl),
             "tasks": self.tasks.tolist(),
             "splits": self.splits,
-            "experts": {str(k): Path(v).name for k, v in self.experts.items()},
+            "experts": {str(k): storage.name(v) for k, v in self.experts.items()},
             "obs_dim": self.dims[0],
             "act_dim": self.dims[1],
             "row_counts": row_counts,
@@ -119,7 +119,7 @@ def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
         "metaworld": {k: v for k, v in to_dict(m).items() if k in MW_DATA_FIELDS},
         "metaworld_tprl": {k: v for k, v in to_dict(t).items() if k in TPRL_DATA_FIELDS},
     }
-    expert_hashes = [Path(experts[i]).name for i in range(len(tasks))]
+    expert_hashes = [storage.name(experts[i]) for i in range(len(tasks))]
     digest = config_hash(
         data, {"schema_version": schema.SCHEMA_VERSION, "table": mtdata.TABLE, "experts": expert_hashes}
     )
@@ -183,7 +183,7 @@ def dataset_domain(cfg: ExperimentConfig, dataset: Path) -> ts.Domain:
 
 
 # ------------------------------------------------------------------------------------- evaluation
-def evaluate_checkpoint(checkpoint: Path, dataset: Path, seed: int) -> dict[str, Any]:
+def evaluate_checkpoint(checkpoint: str | Path, dataset: str | Path, seed: int) -> dict[str, Any]:
     """Deploy one fit on every held-out pair, one MuJoCo episode each (mean actions). DP²T conditions
     on the pair; ICRG labels the pair's behavior trajectory with R_psi conditioned on the pair and
     acts on that reward-augmented trajectory (Algorithm 2). ICRG also reports the reward estimator's
@@ -191,7 +191,7 @@ def evaluate_checkpoint(checkpoint: Path, dataset: Path, seed: int) -> dict[str,
     rewards for the figure."""
     from icprl import train
 
-    ckpt = torch.load(Path(checkpoint) / train.CHECKPOINT_FILE, map_location="cpu", weights_only=False)
+    ckpt = torch.load(storage.local(checkpoint) / train.CHECKPOINT_FILE, map_location="cpu", weights_only=False)
     cfg = from_dict(ExperimentConfig, ckpt["config"])
     dom = domain(cfg, ckpt["spec"]["obs_dim"], ckpt["spec"]["act_dim"])
     models = ts.load_models(dom, ckpt)
@@ -249,7 +249,7 @@ def steps(
     t0 = time.perf_counter()
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
     m, t = cfg.metaworld, cfg.metaworld_tprl
-    storage = Path(cfg.storage).resolve()
+    root = storage.root(cfg.storage)
     tasks, splits = mws.tasks_and_split(m)
     progress(
         f"{stamp()} metaworld tprl: {m.env_name}, {len(tasks)} tasks ({len(splits['train'])} pretraining, "
@@ -257,11 +257,16 @@ def steps(
         f"pretraining task from the {t.pair_fraction:.0%} checkpoint, {t.eval_pairs_per_task} per held-out task "
         "and quality"
     )
-    experts = distributed.train_experts(m, tasks, storage / "experts", progress)
-    infos = [{**io.read_manifest(Path(experts[i])), "path": experts[i]} for i in range(len(tasks))]
+    experts = distributed.train_experts(m, tasks, storage.join(root, "experts"), progress)
+    infos = [{**io.read_manifest(experts[i]), "path": experts[i]} for i in range(len(tasks))]
     p = plan(cfg, experts)
     dataset = distributed.build_tables(
-        p.digest, storage / "datasets", {mtdata.TABLE: list(p.shards)}, p.table, p.manifest, distributed.cluster_cpus()
+        p.digest,
+        storage.join(root, "datasets"),
+        {mtdata.TABLE: list(p.shards)},
+        p.table,
+        p.manifest,
+        distributed.cluster_cpus(),
     )
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} metaworld tprl data: {dataset} ({manifest['row_counts']} rows)")
@@ -272,7 +277,7 @@ def steps(
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
     checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg), jobs, dataset, device, STUDY, t.train,
-        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset, job[1]),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, job[1]),
         run_name, progress, stamp, resume,
     )  # fmt: skip
     meta = load(dataset, "test")[1]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from icprl import deploy, distributed, plots, train
+from icprl import deploy, distributed, plots, storage, train
 from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, ExperimentConfig, config_hash, flatten, to_dict
 from icprl.data import build, io, loader
@@ -56,7 +56,9 @@ class StudyResult:
     artifacts: Path
 
 
-def evaluate_checkpoint(checkpoint: Path, dataset: Path, cfg: ExperimentConfig, seed: int) -> dict[str, Any]:
+def evaluate_checkpoint(
+    checkpoint: str | Path, dataset: str | Path, cfg: ExperimentConfig, seed: int
+) -> dict[str, Any]:
     """Deploy one checkpoint on every held-out context of its table; true returns per context."""
     policy, ckpt = train.load_policy(checkpoint)
     batch, meta = loader.load(dataset, train.CONTEXT_TABLE[ckpt["algo"]], "test")
@@ -111,7 +113,7 @@ def steps(
     t0 = time.perf_counter()
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
     device = distributed.resolve_device(cfg.train.device)
-    storage = Path(cfg.storage).resolve()
+    root = storage.root(cfg.storage)
 
     progress(f"{stamp()} data: calibrating behavior policies and planning the dataset")
     plan = build.plan(cfg.env, cfg.data)
@@ -120,7 +122,7 @@ def steps(
             f"{stamp()}   {q:6s}: p = {c.p:.4f}, measured return {c.measured_fraction:.3f} of optimum "
             f"(target {c.target})"
         )
-    dataset = distributed.build_dataset(plan, storage / "datasets", workers=distributed.cluster_cpus())
+    dataset = distributed.build_dataset(plan, storage.join(root, "datasets"), workers=distributed.cluster_cpus())
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} data: {dataset} ({manifest['row_counts']} rows, hash {plan.digest})")
 
@@ -134,7 +136,7 @@ def steps(
         device,
         STUDY,
         cfg.train,
-        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, cfg, job[1]),
         run_name,
         progress,
         stamp,

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from icprl import deploy, plots, study
+from icprl import deploy, plots, storage, study
 from icprl.config import QUALITIES, ExperimentConfig, config_hash, to_dict
 from icprl.data import build, io, schema
 from icprl.data import tprl as tdata
@@ -583,10 +583,12 @@ def bayes_reference(dataset: Path, cfg: ExperimentConfig) -> tuple[float, int]:
     return tprl_bound.bayes_pref_accuracy(post, r1, r2, n(b.reward_1.sum(1)), n(b.reward_2.sum(1)), m.task_id)
 
 
-def evaluate_checkpoint(checkpoint: Path, dataset: Path, cfg: ExperimentConfig, seed: int) -> dict[str, Any]:
+def evaluate_checkpoint(
+    checkpoint: str | Path, dataset: str | Path, cfg: ExperimentConfig, seed: int
+) -> dict[str, Any]:
     from icprl import train
 
-    ckpt = torch.load(Path(checkpoint) / train.CHECKPOINT_FILE, map_location="cpu", weights_only=False)
+    ckpt = torch.load(storage.local(checkpoint) / train.CHECKPOINT_FILE, map_location="cpu", weights_only=False)
     models = load_checkpoint_models(ckpt)
     b, m = load(dataset, "test")
     goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[m.task_id]
@@ -638,14 +640,19 @@ def steps(
     stamp = lambda: f"[{time.perf_counter() - t0:6.0f}s]"  # noqa: E731
     t = cfg.tprl
     device = distributed.resolve_device(t.train.device)
-    storage = Path(cfg.storage).resolve()
+    root = storage.root(cfg.storage)
     progress(
         f"{stamp()} tprl data: {t.pairs_per_task} pairs per pretraining task, "
         f"{t.eval_pairs_per_task} per held-out task and quality"
     )
     p, make = plan(cfg)
     dataset = distributed.build_tables(
-        p.digest, storage / "datasets", {tdata.TABLE: list(p.shards)}, make, p.manifest, distributed.cluster_cpus()
+        p.digest,
+        storage.join(root, "datasets"),
+        {tdata.TABLE: list(p.shards)},
+        make,
+        p.manifest,
+        distributed.cluster_cpus(),
     )
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} tprl data: {dataset} ({manifest['row_counts']} rows)")
@@ -654,7 +661,7 @@ def steps(
     run_name = lambda job: f"{ENV}-{SETTING}-{job[0]}-s{job[1]}-{tag}"  # noqa: E731
     checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg), jobs, dataset, device, STUDY, t.train,
-        lambda job, ck: distributed.evaluate(evaluate_checkpoint, Path(ck), dataset, cfg, job[1]),
+        lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, cfg, job[1]),
         run_name, progress, stamp, resume,
     )  # fmt: skip
     behavior, optimum = study.reference_returns(manifest, cfg)

@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from icprl import storage
 from icprl.config import TrackingConfig
 
 # mlflow is imported where it is used: the study modules import this one, and Ray Train workers and
@@ -94,7 +95,8 @@ class Tracker:
                 {**params, "algo": algo, "seed": str(seed)},
                 parent=parent,
             )
-            ckpt = load(Path(ck))
+            local_ck = storage.local(ck)  # an object-store checkpoint: this node's copy
+            ckpt = load(local_ck)
             self.history(rid, ckpt["history"])
             self.metrics(
                 rid,
@@ -104,7 +106,7 @@ class Tracker:
                     "train_seconds": ckpt["seconds"],
                 },
             )
-            self.artifact(rid, Path(ck), "checkpoint")
+            self.artifact(rid, local_ck, "checkpoint")
             self.finish(rid)
             ids[(algo, seed)] = rid
         return ids

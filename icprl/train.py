@@ -16,6 +16,7 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import nn
 
+from icprl import storage
 from icprl.config import ExperimentConfig, TrainConfig, to_dict
 from icprl.data import loader
 from icprl.data.loader import ContextBatch, select_rows, to_device
@@ -281,6 +282,7 @@ def load_policy(path: Path, device: torch.device | str = "cpu") -> tuple[Any, di
     """A policy and its checkpoint dict (which embeds the full experiment config)."""
     from icprl.config import ModelConfig, from_dict
 
+    path = storage.local(path)  # a checkpoint folder on an object store: this node's copy
     file = path / CHECKPOINT_FILE if path.is_dir() else path
     ckpt = torch.load(file, map_location=device, weights_only=False)
     policy: nn.Module

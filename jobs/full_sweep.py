@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from icprl import distributed, spaces, studies, sweep
+from icprl import distributed, spaces, storage, studies, sweep
 from icprl.config import ExperimentConfig, override, preset
 
 STUDIES = studies.NAMES
@@ -33,7 +33,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
     ap.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
     ap.add_argument("--tracking-uri", default=None, help="MLflow store or server (default: sqlite:///mlflow.db)")
-    ap.add_argument("--storage", default=None, help="datasets, checkpoints and Ray results (default: icprl_store)")
+    ap.add_argument(
+        "--storage",
+        default=None,
+        help="datasets, checkpoints and Ray results: a path or a bucket URI, s3://bucket/icprl (default: icprl_store)",
+    )
     ap.add_argument("--seeds", type=int, default=None, help="number of pretraining seeds (default: the preset's)")
     ap.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"])
     ap.add_argument(
@@ -57,14 +61,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.tracking_uri:
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=args.tracking_uri))
     if args.storage:
-        if "://" in args.storage:
-            print(
-                f"--storage {args.storage}: object-store URIs are not supported yet; give a path that every "
-                "node mounts (NFS, EFS, a local path on one machine)",
-                file=sys.stderr,
-            )
+        try:  # a URI whose scheme pyarrow cannot open is refused before any Ray or MLflow work
+            root = storage.root(args.storage)
+            storage.filesystem(root)
+        except storage.StorageError as e:
+            print(f"--storage: {e}", file=sys.stderr)
             return 2
-        cfg = dataclasses.replace(cfg, storage=args.storage)
+        cfg = dataclasses.replace(cfg, storage=root)
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
     if args.device:  # every study's TrainConfig

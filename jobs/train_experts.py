@@ -18,11 +18,10 @@ os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
 import argparse  # noqa: E402
 import sys
-from pathlib import Path
 
 import numpy as np
 
-from icprl import distributed
+from icprl import distributed, storage
 from icprl.behavior import sac_experts
 from icprl.config import preset
 from icprl.data import metaworld as mwdata
@@ -47,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     distributed.init_ray(args.address, args.num_cpus)
     # train_experts numbers tasks by position: pass the chosen ones, then map back
-    paths = distributed.train_experts(m, vecs[ids], Path(args.storage).resolve() / "experts", print)
+    paths = distributed.train_experts(m, vecs[ids], storage.join(storage.root(args.storage), "experts"), print)
     print(
         "| task | steps | train seconds | converged return | success (last 3 evals) | "
         f"deterministic success | stochastic success ({args.episodes} episodes) |"

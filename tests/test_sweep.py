@@ -107,7 +107,8 @@ def test_sweep_cli_refuses_bad_input_before_starting_anything(tmp_path):
 
     job = [sys.executable, str(Path(__file__).resolve().parents[1] / "jobs" / "full_sweep.py")]
     for extra, message in (
-        (["--storage", "s3://bucket/icprl"], "object-store URIs are not supported yet"),
+        (["--storage", "nosuch://bucket/icprl"], "--storage: storage 'nosuch://bucket/icprl': cannot open it"),
+        (["--storage", "s3://bucket/icprl?endpoint_override=x"], "query parameters are not supported"),
         (["--studies", "darkroom_iprl,nope"], "unknown studies ['nope']"),
     ):
         proc = subprocess.run(job + extra, cwd=tmp_path, env=job_env(), capture_output=True, text=True, timeout=120)

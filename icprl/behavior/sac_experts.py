@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from icprl import storage
 from icprl.config import MetaWorldConfig, SACConfig, config_hash, to_dict
 from icprl.data import io, schema
 from icprl.envs import metaworld_reach as mw
@@ -103,8 +104,9 @@ def evaluate_policy(predict: Callable[[np.ndarray], np.ndarray], env: Any) -> tu
 
 def train_expert(
     m: MetaWorldConfig, task_id: int, task: np.ndarray, root: str | Path, progress: Callable[[str], None] = print
-) -> Path:
-    """Train (or find in the cache) the expert of one task; return its folder."""
+) -> Path | str:
+    """Train (or find in the cache) the expert of one task; return its folder (a URI for an
+    object-store ``root``: trained in a local staging folder, then uploaded)."""
     digest = expert_digest(m, task)
     final = io.final_dir(root, digest)
     if io.is_complete(final):
@@ -211,7 +213,7 @@ class Expert:
     def load(cls, path: str | Path) -> Expert:
         from stable_baselines3 import SAC
 
-        path = Path(path)
+        path = storage.local(path, last=io.MANIFEST)  # an object-store expert: this node's copy
         manifest = io.read_manifest(path)
         model = SAC.load(path / MODEL_FILE, device="cpu")
         actors = {}

@@ -4,6 +4,10 @@ Layout: ``<root>/<hash>/manifest.json`` and ``<root>/<hash>/<table>/*.parquet``.
 under ``<root>/.tmp-<hash>-<uuid>/`` and renamed into place after its manifest is written, so a
 directory at its final path with a manifest is complete; a killed run leaves only a ``.tmp-`` folder,
 which is never read and is cleaned up by the next build of the same hash.
+
+``root`` may be an object-store URI (:mod:`icprl.storage`): there is no atomic rename, so the files
+are copied from the staging prefix to the final one and the manifest is written last, after them;
+readers take a folder without a manifest for incomplete, and the next build replaces it.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from icprl import storage
 from icprl.data import schema
 
 MANIFEST = "manifest.json"
@@ -32,12 +37,15 @@ class DatasetError(ValueError):
     """A dataset on disk that does not match what this code expects (names the file and field)."""
 
 
-def final_dir(root: str | Path, digest: str) -> Path:
-    return Path(root) / digest
+def final_dir(root: str | Path, digest: str) -> Path | str:
+    """``<root>/<digest>``: a Path for local storage, a URI string for an object store."""
+    return storage.join(root, digest) if storage.is_uri(root) else Path(root) / digest
 
 
-def is_complete(path: Path) -> bool:
-    return (path / MANIFEST).is_file()
+def is_complete(path: str | Path) -> bool:
+    if storage.is_uri(path):
+        return storage.exists(storage.join(path, MANIFEST))
+    return (Path(path) / MANIFEST).is_file()
 
 
 def new_tmp_dir(root: str | Path, digest: str) -> Path:
@@ -81,21 +89,51 @@ def commit(tmp: Path, final: Path, manifest: dict[str, Any]) -> Path:
 def write_atomically(
     root: str | Path,
     digest: str,
-    write: Callable[[Path], dict[str, int]],
+    write: Callable[[Any], dict[str, int]],
     manifest: Callable[[dict[str, int], float], dict[str, Any]],
-) -> Path:
-    """The dataset ``<root>/<digest>``: reused when complete, else ``write(staging_dir)`` fills a
-    staging folder (returning row counts per table) and it is committed with its manifest."""
+    remote_staging: bool = False,
+) -> Path | str:
+    """The dataset ``<root>/<digest>``: reused when complete, else ``write(staging)`` fills a staging
+    folder (returning row counts per table) and it is committed with its manifest.
+
+    For an object-store ``root``, ``write`` gets a local staging Path, uploaded afterwards; with
+    ``remote_staging`` it gets a staging URI on the store instead (Ray Data tasks on any node write
+    there) and the files are copied server-side."""
     final = final_dir(root, digest)
     if is_complete(final):
         return final
     t0 = time.perf_counter()
-    tmp = new_tmp_dir(root, digest)
-    counts = write(tmp)
-    return commit(tmp, final, manifest(counts, time.perf_counter() - t0))
+    if not storage.is_uri(root):
+        tmp = new_tmp_dir(root, digest)
+        counts = write(tmp)
+        return commit(tmp, Path(final), manifest(counts, time.perf_counter() - t0))
+    if remote_staging:
+        for stale in storage.subdirs(root):
+            if stale.startswith(f".tmp-{digest}-"):
+                storage.delete(storage.join(root, stale))
+        tmp_ref = storage.join(root, f".tmp-{digest}-{uuid.uuid4().hex[:8]}")
+        counts = write(tmp_ref)
+        storage.delete(final)  # the partial copy of a killed commit
+        storage.copy_tree(tmp_ref, str(final))
+        m = manifest(counts, time.perf_counter() - t0)
+        storage.write_bytes(storage.join(final, MANIFEST), json.dumps(m, indent=2, sort_keys=True).encode())
+        storage.delete(tmp_ref)
+        return final
+    tmp = new_tmp_dir(storage.cache_dir() / "staging", digest)
+    try:
+        counts = write(tmp)
+        part = tmp / MANIFEST
+        part.write_text(json.dumps(manifest(counts, time.perf_counter() - t0), indent=2, sort_keys=True))
+        storage.delete(final)
+        storage.publish(tmp, str(final), last=MANIFEST)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return final
 
 
-def read_manifest(path: Path) -> dict[str, Any]:
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """The manifest of a complete dataset (or expert) folder; a URI is read from this node's copy."""
+    path = storage.local(path, last=MANIFEST)
     file = path / MANIFEST
     if not file.is_file():
         raise DatasetError(f"{file}: no manifest; the dataset is incomplete or not an icprl dataset")
@@ -132,9 +170,11 @@ def check_file(file: Path, expected: pa.Schema) -> None:
             )
 
 
-def read_table(path: Path, table: str, split: str | None = None, expected: pa.Schema | None = None) -> pa.Table:
+def read_table(path: str | Path, table: str, split: str | None = None, expected: pa.Schema | None = None) -> pa.Table:
     """Read one table of a complete dataset, checking every file against the schema first
-    (``expected`` defaults to the DarkRoom table of the manifest's dims)."""
+    (``expected`` defaults to the DarkRoom table of the manifest's dims). A URI is read from this
+    node's copy (downloaded once)."""
+    path = storage.local(path, last=MANIFEST)
     manifest = read_manifest(path)
     expected = expected if expected is not None else schema.schema(table, dims_of(manifest))
     files = sorted((path / table).glob("*.parquet"))
@@ -148,7 +188,7 @@ def read_table(path: Path, table: str, split: str | None = None, expected: pa.Sc
     return out.sort_by([("split", "ascending"), ("task_id", "ascending"), ("context_idx", "ascending")])
 
 
-def content_hash(path: Path, tables: tuple[str, ...] = schema.TABLES, expected: pa.Schema | None = None) -> str:
+def content_hash(path: str | Path, tables: tuple[str, ...] = schema.TABLES, expected: pa.Schema | None = None) -> str:
     """sha256 of every table's rows in canonical order, independent of file layout and writer."""
     h = hashlib.sha256()
     for t in tables:

@@ -69,7 +69,7 @@ def load(path: Path, table: str, split: str) -> tuple[ContextBatch, ContextMeta]
     """Load every context of ``split`` from ``table`` of the dataset at ``path`` (CPU tensors)."""
     tab = io.read_table(path, table, split)
     if tab.num_rows == 0:
-        raise io.DatasetError(f"{path / table}: no rows for split {split!r}")
+        raise io.DatasetError(f"{path}/{table}: no rows for split {split!r}")
 
     def col(name: str, dtype: torch.dtype) -> torch.Tensor:
         return torch.from_numpy(np.array(schema.column_numpy(tab, name))).to(dtype)
