@@ -252,14 +252,7 @@ def steps(
         f"x {len(bdata.KINDS)} kinds (H = {bc.horizon}, |A| = {bc.n_arms}, d = {bc.dim})"
     )
     p = plan(bc)
-    dataset = distributed.build_tables(
-        p.digest,
-        storage.join(root, "datasets"),
-        {"bandit": list(p.shards)},
-        p.table,
-        p.manifest,
-        distributed.cluster_cpus(),
-    )
+    dataset = distributed.build_study_table(root, "bandit", p)
     progress(f"{stamp()} bandit data: {dataset}")
     cfg_d = to_dict(cfg)
     jobs = [(a, s) for a in bc.algos for s in cfg.seeds]

@@ -104,6 +104,19 @@ def build_tables(
     return str(io.write_atomically(root, digest, write, manifest, remote_staging=True))
 
 
+def build_study_table(store: str, table: str, plan: Any, make_table: Callable[[Any], pa.Table] | None = None) -> str:
+    """A study's one-table dataset under ``<store>/datasets``: ``plan`` has ``digest``, ``shards``,
+    ``manifest`` and (unless ``make_table`` is given) ``table``; one generation task per cluster CPU."""
+    return build_tables(
+        plan.digest,
+        storage.join(store, "datasets"),
+        {table: list(plan.shards)},
+        make_table or plan.table,
+        plan.manifest,
+        cluster_cpus(),
+    )
+
+
 def build_dataset(plan: build.DatasetPlan, root: str | Path, workers: int = 2) -> str:
     """The DarkRoom context dataset of ``plan`` (tables ``iprl`` and ``dpt``)."""
     tables = {t: [s for s in plan.specs if s.table == t] for t in schema.TABLES}

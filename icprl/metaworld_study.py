@@ -366,14 +366,7 @@ def steps(
             f"return {e['converged_return']:.1f}, success {e['converged_success']:.0f}"
         )
     p = plan(m, experts)
-    dataset = distributed.build_tables(
-        p.digest,
-        storage.join(root, "datasets"),
-        {mwdata.TABLE: list(p.shards)},
-        p.table,
-        p.manifest,
-        distributed.cluster_cpus(),
-    )
+    dataset = distributed.build_study_table(root, mwdata.TABLE, p)
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} metaworld data: {dataset} ({manifest['row_counts']} rows)")
 

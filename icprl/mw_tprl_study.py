@@ -260,14 +260,7 @@ def steps(
     experts = distributed.train_experts(m, tasks, storage.join(root, "experts"), progress)
     infos = [{**io.read_manifest(experts[i]), "path": experts[i]} for i in range(len(tasks))]
     p = plan(cfg, experts)
-    dataset = distributed.build_tables(
-        p.digest,
-        storage.join(root, "datasets"),
-        {mtdata.TABLE: list(p.shards)},
-        p.table,
-        p.manifest,
-        distributed.cluster_cpus(),
-    )
+    dataset = distributed.build_study_table(root, mtdata.TABLE, p)
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} metaworld tprl data: {dataset} ({manifest['row_counts']} rows)")
 

@@ -646,14 +646,7 @@ def steps(
         f"{t.eval_pairs_per_task} per held-out task and quality"
     )
     p, make = plan(cfg)
-    dataset = distributed.build_tables(
-        p.digest,
-        storage.join(root, "datasets"),
-        {tdata.TABLE: list(p.shards)},
-        make,
-        p.manifest,
-        distributed.cluster_cpus(),
-    )
+    dataset = distributed.build_study_table(root, tdata.TABLE, p, make)
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} tprl data: {dataset} ({manifest['row_counts']} rows)")
     jobs = [(a, s) for a in t.algos for s in cfg.seeds]
