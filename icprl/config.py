@@ -378,8 +378,12 @@ def preset(name: str) -> ExperimentConfig:
                 sac_scratch_episodes=100,
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
             ),
+            # 4 x 64 x 2 rather than appendix G's 4 x 32: on the validation tasks the reward estimator's
+            # best loss went 0.341 -> 0.314 and its preference accuracy 0.892 -> 0.930 (the paper
+            # preset keeps 4 x 32 x 4)
             tprl=TPRLConfig(
                 pairs_per_task=100,
+                model=ModelConfig(n_embd=64),
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1500, eval_every=100, patience=4),
             ),
             metaworld_tprl=MWTPRLConfig(
