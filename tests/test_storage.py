@@ -133,10 +133,11 @@ def test_experts_are_trained_into_the_bucket_and_loaded_from_it(s3, ray_local):
 
 
 @pytest.mark.slow
-def test_smoke_study_runs_and_resumes_on_the_bucket(s3, tmp_path, smoke_cfg):
+def test_smoke_study_runs_on_the_bucket(s3, tmp_path, smoke_cfg):
     """The sweep job with ``--storage s3://...``: data from Ray Data tasks, Ray Train checkpoints,
-    Tune state and trial records all on the bucket; evaluation reads them back; ``--resume``
-    finds the finished trials there."""
+    Tune state and trial records all on the bucket; evaluation reads them back, and so do
+    ``--resume``'s readers (``read_trial``, ``finished_checkpoint``; the kill-and-resume path
+    itself is tests/test_resume.py's)."""
     uri = f"s3://{BUCKET}/store"
     cmd = sweep_command(tmp_path, f"sqlite:///{tmp_path / 'mlflow.db'}", "--studies", "darkroom_iprl", "--storage", uri)
     env = {**job_env(), **s3}
@@ -152,7 +153,3 @@ def test_smoke_study_runs_and_resumes_on_the_bucket(s3, tmp_path, smoke_cfg):
         assert rec["checkpoint"].startswith(f"{uri}/ray_results/{t}/checkpoint_")
     assert distributed.finished_checkpoint(uri, trials[0]) == distributed.read_trial(uri, trials[0])["checkpoint"]
     assert storage.subdirs(storage.join(uri, "tune"))
-
-    again = subprocess.run([*cmd, "--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
-    assert again.stdout.count("finished before; not run again") == n
