@@ -15,6 +15,7 @@ object store has no atomic folder rename.
 
 from __future__ import annotations
 
+import functools
 import io as _io
 import os
 import shutil
@@ -60,13 +61,25 @@ def name(ref: str | Path) -> str:
 
 
 def filesystem(ref: str | Path) -> tuple[pafs.FileSystem, str]:
-    """``(filesystem, path inside it)`` of a ref."""
+    """``(filesystem, path inside it)`` of a ref. A bucket's filesystem is opened once per process:
+    opening an S3 URI asks the store for the bucket's region, a round trip every call would repeat."""
     if not is_uri(ref):
         return pafs.LocalFileSystem(), str(Path(ref).resolve())
+    scheme, rest = str(ref).split("://", 1)
     try:
+        if scheme in _BUCKET_SCHEMES:  # their paths are ``bucket/key``, the URI without its scheme
+            return _bucket_filesystem(scheme, rest.split("/", 1)[0]), rest.rstrip("/")
         return pafs.FileSystem.from_uri(str(ref))
     except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds for a bad URI
         raise StorageError(f"storage {ref!r}: cannot open it ({e})") from e
+
+
+_BUCKET_SCHEMES = ("s3", "gs", "gcs")
+
+
+@functools.cache
+def _bucket_filesystem(scheme: str, bucket: str) -> pafs.FileSystem:
+    return pafs.FileSystem.from_uri(f"{scheme}://{bucket}")[0]
 
 
 def exists(ref: str | Path) -> bool:
@@ -148,14 +161,10 @@ def publish(local_dir: str | Path, ref: str, last: str | None = None) -> str:
 def copy_tree(src: str, dest: str) -> None:
     """Copy every file under the folder ``src`` to ``dest`` (the same store: a server-side copy)."""
     fs, s = filesystem(src)
-    fs2, d = filesystem(dest)
+    _, d = filesystem(dest)
     for info in fs.get_file_info(pafs.FileSelector(s, recursive=True, allow_not_found=True)):
         if info.type == pafs.FileType.File:
-            target = f"{d}/{info.path[len(s) :].lstrip('/')}"
-            if fs2 is fs or type(fs2) is type(fs):
-                fs.copy_file(info.path, target)
-            else:
-                pafs.copy_files(info.path, target, source_filesystem=fs, destination_filesystem=fs2)
+            fs.copy_file(info.path, f"{d}/{info.path[len(s) :].lstrip('/')}")
 
 
 def _upload(src: Path, fs: pafs.FileSystem, dest: str) -> None:
