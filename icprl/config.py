@@ -236,6 +236,10 @@ class TPRLConfig:
     resample_contexts: bool = True
     """Eq. 10: every scored pair of every batch is conditioned on a freshly drawn other pair of its
     task (False: always the same partner row, ``same_task_partners``)."""
+    reward_gauge: Literal["pair", "none"] = "pair"
+    """The rewards DIT trains and deploys on: R_psi's minus their mean over the conditioning pair's own
+    steps (``"pair"``; eq. 10 fixes them only up to a constant per context), or as R_psi gives them
+    (``"none"``, the paper's literal reading)."""
     queries_per_context: int = 26
     """DP²T: query states with optimal actions per pair."""
     algos: tuple[str, ...] = ("dp2t", "icrg")
@@ -269,6 +273,9 @@ class MWTPRLConfig:
     resample_contexts: bool = True
     """Eq. 10: every scored pair of every batch is conditioned on a freshly drawn other pair of its
     task (False: always the same partner row)."""
+    reward_gauge: Literal["pair", "none"] = "none"
+    """As ``tprl.reward_gauge``; ``"none"`` here until it is measured on Meta-World (the README's
+    Meta-World T-PRL figures were taken without it)."""
     queries_per_context: int = 16
     """DP²T: query states (from another trajectory of the task) with the converged expert's action."""
     gamma: float = 0.1

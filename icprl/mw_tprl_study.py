@@ -206,7 +206,8 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset: str | Path, seed: int) 
     else:
         reward = models["reward"]
         extra = ts.preference_metrics(reward, b, meta)  # type: ignore[arg-type]
-        rhat = ts.estimate_rewards(reward, b, b.traj(3))  # Algorithm 2: label the behavior trajectory
+        # Algorithm 2: label the behavior trajectory (with the gauge the policy was trained with)
+        rhat = ts.label_rewards(reward, b, b.traj(3), cfg.metaworld_tprl.reward_gauge)
 
         def tokens(ids: list[int]) -> torch.Tensor:
             i = torch.as_tensor(ids)

@@ -281,6 +281,32 @@ def estimate_rewards(core: RewardEstimator, ctx: PairBatch, target: Traj, chunk:
     return torch.cat(out)
 
 
+@torch.no_grad()
+def pair_gauge(core: RewardEstimator, ctx: PairBatch, chunk: int = 128) -> torch.Tensor:
+    """``(B, 1)``: R_psi's mean over the steps of each conditioning pair's own two trajectories.
+
+    Eq. 10 fixes R_psi(. | D^T) only up to a constant per context D^T (it scores differences of sums
+    of equal length), and the trained estimator's offset does drift from context to context (std
+    0.15 per trajectory on the laptop validation pairs, about the size of the goal/non-goal gap).
+    DIT's returns-to-go sum those rewards, so that offset becomes noise in every value target.
+    Subtracting this mean fixes the constant the same way in pretraining and at deployment (the
+    test pair is at hand there too)."""
+    pos, neg = ctx.ordered()
+    return torch.cat([estimate_rewards(core, ctx, pos, chunk), estimate_rewards(core, ctx, neg, chunk)], 1).mean(
+        1, keepdim=True
+    )
+
+
+def label_rewards(core: RewardEstimator, ctx: PairBatch, target: Traj, gauge: str) -> torch.Tensor:
+    """The rewards ICRG hands to DIT (training labels and Algorithm 2's deployment labels):
+    R_psi conditioned on row i of ``ctx`` at every step of row i of ``target``, minus
+    :func:`pair_gauge` when ``gauge == "pair"`` (``"none"``: as R_psi gives them)."""
+    if gauge not in ("pair", "none"):
+        raise ValueError(f"reward_gauge must be 'pair' or 'none', got {gauge!r}")
+    r = estimate_rewards(core, ctx, target)
+    return r - pair_gauge(core, ctx) if gauge == "pair" else r
+
+
 class ValueData(NamedTuple):
     """DIT examples: a reward-labelled context trajectory and a target trajectory with its
     returns-to-go (both of the same task; labels from R_psi)."""
@@ -419,7 +445,7 @@ def train_icrg(
     labelled = {}
     for name, b, m in (("train", tr_b, tr_m), ("val", va_b, va_m)):
         ctx = select_rows(b, torch.as_tensor(m.partner))
-        rhat = {k: estimate_rewards(reward, ctx, b.traj(k)) for k in (1, 2)}
+        rhat = {k: label_rewards(reward, ctx, b.traj(k), t.reward_gauge) for k in (1, 2)}
         labelled[name] = value_data(b, m.partner, rhat, t.discount)
     qv = QV(copy.deepcopy(codec), dom.horizon, t.model).to(device)
 
@@ -599,7 +625,8 @@ def evaluate_checkpoint(
     else:
         reward = models["reward"]
         extra = preference_metrics(reward, b, m)  # type: ignore[arg-type]
-        rhat = estimate_rewards(reward, b, b.traj(3))  # Algorithm 2: label the behavior trajectory
+        # Algorithm 2: label the behavior trajectory (with the gauge the policy was trained with)
+        rhat = label_rewards(reward, b, b.traj(3), ckpt["config"]["tprl"]["reward_gauge"])
         policy = models["policy"]
         contexts = ContextBatch(b.obs_3, b.next_obs_3, b.query_obs, b.query_action, action=b.action_3, reward=rhat)
     returns = deploy.deploy_offline(

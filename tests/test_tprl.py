@@ -92,6 +92,34 @@ def test_reward_estimator_learns_a_two_task_toy():
     assert metrics["reward_hat_goal"] > metrics["reward_hat_other"]
 
 
+class _SumCore(torch.nn.Module):
+    """A stand-in R_psi: reward = x-coordinate of the query cell + the context's first preferred cell's
+    x (a per-context constant, the offset eq. 10 cannot see) + 10 * the query's action."""
+
+    def context_tokens(self, pos, neg):
+        return pos[0][:, :1, :1]  # (B, 1, 1): x of the preferred trajectory's first cell
+
+    def forward(self, tokens, obs, action):
+        return obs[..., 0] + tokens[:, :, 0] + 10 * action.float()
+
+
+def test_pair_gauge_removes_the_per_context_offset():
+    b, _ = _toy_pairs(np.array([[0, 0], [4, 4]]), 6, 3)
+    core = _SumCore()
+    pos, neg = b.ordered()
+    raw = ts.label_rewards(core, b, b.traj(3), "none")
+    torch.testing.assert_close(raw, b.obs_3[..., 0] + pos.obs[:, :1, 0] + 10 * b.action_3.float())
+    # the gauge: mean reward over the context pair's own 2 H steps
+    want = torch.cat([pos.obs[..., 0] + 10 * pos.action, neg.obs[..., 0] + 10 * neg.action], 1).float().mean(1)
+    torch.testing.assert_close(ts.pair_gauge(core, b)[:, 0], want + pos.obs[:, 0, 0])
+    gauged = ts.label_rewards(core, b, b.traj(3), "pair")
+    torch.testing.assert_close(gauged, raw - (want + pos.obs[:, 0, 0])[:, None])
+    # the context's offset is gone: the gauged labels no longer depend on it
+    torch.testing.assert_close(gauged, b.obs_3[..., 0] + 10 * b.action_3.float() - want[:, None])
+    with pytest.raises(ValueError, match="reward_gauge"):
+        ts.label_rewards(core, b, b.traj(3), "trajectory")
+
+
 def test_partner_sampler_draws_uniformly_from_the_other_rows_of_the_task():
     task = np.array([3, 1, 3, 2, 1, 3, 3])  # rows need not be grouped; task 2 has a single row
     rows = torch.arange(len(task)).repeat(300)
