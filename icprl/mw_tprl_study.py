@@ -205,9 +205,10 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset: str | Path, seed: int) 
         tokens = lambda ids: policy.context_tokens(b.select(torch.as_tensor(ids)))  # type: ignore[operator]  # noqa: E731
     else:
         reward = models["reward"]
-        extra = ts.preference_metrics(reward, b, meta)  # type: ignore[arg-type]
+        gauge = cfg.metaworld_tprl.reward_gauge
+        extra = ts.preference_metrics(reward, b, meta, gauge)  # type: ignore[arg-type]
         # Algorithm 2: label the behavior trajectory (with the gauge the policy was trained with)
-        rhat = ts.label_rewards(reward, b, b.traj(3), cfg.metaworld_tprl.reward_gauge)
+        rhat = ts.label_rewards(reward, b, b.traj(3), gauge)
 
         def tokens(ids: list[int]) -> torch.Tensor:
             i = torch.as_tensor(ids)

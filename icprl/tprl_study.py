@@ -197,7 +197,7 @@ def reward_summaries(evals: dict[tuple[str, int], Any], seeds: Any, algos: Any) 
         return {}
     return {
         k: mean_ci95(np.array([evals[("icrg", s)]["metrics"][k] for s in seeds]))
-        for k in ("pref_accuracy", "pref_accuracy_all", "reward_pearson")
+        for k in ("pref_accuracy", "pref_accuracy_all", "reward_pearson", "reward_pearson_dit")
     }
 
 
@@ -552,12 +552,18 @@ def load_checkpoint_models(ckpt: dict[str, Any]) -> dict[str, nn.Module]:
 
 
 # ------------------------------------------------------------------------------------- evaluation
-def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Any) -> dict[str, float]:
+def _pearson(x: np.ndarray, y: np.ndarray) -> float:
+    return float(np.corrcoef(x, y)[0, 1]) if x.std() > 0 and y.std() > 0 else float("nan")
+
+
+def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Any, gauge: str = "none") -> dict[str, float]:
     """R_psi conditioned on each held-out pair, scoring every *other* pair of the same task:
     ``pref_accuracy`` over pairs with unequal true returns (ties carry no preference), and with
     ties counted (``pref_accuracy_all``, ties scored against their BT label); ``reward_pearson``
     between the estimated rewards of the behavior trajectory (centred per context: eq. 10 fixes
-    rewards up to a constant) and the true rewards."""
+    rewards up to a constant) and the true rewards; ``reward_pearson_dit`` between the rewards DIT is
+    handed (:func:`label_rewards` with ``gauge``, not centred, as the policy sees them) and the true
+    ones, across all held-out contexts."""
     correct, correct_all, n, n_all = 0, 0, 0, 0
     for t in np.unique(m.task_id):
         rows = np.flatnonzero(m.task_id == t)
@@ -579,12 +585,13 @@ def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Any) -> dict[st
     rhat = estimate_rewards(reward, b, b.traj(3))
     centred = (rhat - rhat.mean(1, keepdim=True)).flatten().cpu().numpy()
     true = b.reward_3.flatten().cpu().numpy()
-    pearson = float(np.corrcoef(centred, true)[0, 1]) if true.std() > 0 and centred.std() > 0 else float("nan")
+    given = label_rewards(reward, b, b.traj(3), gauge).flatten().cpu().numpy()
     out = {
         "pref_accuracy": correct / max(n, 1),
         "pref_accuracy_all": correct_all / max(n_all, 1),
         "pref_pairs": float(n),
-        "reward_pearson": pearson,
+        "reward_pearson": _pearson(centred, true),
+        "reward_pearson_dit": _pearson(given, true),
     }
     if bool(((b.reward_3 == 0) | (b.reward_3 == 1)).all()):  # sparse goal rewards (DarkRoom)
         on_goal = b.reward_3 > 0
@@ -624,9 +631,10 @@ def evaluate_checkpoint(
         policy, contexts = models["policy"], b
     else:
         reward = models["reward"]
-        extra = preference_metrics(reward, b, m)  # type: ignore[arg-type]
+        gauge = ckpt["config"]["tprl"]["reward_gauge"]
+        extra = preference_metrics(reward, b, m, gauge)  # type: ignore[arg-type]
         # Algorithm 2: label the behavior trajectory (with the gauge the policy was trained with)
-        rhat = label_rewards(reward, b, b.traj(3), ckpt["config"]["tprl"]["reward_gauge"])
+        rhat = label_rewards(reward, b, b.traj(3), gauge)
         policy = models["policy"]
         contexts = ContextBatch(b.obs_3, b.next_obs_3, b.query_obs, b.query_action, action=b.action_3, reward=rhat)
     returns = deploy.deploy_offline(

@@ -175,6 +175,9 @@ def test_icrg_stages_and_deployment_run(smoke_tprl, tmp_path):
     e = ts.evaluate_checkpoint(tmp_path, ds, cfg, 0)
     assert e["returns"].shape == (len(e["task_id"]), cfg.eval.episodes_per_context)
     assert 0.0 <= e["metrics"]["pref_accuracy"] <= 1.0 and -1.0 <= e["metrics"]["reward_pearson"] <= 1.0
+    assert -1.0 <= e["metrics"]["reward_pearson_dit"] <= 1.0
+    # the checkpoint's gauge labels the behavior trajectory: its own config, not the caller's
+    assert ck["config"]["tprl"]["reward_gauge"] == cfg.tprl.reward_gauge == "pair"
 
 
 def test_bayes_bound_closed_form_pieces():
