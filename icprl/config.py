@@ -229,8 +229,10 @@ class TPRLConfig:
     """P(tau1 > tau2) = sigmoid((R(tau1) - R(tau2)) / temperature) on true returns (eq. 4)."""
     discount: float = 0.95
     """gamma of DIT's in-trajectory returns-to-go (eq. 12)."""
-    eta: float = 1.0
-    """DIT's temperature: weights exp(A / eta) (eq. 14)."""
+    eta: float = 2.0
+    """DIT's temperature: weights exp(A / eta) (eq. 14); the paper gives no value. 2.0 was chosen on
+    the validation goals (laptop, seed 0, gauged rewards: returns 36.0 / 38.4 / 1.7 at eta 0.5,
+    49.1 / 81.4 / 83.3 at 1.0, 76.4 / 93.1 / 94.6 at 2.0)."""
     weight_clip: float = 20.0
     """DIT weights are normalised to mean 1 over each batch, then clipped at this value."""
     resample_contexts: bool = True
