@@ -11,6 +11,7 @@ from conftest import job_env, sweep_command
 from mlflow.tracking import MlflowClient
 
 from icprl import sweep
+from icprl.config import preset
 
 
 @pytest.mark.slow
@@ -116,7 +117,9 @@ def test_full_sweep_smoke(tmp_path):
     assert {"results.md", "returns_by_quality.png", "reward_estimates.png"} <= {
         f.path for f in client.list_artifacts(parent.info.run_id)
     }
-    assert "pref_accuracy_mean" in parent.data.metrics and parent.data.params["tprl.eta"] == "1.0"
+    assert "pref_accuracy_mean" in parent.data.metrics and "reward_pearson_dit_mean" in parent.data.metrics
+    smoke = preset("smoke").tprl  # every hyperparameter is on the study run, these two among them
+    assert parent.data.params["tprl.eta"] == str(smoke.eta) and parent.data.params["tprl.reward_gauge"] == "pair"
 
     # Meta-World reach: SAC experts, then DPT / DP²T / ICPO with return and success rate
     assert "| icpo | high |" in proc.stdout and "| sac_scratch | - |" in proc.stdout
