@@ -205,10 +205,9 @@ def evaluate_checkpoint(checkpoint: str | Path, dataset: str | Path, seed: int) 
         tokens = lambda ids: policy.context_tokens(b.select(torch.as_tensor(ids)))  # type: ignore[operator]  # noqa: E731
     else:
         reward = models["reward"]
-        gauge = cfg.metaworld_tprl.reward_gauge
-        extra = ts.preference_metrics(reward, b, meta, gauge)  # type: ignore[arg-type]
         # Algorithm 2: label the behavior trajectory (with the gauge the policy was trained with)
-        rhat = ts.label_rewards(reward, b, b.traj(3), gauge)
+        (rhat,) = ts.label_rewards(reward, b, (b.traj(3),), cfg.metaworld_tprl.reward_gauge)
+        extra = ts.preference_metrics(reward, b, meta, rhat)  # type: ignore[arg-type]
 
         def tokens(ids: list[int]) -> torch.Tensor:
             i = torch.as_tensor(ids)

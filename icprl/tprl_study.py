@@ -297,14 +297,15 @@ def pair_gauge(core: RewardEstimator, ctx: PairBatch, chunk: int = 128) -> torch
     )
 
 
-def label_rewards(core: RewardEstimator, ctx: PairBatch, target: Traj, gauge: str) -> torch.Tensor:
-    """The rewards ICRG hands to DIT (training labels and Algorithm 2's deployment labels):
-    R_psi conditioned on row i of ``ctx`` at every step of row i of ``target``, minus
-    :func:`pair_gauge` when ``gauge == "pair"`` (``"none"``: as R_psi gives them)."""
+def label_rewards(core: RewardEstimator, ctx: PairBatch, targets: tuple[Traj, ...], gauge: str) -> list[torch.Tensor]:
+    """The rewards ICRG hands to DIT (training labels and Algorithm 2's deployment labels): for each
+    of ``targets``, R_psi conditioned on row i of ``ctx`` at every step of its row i, minus
+    :func:`pair_gauge` (computed once per context) when ``gauge == "pair"`` (``"none"``: as R_psi
+    gives them)."""
     if gauge not in ("pair", "none"):
         raise ValueError(f"reward_gauge must be 'pair' or 'none', got {gauge!r}")
-    r = estimate_rewards(core, ctx, target)
-    return r - pair_gauge(core, ctx) if gauge == "pair" else r
+    offset = pair_gauge(core, ctx) if gauge == "pair" else 0.0
+    return [estimate_rewards(core, ctx, t) - offset for t in targets]
 
 
 class ValueData(NamedTuple):
@@ -445,7 +446,7 @@ def train_icrg(
     labelled = {}
     for name, b, m in (("train", tr_b, tr_m), ("val", va_b, va_m)):
         ctx = select_rows(b, torch.as_tensor(m.partner))
-        rhat = {k: label_rewards(reward, ctx, b.traj(k), t.reward_gauge) for k in (1, 2)}
+        rhat = dict(zip((1, 2), label_rewards(reward, ctx, (b.traj(1), b.traj(2)), t.reward_gauge), strict=True))
         labelled[name] = value_data(b, m.partner, rhat, t.discount)
     qv = QV(copy.deepcopy(codec), dom.horizon, t.model).to(device)
 
@@ -556,14 +557,16 @@ def _pearson(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(x, y)[0, 1]) if x.std() > 0 and y.std() > 0 else float("nan")
 
 
-def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Any, gauge: str = "none") -> dict[str, float]:
+def preference_metrics(
+    reward: RewardEstimator, b: PairBatch, m: Any, labels: torch.Tensor | None = None
+) -> dict[str, float]:
     """R_psi conditioned on each held-out pair, scoring every *other* pair of the same task:
     ``pref_accuracy`` over pairs with unequal true returns (ties carry no preference), and with
     ties counted (``pref_accuracy_all``, ties scored against their BT label); ``reward_pearson``
     between the estimated rewards of the behavior trajectory (centred per context: eq. 10 fixes
     rewards up to a constant) and the true rewards; ``reward_pearson_dit`` between the rewards DIT is
-    handed (:func:`label_rewards` with ``gauge``, not centred, as the policy sees them) and the true
-    ones, across all held-out contexts."""
+    handed (``labels``: the behavior trajectories' :func:`label_rewards`, not centred, as the policy
+    sees them; default R_psi's own) and the true ones, across all held-out contexts."""
     correct, correct_all, n, n_all = 0, 0, 0, 0
     for t in np.unique(m.task_id):
         rows = np.flatnonzero(m.task_id == t)
@@ -582,10 +585,11 @@ def preference_metrics(reward: RewardEstimator, b: PairBatch, m: Any, gauge: str
             n += int(strict.sum())
             correct_all += int((pred == tgt.label.long()).sum())
             n_all += len(others)
-    rhat = estimate_rewards(reward, b, b.traj(3))
+    rhat = estimate_rewards(reward, b, b.traj(3)) if labels is None else labels
+    # centring per context removes any gauge, so this is R_psi's own correlation either way
     centred = (rhat - rhat.mean(1, keepdim=True)).flatten().cpu().numpy()
     true = b.reward_3.flatten().cpu().numpy()
-    given = label_rewards(reward, b, b.traj(3), gauge).flatten().cpu().numpy()
+    given = rhat.flatten().cpu().numpy()
     out = {
         "pref_accuracy": correct / max(n, 1),
         "pref_accuracy_all": correct_all / max(n_all, 1),
@@ -631,10 +635,9 @@ def evaluate_checkpoint(
         policy, contexts = models["policy"], b
     else:
         reward = models["reward"]
-        gauge = ckpt["config"]["tprl"]["reward_gauge"]
-        extra = preference_metrics(reward, b, m, gauge)  # type: ignore[arg-type]
         # Algorithm 2: label the behavior trajectory (with the gauge the policy was trained with)
-        rhat = label_rewards(reward, b, b.traj(3), gauge)
+        (rhat,) = label_rewards(reward, b, (b.traj(3),), ckpt["config"]["tprl"]["reward_gauge"])
+        extra = preference_metrics(reward, b, m, rhat)  # type: ignore[arg-type]
         policy = models["policy"]
         contexts = ContextBatch(b.obs_3, b.next_obs_3, b.query_obs, b.query_action, action=b.action_3, reward=rhat)
     returns = deploy.deploy_offline(

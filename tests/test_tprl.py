@@ -107,17 +107,18 @@ def test_pair_gauge_removes_the_per_context_offset():
     b, _ = _toy_pairs(np.array([[0, 0], [4, 4]]), 6, 3)
     core = _SumCore()
     pos, neg = b.ordered()
-    raw = ts.label_rewards(core, b, b.traj(3), "none")
+    (raw,) = ts.label_rewards(core, b, (b.traj(3),), "none")
     torch.testing.assert_close(raw, b.obs_3[..., 0] + pos.obs[:, :1, 0] + 10 * b.action_3.float())
     # the gauge: mean reward over the context pair's own 2 H steps
     want = torch.cat([pos.obs[..., 0] + 10 * pos.action, neg.obs[..., 0] + 10 * neg.action], 1).float().mean(1)
     torch.testing.assert_close(ts.pair_gauge(core, b)[:, 0], want + pos.obs[:, 0, 0])
-    gauged = ts.label_rewards(core, b, b.traj(3), "pair")
+    gauged, gauged_1 = ts.label_rewards(core, b, (b.traj(3), b.traj(1)), "pair")
     torch.testing.assert_close(gauged, raw - (want + pos.obs[:, 0, 0])[:, None])
     # the context's offset is gone: the gauged labels no longer depend on it
     torch.testing.assert_close(gauged, b.obs_3[..., 0] + 10 * b.action_3.float() - want[:, None])
+    torch.testing.assert_close(gauged_1, b.obs_1[..., 0] + 10 * b.action_1.float() - want[:, None])
     with pytest.raises(ValueError, match="reward_gauge"):
-        ts.label_rewards(core, b, b.traj(3), "trajectory")
+        ts.label_rewards(core, b, (b.traj(3),), "trajectory")
 
 
 def test_partner_sampler_draws_uniformly_from_the_other_rows_of_the_task():
