@@ -1,9 +1,15 @@
 # Ray cluster launcher config for icprl: a CPU head (Ray head, MLflow server, the job driver) and GPU
-# workers that scale from zero. `ray up cluster.yaml`, then from the repo root:
-#   ray job submit --address http://<head>:8265 --working-dir . -- python jobs/full_sweep.py --preset paper \
-#       --tracking-uri http://<head>:5000 --storage s3://<bucket>/icprl_store
-# Every node reads and writes <bucket> (datasets, experts, checkpoints): give the nodes an IAM instance
-# profile that allows it (node_config: IamInstanceProfile), or use a path every node mounts (EFS).
+# workers that scale from zero. Before `ray up cluster.yaml`, replace YOUR_BUCKET below (MLflow's
+# artifacts) and give the nodes an IAM instance profile that may read and write it (node_config:
+# IamInstanceProfile); then, from the repo root on your laptop (README, "On a Ray cluster"):
+#   ray dashboard cluster.yaml &                                  # the job server on 127.0.0.1:8265
+#   ray dashboard cluster.yaml --port 5000 --remote-port 5000 &   # the head's MLflow server on 127.0.0.1:5000
+#   ray job submit --address http://127.0.0.1:8265 --working-dir . -- python jobs/full_sweep.py --preset paper \
+#       --tracking-uri http://127.0.0.1:5000 --storage s3://YOUR_BUCKET/icprl_store
+# The MLflow server listens on the head's loopback only (no authentication: reach it through the SSH
+# forward above); its artifacts go to the bucket, its run database to ~/mlflow/mlflow.db on the head's
+# volume, which `ray down` keeps (cache_stopped_nodes) until the instance is terminated: back it up
+# with the README's `ray exec ... sqlite3 backup` command before terminating.
 # Validated against the schema inside the ray package by tests/test_cluster_yaml.py.
 cluster_name: icprl
 max_workers: 8
@@ -25,6 +31,8 @@ available_node_types:
     resources: {"CPU": 8}
     node_config:
       InstanceType: m5.2xlarge
+      IamInstanceProfile:
+        Name: icprl-bucket-access   # an instance profile that may read and write YOUR_BUCKET
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs:
@@ -36,6 +44,8 @@ available_node_types:
     resources: {"CPU": 4, "GPU": 1}
     node_config:
       InstanceType: g5.xlarge
+      IamInstanceProfile:
+        Name: icprl-bucket-access
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs:
@@ -57,7 +67,7 @@ worker_setup_commands: []
 head_start_ray_commands:
   - ray stop
   - ulimit -n 65536; ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
-  - nohup mlflow server --backend-store-uri sqlite:///$HOME/mlflow.db --artifacts-destination $HOME/mlartifacts --host 0.0.0.0 --port 5000 > ~/mlflow.log 2>&1 &
+  - mkdir -p ~/mlflow && nohup mlflow server --host 127.0.0.1 --port 5000 --backend-store-uri sqlite:///$HOME/mlflow/mlflow.db --artifacts-destination s3://YOUR_BUCKET/icprl/mlflow-artifacts > ~/mlflow/server.log 2>&1 &
 
 worker_start_ray_commands:
   - ray stop

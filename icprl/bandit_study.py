@@ -19,7 +19,7 @@ import ray
 import torch
 from torch import nn
 
-from icprl import plots, storage
+from icprl import estimate, plots, storage
 from icprl.baselines.dts import DoubleThompsonSampling
 from icprl.config import BanditConfig, ExperimentConfig, TrainConfig, config_hash, flatten, to_dict
 from icprl.data import bandit as bdata
@@ -365,6 +365,20 @@ def _log(
         tr.finish(parent, "FAILED")
         raise
     return parent
+
+
+def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
+    """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`)."""
+    bc = cfg.bandit
+    tokens = {"dpt": bc.horizon + bc.dpt_queries, "icpo": bc.horizon + (bc.train.icpo_queries or bc.horizon)}
+    trials = tuple(
+        estimate.TrialCost(a, s, (estimate.Stage.of(a, bc.model, bc.train, tokens.get(a, bc.horizon)),), 5)
+        for a in bc.algos
+        for s in cfg.seeds
+    )
+    # DTS runs once per seed after the trials, on every held-out problem and context kind
+    dts = len(cfg.seeds) * bc.n_test * len(bdata.KINDS) * bc.horizon / 20_000
+    return estimate.StudyCost(5 + bc.n_train / 2000, (), 0, trials, 5 + dts)
 
 
 def describe(cfg: ExperimentConfig, result: BanditResult) -> str:

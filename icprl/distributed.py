@@ -13,7 +13,7 @@ import tempfile
 import time
 from collections.abc import Callable, Generator
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -47,7 +47,12 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
     """Connect to ``address`` (a cluster, or ``auto`` inside ``ray job submit``) or start a local Ray."""
     if ray.is_initialized():
         return
-    env = {"env_vars": {"PYTHONHASHSEED": "0", "OMP_NUM_THREADS": "1"}}
+    # Tune's automatic TensorBoard/CSV/JSON loggers write files nobody reads (results come back as
+    # trial records) and print a TensorBoard hint; the driver reads this when Tune starts
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
+    # RAY_TRAIN_ENABLE_PRINT_PATCH: Train V2 reroutes print() in its workers to a logger that prints
+    # it again, so every line of a worker came out twice
+    env = {"env_vars": {"PYTHONHASHSEED": "0", "OMP_NUM_THREADS": "1", "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}}
     address = address or os.environ.get("RAY_ADDRESS")
     if address:
         ray.init(address=address, runtime_env=env, log_to_driver=True)
@@ -169,7 +174,11 @@ def train_experts(m: Any, tasks: Any, root: str | Path, progress: Callable[[str]
         lambda a, t: a.train.remote(m_dict, t, [float(x) for x in tasks[t]], str(root)), todo
     ):
         paths[t] = path
-        progress(f"experts: task {t} done ({len(paths)}/{len(tasks)}): {path}")
+        e = io.read_manifest(path)
+        progress(
+            f"experts: task {t} done ({len(paths)}/{len(tasks)}): {e['steps']} steps in {e['train_seconds']:.0f}s, "
+            f"converged return {e['converged_return']:.1f}, success {e['converged_success']:.2f}"
+        )
     for a in actors:
         ray.kill(a)
     return paths
@@ -388,14 +397,20 @@ class _TrialSpec(NamedTuple):
     resume: bool
 
 
-def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tuple[str, ...] = ()) -> None:
+def _trial(
+    config: dict[str, Any],
+    specs: list[_TrialSpec],
+    crash_after_fit: tuple[str, ...] = (),
+    fail_trial: tuple[str, ...] = (),
+) -> None:
     """One Tune trial: fit one (algorithm, seed) of one study on a TorchTrainer, evaluate it on a
     one-CPU task, record both under ``<storage>/trials/<run name>`` and report the evaluation's
     scalars to Tune.
 
     A retried trial (Tune's ``FailureConfig``) or a ``--resume``d one takes the checkpoint its fit
     already left in storage instead of training again. ``crash_after_fit`` names runs whose first
-    attempt kills its own process after the fit (the fault-tolerance test)."""
+    attempt kills its own process after the fit (the fault-tolerance test); ``fail_trial`` names
+    runs every attempt of which raises before its fit (the failure-report test)."""
     from ray import tune
     from ray.tune.integration.ray_train import TuneReportCallback
 
@@ -403,6 +418,8 @@ def _trial(config: dict[str, Any], specs: list[_TrialSpec], crash_after_fit: tup
     cfg = from_dict(ExperimentConfig, spec.cfg_dict)
     job: Job = (config["job"]["algo"], int(config["job"]["seed"]))
     name, study = config["job"]["run_name"], spec.study
+    if name in fail_trial:
+        raise RuntimeError(f"ICPRL_FAIL_TRIAL: {study} {job[0]} seed {job[1]} fails on purpose")
     marker = storage.join(trial_dir(cfg.storage, name), "fit_done")
     retried = storage.exists(marker)
     ckpt = finished_checkpoint(cfg.storage, name) if (spec.resume or retried) else None
@@ -448,34 +465,130 @@ def _scalars(ev: Any) -> dict[str, float]:
     return out
 
 
+class TrialsFailed(RuntimeError):
+    """Trials of a sweep that did not finish; the message is one line: which trial, why, and where
+    its full traceback is."""
+
+
+class Display(Protocol):
+    """What the sweep tells about its trials (:class:`icprl.console.Console` in the job)."""
+
+    def trials_planned(self, total: int, estimate: float) -> None: ...
+    def trial_started(self, name: str, max_steps: int, stages: tuple[str, ...]) -> None: ...
+    def trial_result(self, name: str, step: int, val_loss: float | None, stage: str = "") -> None: ...
+    def trial_finished(self, name: str, text: str = "") -> None: ...
+    def trial_failed(self, name: str, text: str) -> None: ...
+    def line(self, text: str) -> None: ...
+
+
+class PlainDisplay:
+    """A :class:`Display` of plain lines through each batch's own progress printer (a study run
+    alone, outside ``jobs/full_sweep.py``)."""
+
+    def __init__(self, say: Callable[[str], None] = print):
+        self.say = say
+
+    def trials_planned(self, total: int, estimate: float) -> None:
+        self.say(f"trials: {total} to run")
+
+    def trial_started(self, name: str, max_steps: int, stages: tuple[str, ...]) -> None:
+        self.say(f"trial started: {name}")
+
+    def trial_result(self, name: str, step: int, val_loss: float | None, stage: str = "") -> None:
+        pass
+
+    def trial_finished(self, name: str, text: str = "") -> None:
+        self.say(f"trial finished: {name}" + (f" ({text})" if text else ""))
+
+    def trial_failed(self, name: str, text: str) -> None:
+        self.say(f"trial FAILED: {name} ({text})")
+
+    def line(self, text: str) -> None:
+        self.say(text)
+
+
+def study_label(study: str, variant: str) -> str:
+    """How the console names a study run: ``darkroom_iprl``, a grid's variant in brackets."""
+    return study if variant in ("", "default") else f"{study}[{variant}]"
+
+
+def trial_label(study: str, variant: str, job: Job) -> str:
+    """How the console names a trial: ``darkroom_iprl icpo seed 0``."""
+    return f"{study_label(study, variant)} {job[0]} seed {job[1]}"
+
+
+def first_error_line(error: BaseException | str | None) -> str:
+    """``ValueError: message`` of a trial's error (the cause of a Ray task error, not its wrapper)."""
+    if error is None:
+        return "no error was recorded"
+    cause = getattr(error, "cause", None) or error
+    if isinstance(cause, BaseException):
+        text = f"{type(cause).__name__}: {cause}"
+    else:
+        text = str(cause)
+    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
+    # a remote traceback's text ends with the exception line
+    tail = [ln for ln in lines if not ln.startswith(("File ", "Traceback", "^", "~"))]
+    return (tail[-1] if tail else (lines[-1] if lines else text))[:300]
+
+
 class _Progress(TuneCallback):
-    """Tune callback (runs in the driver): one line when a trial starts, ends, fails or is retried,
-    through its own study's progress printer and clock."""
+    """Tune callback (runs in the driver): each trial's start, progress (every validation report),
+    end, failure and retry, to the sweep's display."""
 
-    def __init__(self, batches: list[TrialBatch], totals: list[int]):
-        self.batches, self.totals, self.done = batches, totals, [0] * len(batches)
+    def __init__(self, display: Display, names: dict[str, str], steps: dict[str, tuple[int, tuple[str, ...]]]):
+        self.display, self.names, self.steps = display, names, steps
+        self.best: dict[str, float] = {}
 
-    def _say(self, trial: Any, what: str, tail: str = "") -> None:
-        j = trial.config["job"]
-        b = self.batches[j["batch"]]
-        b.progress(f"{b.stamp()} trial: {what} {b.study} {j['algo']} seed {j['seed']}{tail}")
+    def __getstate__(self) -> dict[str, Any]:
+        # Tune pickles its callbacks into the run's state (for Tuner.restore); the display (a live
+        # console with a terminal and threads) stays in this process
+        return {**self.__dict__, "display": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.display = self.display or PlainDisplay()
+
+    def _name(self, trial: Any) -> str:
+        return self.names[trial.config["job"]["run_name"]]
 
     def on_trial_start(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self._say(trial, "started")
+        max_steps, stages = self.steps[trial.config["job"]["run_name"]]
+        self.display.trial_started(self._name(trial), max_steps, stages)
+
+    def on_trial_result(self, iteration: int, trials: list[Any], trial: Any, result: dict, **info: Any) -> None:
+        if "val_loss" in result and "step" in result:
+            stage = result.get("stage", "")
+            self.display.trial_result(self._name(trial), int(result["step"]), float(result["val_loss"]), str(stage))
+        if "best_val_loss" in result:  # the fit's summary (ICRG: its policy stage's)
+            self.best[self._name(trial)] = float(result["best_val_loss"])
 
     def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        i = trial.config["job"]["batch"]
-        self.done[i] += 1
-        self._say(trial, "finished", f" (fit + eval, {self.done[i]}/{self.totals[i]})")
+        best = self.best.get(self._name(trial))
+        self.display.trial_finished(self._name(trial), f"best val loss {best:.4f}" if best is not None else "")
 
     def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self._say(trial, "FAILED", f" ({trial.path})")
+        where = getattr(trial, "error_file", None) or trial.path
+        self.display.trial_failed(self._name(trial), f"{first_error_line(_trial_error(trial))}; traceback: {where}")
 
     def on_trial_recover(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self._say(trial, "retrying", " after a failure")
+        self.display.line(f"trial {self._name(trial)}: retrying after a failure")
 
 
-def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
+def _trial_error(trial: Any) -> Any:
+    try:
+        return trial.get_pickled_error() or trial.get_error()
+    except Exception:  # noqa: BLE001 - an unreadable error file: say so rather than fail the sweep
+        return "the error could not be read back"
+
+
+def run_trials(
+    batches: list[TrialBatch],
+    display: Display | None = None,
+    labels: list[str] | None = None,
+    stages: dict[tuple[int, str], tuple[str, ...]] | None = None,
+    estimate: float = 0.0,
+) -> list[Outcome]:
     """Run every job of every batch as a trial of **one** Ray Tune run (:func:`_trial`: a
     TorchTrainer fit, then its evaluation on a one-CPU task); return each batch's checkpoints and
     evaluations.
@@ -487,8 +600,15 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
     With ``resume``, trials that finished before (their record is in storage) are not run again, and
     a fit that finished before its evaluation is reused.
 
-    Fault injection for the tests: ``ICPRL_CRASH_AFTER_FIT=<study>/<algo>/<seed>`` in the driver's
-    environment makes that trial's first attempt kill its own process right after its fit."""
+    ``display`` hears of every trial's start, progress, end and failure (default: plain lines through
+    the first batch's progress printer); ``labels`` are the batches' grid variants, ``stages`` the
+    names of the models each (batch, algorithm) trains in turn (ICRG's three) and ``estimate`` the
+    planned seconds of the trials, for the ETA. A trial that fails after its retries ends the run
+    with :class:`TrialsFailed`, naming it, its error and the file with its traceback.
+
+    Fault injection for the tests, read in the driver's environment: ``ICPRL_CRASH_AFTER_FIT=
+    <study>/<algo>/<seed>`` makes that trial's first attempt kill its own process right after its
+    fit; ``ICPRL_FAIL_TRIAL=<study>/<algo>/<seed>`` makes every attempt of it raise before its fit."""
     from ray import tune
 
     if not batches:
@@ -503,35 +623,47 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
     fit_cost = max(b.train.num_workers * b.train.cpus_per_worker for b in batches)
     if fit_cost > slots:
         raise ValueError(f"a fit's Train workers book {fit_cost} CPUs, more than the cluster's {slots}")
-    crash = os.environ.get("ICPRL_CRASH_AFTER_FIT", "")
+    crash, fail = os.environ.get("ICPRL_CRASH_AFTER_FIT", ""), os.environ.get("ICPRL_FAIL_TRIAL", "")
+    display = display or PlainDisplay(batches[0].progress)
+    labels = labels or [""] * len(batches)
     outcomes: list[Outcome] = []
-    grid, crash_after_fit, totals = [], [], []
+    grid, crash_after_fit, fail_trial = [], [], []
+    names: dict[str, str] = {}
+    steps: dict[str, tuple[int, tuple[str, ...]]] = {}
     for i, b in enumerate(batches):
         store = storage.root(b.cfg_dict["storage"])
         checkpoints: dict[Job, str] = {}
         evals: dict[Job, Any] = {}
-        todo = 0
+        reused = []
         for job in b.jobs:
             name = b.run_name(job)
             rec = read_trial(store, name) if b.resume else None
             if rec is not None:
                 checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
-                b.progress(f"{b.stamp()} trial: {b.study} {job[0]} seed {job[1]} finished before; not run again")
+                reused.append(f"{job[0]} seed {job[1]}")
                 continue
             if not b.resume:
                 storage.delete(trial_dir(store, name))
             grid.append({"batch": i, "algo": job[0], "seed": job[1], "run_name": name})
-            todo += 1
-            if crash == f"{b.study}/{job[0]}/{job[1]}":
+            names[name] = trial_label(b.study, labels[i], job)
+            steps[name] = (b.train.max_steps, (stages or {}).get((i, job[0]), ()))
+            key = f"{b.study}/{job[0]}/{job[1]}"
+            if crash == key:
                 crash_after_fit.append(name)
+            if fail == key:
+                fail_trial.append(name)
+        if reused:
+            display.line(
+                f"{study_label(b.study, labels[i])}: {len(reused)} trial(s) finished before, not run again: "
+                + ", ".join(reused)
+            )
         outcomes.append((checkpoints, evals))
-        totals.append(todo)
     if grid:
         concurrent = max(1, int(slots // fit_cost))
-        names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(concurrent)]
-        evaluators = [Evaluator.options(name=n).remote() for n in names]
+        actor_names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(concurrent)]
+        evaluators = [Evaluator.options(name=n).remote() for n in actor_names]
         for k, g in enumerate(grid):  # trials launched one after another get different evaluators
-            g["evaluator"] = names[k % concurrent]
+            g["evaluator"] = actor_names[k % concurrent]
         specs = [
             _TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.train.num_workers, b.train.cpus_per_worker,
                        b.launch_eval, b.resume)
@@ -539,7 +671,9 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
         ]  # fmt: skip
         store = storage.root(batches[0].cfg_dict["storage"])
         trainable = tune.with_resources(
-            tune.with_parameters(_trial, specs=specs, crash_after_fit=tuple(crash_after_fit)),
+            tune.with_parameters(
+                _trial, specs=specs, crash_after_fit=tuple(crash_after_fit), fail_trial=tuple(fail_trial)
+            ),
             # no CPU (the fit's Train workers and the evaluation task hold those); Tune refuses an
             # all-zero request, so the driver books the memory it needs for evaluation records
             {"CPU": 0, "memory": TRIAL_MEMORY},
@@ -553,28 +687,45 @@ def run_trials(batches: list[TrialBatch]) -> list[Outcome]:
                 name=f"{studies}-{time.strftime('%Y%m%d-%H%M%S')}",
                 storage_path=storage.join(store, "tune"),
                 failure_config=tune.FailureConfig(max_failures=2),
-                callbacks=[_Progress(batches, totals)],
+                callbacks=[_Progress(display, names, steps)],
                 verbose=0,
             ),
         )
+        display.trials_planned(len(grid), estimate)
         try:
             results = tuner.fit()
         finally:
             for e in evaluators:
                 ray.kill(e)
-        errors = [r.error for r in results if r.error is not None]
         missing = []
         for g in grid:
             b = batches[g["batch"]]
             job = (g["algo"], g["seed"])
             rec = read_trial(b.cfg_dict["storage"], g["run_name"])
             if rec is None:
-                missing.append(f"{b.study} {job[0]} seed {job[1]}")
+                missing.append(g["run_name"])
                 continue
             outcomes[g["batch"]][0][job], outcomes[g["batch"]][1][job] = rec["checkpoint"], rec["eval"]
         if missing:
-            raise RuntimeError(f"trials {missing} did not finish; first error: {errors[:1]}")
+            raise TrialsFailed(_failure(results, missing, names, store))
     return outcomes
+
+
+def _failure(results: Any, missing: list[str], names: dict[str, str], store: str) -> str:
+    """One line: the first trial that failed, its error and its traceback file, and how many did not finish."""
+    failed = [r for r in results if r.error is not None]
+    others = f" ({len(missing)} of {len(names)} trials did not finish)" if len(missing) > 1 else ""
+    if failed:
+        r = failed[0]
+        run = (r.config or {}).get("job", {}).get("run_name", "")
+        where = storage.join(r.path, "error.txt") if r.path else "the Tune run folder"
+        return f"trial {names.get(run, run)} failed: {first_error_line(r.error)} (traceback: {where}){others}"
+    # every trial ended without an error but left no record: the records went elsewhere
+    first = missing[0]
+    return (
+        f"trial {names[first]} ended without writing its record {storage.join(trial_dir(store, first), TRIAL_RESULT)}"
+        f"{others}"
+    )
 
 
 StudySteps = Generator[TrialBatch, Outcome, Any]
@@ -587,17 +738,34 @@ def drive(steps: StudySteps) -> Any:
     return drive_all([steps])[0]
 
 
-def drive_all(studies: list[StudySteps]) -> list[Any]:
+def drive_all(
+    studies: list[StudySteps],
+    display: Display | None = None,
+    labels: list[str] | None = None,
+    stages: dict[tuple[int, str], tuple[str, ...]] | None = None,
+    estimate: float = 0.0,
+    on_stage: Callable[[int, str], None] | None = None,
+) -> list[Any]:
     """Run several studies as one sweep: each builds its data in turn, then the trials of **all** of
-    them run in one Tune run, then each logs its results (from this process only) in turn."""
-    batches = [next(s) for s in studies]
-    outcomes = run_trials(batches)
+    them run in one Tune run, then each logs its results (from this process only) in turn.
+    ``on_stage(i, stage)`` hears when study ``i`` enters ``data``, ``trials``, ``logging``, ``done``;
+    the other arguments go to :func:`run_trials`."""
+    stage = on_stage or (lambda i, s: None)
+    batches = []
+    for i, s in enumerate(studies):
+        stage(i, "data")
+        batches.append(next(s))
+    for i in range(len(studies)):
+        stage(i, "trials")
+    outcomes = run_trials(batches, display, labels, stages, estimate)
     results = []
-    for s, outcome in zip(studies, outcomes, strict=True):
+    for i, (s, outcome) in enumerate(zip(studies, outcomes, strict=True)):
+        stage(i, "logging")
         try:
             s.send(outcome)
         except StopIteration as done:
             results.append(done.value)
+            stage(i, "done")
         else:
             raise RuntimeError("a study's steps yielded more than one TrialBatch")
     return results

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from icprl import plots, storage
+from icprl import estimate, plots, storage
 from icprl.behavior import sac_experts
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, flatten, from_dict, to_dict
 from icprl.data import io, schema
@@ -360,11 +360,6 @@ def steps(
             f"SAC steps, more than metaworld.sac.max_steps={m.sac.max_steps}"
         )
     infos = [{**io.read_manifest(experts[t]), "path": experts[t]} for t in range(len(tasks))]
-    for e in infos:
-        progress(
-            f"{stamp()}   expert task {e['task_id']}: {e['steps']} steps, {e['train_seconds']:.0f}s, converged "
-            f"return {e['converged_return']:.1f}, success {e['converged_success']:.0f}"
-        )
     p = plan(m, experts)
     dataset = distributed.build_study_table(root, mwdata.TABLE, p)
     manifest = io.read_manifest(dataset)
@@ -585,6 +580,34 @@ def _log(
         tr.finish(parent, "FAILED")
         raise
     return parent
+
+
+MUJOCO_STEPS_PER_S = 1300.0
+"""Meta-World rollout steps a second over 2 Ray workers (the bench: 2,627 contexts of 150 steps in 299 s)."""
+
+
+def expert_digests(m: MetaWorldConfig) -> tuple[str, ...]:
+    """The cache keys of the SAC experts the study needs, one per task."""
+    return tuple(sac_experts.expert_digest(m, task) for task in tasks_and_split(m)[0])
+
+
+def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
+    """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`)."""
+    m = cfg.metaworld
+    tokens = {"icpo": m.horizon + (m.train.icpo_queries or m.horizon)}
+    steps_eval = m.n_test_tasks * m.eval_contexts_per_task * len(QUALITIES) * m.horizon
+    trials = tuple(
+        estimate.TrialCost(
+            a,
+            s,
+            (estimate.Stage.of(a, m.model, m.train, tokens.get(a, m.horizon + m.queries_per_context)),),
+            5 + steps_eval / 300,
+        )
+        for a in m.algos
+        for s in cfg.seeds
+    )
+    data = 5 + m.n_tasks * m.contexts_per_task * m.horizon / MUJOCO_STEPS_PER_S
+    return estimate.StudyCost(data, expert_digests(m), m.sac.max_steps, trials, 10)
 
 
 def describe(cfg: ExperimentConfig, result: MWResult) -> str:

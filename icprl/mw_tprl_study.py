@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from icprl import estimate, plots, storage
 from icprl import metaworld_study as mws
-from icprl import plots, storage
 from icprl import tprl_study as ts
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, to_dict
 from icprl.data import io, schema
@@ -297,6 +297,30 @@ def steps(
     )  # fmt: skip
     progress(f"{stamp()} metaworld tprl done: MLflow parent run {parent}")
     return MWTPRLResult(tuple(rows), reward_metrics, tuple(infos), parent, dataset, time.perf_counter() - t0)
+
+
+def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
+    """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`): the I-PRL study's
+    experts (trained once per sweep), rollouts of pairs, DP²T and ICRG's three models."""
+    m, t = cfg.metaworld, cfg.metaworld_tprl
+    h = m.horizon
+    stages = {
+        "dp2t": (("dp2t", 2 * h + t.queries_per_context, 1),),
+        "icrg": (("reward", 4 * h, 1), ("values", 3 * h, 2), ("policy", 3 * h, 1)),
+    }
+    steps_eval = m.n_test_tasks * t.eval_pairs_per_task * len(QUALITIES) * h
+    trials = tuple(
+        estimate.TrialCost(
+            a,
+            s,
+            tuple(estimate.Stage.of(n, t.model, t.train, k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))),
+            5 + steps_eval / 300,
+        )
+        for a in t.algos
+        for s in cfg.seeds
+    )
+    data = 5 + m.n_tasks * t.pairs_per_task * 2 * h / mws.MUJOCO_STEPS_PER_S
+    return estimate.StudyCost(data, mws.expert_digests(m), m.sac.max_steps, trials, 10)
 
 
 def describe(cfg: ExperimentConfig, result: MWTPRLResult) -> str:

@@ -40,6 +40,10 @@ def root(storage: str | Path) -> str:
     if s.startswith("file://"):
         s = s[len("file://") :]
     if not is_uri(s):
+        if not Path(s).is_absolute():
+            # Ray runs trials in working folders of their own: a relative path would mean a
+            # different folder in every process (icprl.locations resolves it once, at the CLI)
+            raise StorageError(f"storage {s!r} is a relative path; resolve it first (icprl.locations.resolve_path)")
         return str(Path(s).resolve())
     if "?" in s:
         raise StorageError(

@@ -1,6 +1,7 @@
 """The one registry of studies: what ``jobs/full_sweep.py``, the search spaces and the sweep table
 need to know of each. A new study is a module with ``steps(cfg, progress, resume, tags)`` (a
-generator, see :mod:`icprl.distributed`) and ``describe(cfg, result) -> str``, plus one entry here;
+generator, see :mod:`icprl.distributed`), ``describe(cfg, result) -> str`` and ``cost(cfg)`` (its
+work, for the time estimate: :mod:`icprl.estimate`), plus one entry here;
 ``studies.get(name).run(cfg)`` runs one study alone.
 
 Modules are imported on first use, so reading the registry costs nothing.
@@ -34,6 +35,10 @@ class Study:
 
     def describe(self, cfg: Any, result: Any) -> str:
         return importlib.import_module(self.module).describe(cfg, result)
+
+    def cost(self, cfg: Any) -> Any:
+        """Its :class:`icprl.estimate.StudyCost` under ``cfg`` (the sweep's time estimate)."""
+        return importlib.import_module(self.module).cost(cfg)
 
     def run(
         self, cfg: Any, progress: Callable[[str], None] = print, resume: bool = False, tags: dict | None = None

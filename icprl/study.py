@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from icprl import deploy, distributed, plots, storage, train
+from icprl import deploy, distributed, estimate, plots, storage, train
 from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, ExperimentConfig, config_hash, flatten, to_dict
 from icprl.data import build, io, loader
@@ -142,9 +142,6 @@ def steps(
         stamp,
         resume,
     )
-    for job, e in evals.items():
-        progress(f"    {job[0]} seed {job[1]}: {e['episodes']} deployment episodes in {e['seconds']:.1f}s")
-
     behavior, optimum = reference_returns(manifest, cfg)
     rows, per_seed = _summarise(cfg, evals, behavior, optimum)
     out = Path(tempfile.mkdtemp(prefix="icprl-study-"))
@@ -343,6 +340,23 @@ def _log(
         tr.finish(parent, "FAILED")
         raise
     return parent
+
+
+def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
+    """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`)."""
+    h, d = cfg.env.horizon, cfg.data
+    tokens = {
+        "dpt": h + (d.queries_per_context or h + 1),
+        "dp2t": h + (d.queries_per_context or h + 1),
+        "icpo": h + (cfg.train.icpo_queries or h),
+    }
+    episodes = cfg.env.n_test_tasks * d.eval_contexts_per_task * len(QUALITIES) * cfg.eval.episodes_per_context
+    trials = tuple(
+        estimate.TrialCost(a, s, (estimate.Stage.of(a, cfg.model, cfg.train, tokens.get(a, h)),), 3 + episodes / 400)
+        for a in cfg.algos
+        for s in cfg.seeds
+    )
+    return estimate.StudyCost(5 + cfg.env.n_tasks * d.contexts_per_task / 5000, (), 0, trials)
 
 
 def describe(cfg: ExperimentConfig, result: StudyResult) -> str:

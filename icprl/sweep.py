@@ -48,6 +48,8 @@ class SweepRow:
 
 
 FIELDS = tuple(f.name for f in fields(SweepRow))
+REGRET_AT = (10, 50, 100)
+"""Horizons (besides the last) at which the bandit study's weak regret is tabled (the paper's Figure 7)."""
 
 
 def rows_of(study: str, variant: str, result: Any) -> list[SweepRow]:
@@ -81,25 +83,19 @@ def rows_of(study: str, variant: str, result: Any) -> list[SweepRow]:
             ):
                 out.append(SweepRow(study, variant, env, setting, r.algo, r.quality, metric, *s, beh, opt))
     elif env == "dueling_bandit":
-        behavior = {c.kind: float(c.mean[-1]) for c in result.curves if c.algo == "behavior"}
-        out = [
-            SweepRow(
-                study,
-                variant,
-                env,
-                setting,
-                c.algo,
-                c.kind,
-                f"weak_regret@h{len(c.mean)}",
-                float(c.mean[-1]),
-                float(c.ci95[-1]),
-                c.n,
-                behavior.get(c.kind, math.nan),
-                0.0,
-            )  # fmt: skip
-            for c in result.curves
-            if c.algo != "behavior"
-        ]
+        # Figure 7's horizons: the regret at h = 10, 50, 100 and at the last step
+        behavior = {c.kind: c.mean for c in result.curves if c.algo == "behavior"}
+        for c in result.curves:
+            if c.algo == "behavior":
+                continue
+            for h in sorted({h for h in REGRET_AT if h < len(c.mean)} | {len(c.mean)}):
+                beh = behavior.get(c.kind)
+                out.append(
+                    SweepRow(
+                        study, variant, env, setting, c.algo, c.kind, f"weak_regret@h{h}", float(c.mean[h - 1]),
+                        float(c.ci95[h - 1]), c.n, float(beh[h - 1]) if beh is not None else math.nan, 0.0,
+                    )
+                )  # fmt: skip
     # T-PRL: the reward estimator's figures on held-out pairs (over seeds), quality "all"
     for metric, s in getattr(result, "reward_metrics", {}).items():
         out.append(SweepRow(study, variant, env, setting, "icrg", "all", metric, *s, math.nan, 1.0))
@@ -117,6 +113,60 @@ def format_markdown(rows: Sequence[SweepRow]) -> str:
             f"| {r.mean:.4g} ± {r.ci95:.3g} | {r.n} | {r.behavior:.4g} | {r.optimum:.4g} |"
         )
     return "\n".join(lines)
+
+
+def paper_tables(rows: Sequence[SweepRow]) -> str:
+    """Each study run's results in the paper's shape: methods x context quality (mean ± 95% CI),
+    with the behavior and the optimum beside them; bandits: weak regret at each h; T-PRL: the reward
+    estimator's figures. The long format is ``results.csv``."""
+    blocks = []
+    for (study, variant), rs in _groups(rows):
+        title = f"{TITLES.get(study, study)} ({study}" + (f", {variant})" if variant != "default" else ")")
+        lines = [title]
+        for metric in dict.fromkeys(r.metric for r in rs if r.quality in QUALITIES):
+            sel = [r for r in rs if r.metric == metric and r.quality in QUALITIES]
+            lines += _pivot(metric, sel, QUALITIES, lambda r: r.algo, lambda r: r.quality)
+        regret = [r for r in rs if r.metric.startswith("weak_regret@h")]
+        if regret:
+            hs = list(dict.fromkeys(r.metric.removeprefix("weak_regret@") for r in regret))
+            lines += _pivot("weak regret", regret, hs, lambda r: f"{r.algo} | {r.quality}",
+                            lambda r: r.metric.removeprefix("weak_regret@"), first="method | context")  # fmt: skip
+        for r in rs:
+            if r.quality not in QUALITIES and not r.metric.startswith("weak_regret@h"):
+                lines.append(f"{r.algo} {r.metric} ({r.quality}): {r.mean:.4g} ± {r.ci95:.3g} (n = {r.n})")
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)
+
+
+def _groups(rows: Sequence[SweepRow]) -> list[tuple[tuple[str, str], list[SweepRow]]]:
+    out: dict[tuple[str, str], list[SweepRow]] = {}
+    for r in rows:
+        out.setdefault((r.study, r.variant), []).append(r)
+    return list(out.items())
+
+
+def _pivot(metric: str, rows: Sequence[SweepRow], cols: Sequence[str], row_of: Any, col_of: Any,
+           first: str = "method") -> list[str]:  # fmt: skip
+    """A markdown table: a line per ``row_of(r)``, a column per ``cols``; then the behavior's line
+    (bandits: its own lines per context) and the optimum's, where they are numbers."""
+    cell = {(row_of(r), col_of(r)): f"{r.mean:.3g} ± {r.ci95:.2g}" for r in rows}
+    n = max(r.n for r in rows)
+    width = len(cols) + first.count("|") + 1
+    lines = [f"| {first} | " + " | ".join(cols) + f" |  ({metric}, n = {n})", "|---" * width + "|"]
+    for name in dict.fromkeys(row_of(r) for r in rows):
+        lines.append(f"| {name} | " + " | ".join(cell.get((name, c), "-") for c in cols) + " |")
+    behavior: dict[str, dict[str, float]] = {}
+    for r in rows:  # studies that measure the behavior as a method (Meta-World) have its line already
+        if not math.isnan(r.behavior) and r.algo != "behavior" and all(x.algo != "behavior" for x in rows):
+            behavior.setdefault(r.quality if first != "method" else "", {})[col_of(r)] = r.behavior
+    for context, vals in behavior.items():
+        name = f"behavior | {context}" if context else "behavior"
+        lines.append(f"| {name} | " + " | ".join(f"{vals[c]:.3g}" if c in vals else "-" for c in cols) + " |")
+    optimum = rows[0].optimum
+    if first == "method" and not math.isnan(optimum):
+        label = "expert" if rows[0].env == "metaworld" and metric == "return" else "optimum"
+        lines.append(f"| {label} | " + " | ".join(f"{optimum:.3g}" for _ in cols) + " |")
+    return lines
 
 
 def write_tables(rows: Sequence[SweepRow], out: Path) -> list[Path]:
@@ -231,8 +281,10 @@ def close_sweep(
     preset: str,
     metrics: Mapping[str, float],
     status: str = "FINISHED",
+    log_file: Path | None = None,
 ) -> list[Path]:
-    """Log the combined table and the figures to the sweep run and end it with ``status``."""
+    """Log the combined table and the figures (written under ``out``) and the sweep's log file to the
+    sweep run, and end it with ``status``."""
     tr = Tracker(cfg, experiment)
     files: list[Path] = []
     try:
@@ -241,6 +293,8 @@ def close_sweep(
             for f in files:
                 tr.artifact(run_id, f, "figures" if f.parent.name == "figures" else None)
         tr.metrics(run_id, metrics)
+        if log_file is not None and log_file.is_file():
+            tr.artifact(run_id, log_file, "logs")
     finally:
         tr.finish(run_id, status)
     return files

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from icprl import deploy, plots, storage, study
+from icprl import deploy, estimate, plots, storage, study
 from icprl.config import QUALITIES, ExperimentConfig, config_hash, to_dict
 from icprl.data import build, io, schema
 from icprl.data import tprl as tdata
@@ -725,6 +725,29 @@ def steps(
 
 def format_reward_metrics(metrics: dict[str, Summary]) -> str:
     return "\n".join(f"{k}: {v.mean:.3f} ± {v.ci95:.3f} (over {v.n} seeds)" for k, v in metrics.items())
+
+
+def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
+    """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`): DP²T one model on
+    the pair and its query states; ICRG three, the reward estimator scoring a pair beside the
+    conditioning pair."""
+    t, h = cfg.tprl, cfg.env.horizon
+    stages = {
+        "dp2t": (("dp2t", 2 * h + t.queries_per_context, 1),),
+        "icrg": (("reward", 4 * h, 1), ("values", 3 * h, 2), ("policy", 3 * h, 1)),
+    }
+    episodes = cfg.env.n_test_tasks * t.eval_pairs_per_task * len(QUALITIES) * cfg.eval.episodes_per_context
+    trials = tuple(
+        estimate.TrialCost(
+            a,
+            s,
+            tuple(estimate.Stage.of(n, t.model, t.train, k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))),
+            3 + episodes / 400,
+        )
+        for a in t.algos
+        for s in cfg.seeds
+    )
+    return estimate.StudyCost(5 + (cfg.env.n_tasks * t.pairs_per_task) / 2000, (), 0, trials, 10)
 
 
 def describe(cfg: ExperimentConfig, result: TPRLResult) -> str:

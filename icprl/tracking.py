@@ -21,13 +21,24 @@ from icprl.config import TrackingConfig
 _BATCH = 100
 
 
+def artifact_location(tracking_uri: str) -> str | None:
+    """Where a new experiment of a local store keeps its artifacts: ``mlruns/`` beside the SQLite file
+    (MLflow's own default, ``./mlruns``, is relative to whichever process creates the experiment: in a
+    ``ray job submit`` driver, Ray's temporary copy of the working dir). Servers choose for themselves."""
+    if tracking_uri.startswith("sqlite:///"):
+        return "file://" + str(Path(tracking_uri[len("sqlite:///") :]).parent / "mlruns")
+    return None
+
+
 class Tracker:
     def __init__(self, cfg: TrackingConfig, experiment: str):
         from mlflow.tracking import MlflowClient
 
         self.client = MlflowClient(tracking_uri=cfg.tracking_uri)
         exp = self.client.get_experiment_by_name(experiment)
-        self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(experiment)
+        self.experiment_id = (
+            exp.experiment_id if exp else self.client.create_experiment(experiment, artifact_location(cfg.tracking_uri))
+        )
         self.uri = cfg.tracking_uri
 
     def start(

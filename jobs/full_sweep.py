@@ -1,8 +1,8 @@
-"""Run the icprl studies end to end: ``python jobs/full_sweep.py --preset smoke|laptop|paper``.
+"""Run the icprl studies end to end: ``python jobs/full_sweep.py [--preset smoke|laptop|paper]``.
 
-Locally it starts its own Ray; under ``ray job submit`` (or with ``--address``) it joins the cluster.
-Results go to MLflow (``--tracking-uri``, default ``sqlite:///mlflow.db`` in the working directory),
-and the final table is printed.
+With no flags: every study at the laptop preset, on a local Ray of this machine's CPUs, results in
+./icprl_store and MLflow's ./mlflow.db (the start line prints the estimated time). Under
+``ray job submit`` (or with ``--address``) it joins the cluster. ``--dry-run`` prints the plan only.
 """
 
 from __future__ import annotations
@@ -10,137 +10,149 @@ from __future__ import annotations
 import os
 
 # Ray folds log lines that differ only in numbers into "[repeated Nx]", which hides all but one
-# expert actor's progress; it reads this when ray is first imported, so it is set before any import
+# expert actor's progress in the log file; it reads this when ray is first imported
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
-import argparse  # noqa: E402
-import dataclasses
-import sys
-import tempfile
-import time
-from pathlib import Path
+import re  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-from icprl import distributed, spaces, storage, studies, sweep
-from icprl.config import ExperimentConfig, override, preset
+from icprl import cli  # noqa: E402
 
-STUDIES = studies.NAMES
-
-
-def parse(argv: list[str] | None = None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="laptop", choices=["smoke", "laptop", "paper"])
-    ap.add_argument("--studies", default=",".join(STUDIES), help=f"comma-separated, from {STUDIES}")
-    ap.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
-    ap.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
-    ap.add_argument("--tracking-uri", default=None, help="MLflow store or server (default: sqlite:///mlflow.db)")
-    ap.add_argument(
-        "--storage",
-        default=None,
-        help="datasets, checkpoints and Ray results: a path or a bucket URI, s3://bucket/icprl (default: icprl_store)",
-    )
-    ap.add_argument("--seeds", type=int, default=None, help="number of pretraining seeds (default: the preset's)")
-    ap.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"])
-    ap.add_argument(
-        "--space",
-        action="append",
-        default=[],
-        help="a tune_spaces/*.json file; its study runs the file's algorithms (repeatable)",
-    )
-    ap.add_argument("--ablation", default=None, help="run this grid of each --space file (e.g. lambda_nonpreferred)")
-    ap.add_argument(
-        "--resume",
-        action="store_true",
-        help="reuse the checkpoints of fits a killed run finished (datasets are always reused)",
-    )
-    return ap.parse_args(argv)
+STUDY_CLOCK = re.compile(r"^\s*\[\s*\d+s\]\s*")
+"""A study's own lines start with its own clock (``[  12s] data: ...``); the console shows the sweep's."""
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
-    cfg = preset(args.preset)
-    if args.tracking_uri:
-        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=args.tracking_uri))
-    if args.storage:
-        try:  # a URI whose scheme pyarrow cannot open is refused before any Ray or MLflow work
-            root = storage.root(args.storage)
-            storage.filesystem(root)
-        except storage.StorageError as e:
-            print(f"--storage: {e}", file=sys.stderr)
-            return 2
-        cfg = dataclasses.replace(cfg, storage=root)
-    if args.seeds:
-        cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
-    if args.device:  # every study's TrainConfig
-        cfg = override(cfg, {f"{s.train_field}.device": args.device for s in studies.REGISTRY.values()})
-    chosen = [s.strip() for s in args.studies.split(",") if s.strip()]
-    unknown = sorted(set(chosen) - set(STUDIES))
-    if unknown:
-        print(f"unknown studies {unknown}; available: {list(STUDIES)}", file=sys.stderr)
-        return 2
+    try:
+        plan = cli.build(argv, __doc__)
+    except cli.UsageError as e:
+        return cli.fail(str(e))
+    name = f"sweep-{plan.cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    logs = cli.log_dir(plan.cfg, name)
+    if plan.args.dry_run:
+        print(cli.describe_plan(plan, cli.local_cpus(plan), logs))
+        return 0
+    return run(plan, name, logs)
+
+
+def run(plan: cli.Plan, name: str, logs: Path) -> int:
+    """The sweep: a local Ray (or the cluster), every study's data, one Tune run of all trials, MLflow."""
+    from icprl import distributed, runtime_log, studies, sweep
+    from icprl.console import Console
+
+    args, cfg = plan.args, plan.cfg
+    console = Console(sys.stdout)
+    log = runtime_log.icprl_logger(console.warn)
     t0 = time.perf_counter()
-    distributed.init_ray(args.address, args.num_cpus)
-    files = {spaces.load(f)["study"]: f for f in args.space}
-    plan = [
-        (name, label, variant)
-        for name in chosen
-        for label, variant in (
-            spaces.variants(cfg, files[name], args.ablation) if name in files else [("default", cfg)]
-        )
-    ]
-    spec = {
-        "preset": cfg.preset,
-        "studies": chosen,
-        "spaces": [str(f) for f in args.space],
-        "ablation": args.ablation,
-        "seeds": list(cfg.seeds),
-        "storage": str(cfg.storage),
-        "device": args.device,
-    }
-    key = sweep.sweep_key(spec)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    sweep_tags = {"preset": cfg.preset, "studies": ",".join(chosen), "ablation": args.ablation or "none"}
-    sweep_id = sweep.open_sweep(
-        cfg.tracking, cfg.tracking.experiment, f"sweep-{cfg.preset}-{stamp}", key, sweep_tags, args.resume
+    console.line(
+        f"icprl {name}: {len(plan.variants)} study run(s) ({', '.join(plan.studies)}), {plan.n_trials} trials; "
+        f"results in {cfg.storage}, MLflow {cfg.tracking.tracking_uri}"
     )
-    print(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r}, {cfg.tracking.tracking_uri})")
-    tags_of = lambda label: {"variant": label, "ablation": args.ablation or "none"}  # noqa: E731
     rows: list[sweep.SweepRow] = []
     curves: dict[str, object] = {}
-    status = "FAILED"
-    try:
-        # every study builds its data in turn, then the trials of all of them share one Tune run
+    status, code = "FAILED", 1
+    with runtime_log.capture(logs / "ray.log", args.verbose):
+        distributed.init_ray(args.address, args.num_cpus)
+        cpus = distributed.cluster_cpus()
+        est = cli.estimate_seconds(plan, cpus)
+        console.line(f"estimated time: {cli.describe_estimate(est, cpus)}")
+        if not args.verbose:
+            console.line(f"Ray's own output: {logs / 'ray.log'} (--verbose prints it here)")
+        _warn_local_storage(cfg.storage, log)
+        spec = {
+            "preset": cfg.preset,
+            "studies": list(plan.studies),
+            "spaces": [str(f) for f in args.space],
+            "ablation": args.ablation,
+            "sets": list(args.sets),
+            "seeds": list(cfg.seeds),
+            "storage": str(cfg.storage),
+            "device": args.device,
+        }
+        tags = {
+            "preset": cfg.preset,
+            "studies": ",".join(plan.studies),
+            "ablation": args.ablation or "none",
+            "overrides": " ".join(args.sets) or "none",
+        }
+        sweep_id = sweep.open_sweep(
+            cfg.tracking, cfg.tracking.experiment, name, sweep.sweep_key(spec), tags, args.resume
+        )
+        console.line(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r})")
+        labels = [v.label for v in plan.variants]
+        heads = [distributed.study_label(v.study, v.label) for v in plan.variants]
+
+        def progress(head: str):
+            return lambda msg: console.line(f"{head}: {STUDY_CLOCK.sub('', msg).strip()}")
+
         gens = [
-            _announced(name, label, variant, args.resume, {**tags_of(label), "sweep_run_id": sweep_id})
-            for name, label, variant in plan
+            studies.get(v.study).steps()(
+                v.cfg,
+                progress(h),
+                args.resume,
+                {"variant": v.label, "ablation": args.ablation or "none", "sweep_run_id": sweep_id},
+            )
+            for v, h in zip(plan.variants, heads, strict=True)
         ]
-        for (name, label, variant), result in zip(plan, distributed.drive_all(gens), strict=True):
-            print(studies.get(name).describe(variant, result), flush=True)
-            rows += sweep.rows_of(name, label, result)
-            if name == "dueling_bandit":
-                curves[label] = result.curves
-        status = "FINISHED"
-    except KeyboardInterrupt:
-        status = "KILLED"
-        raise
-    finally:
-        out = Path(tempfile.mkdtemp(prefix="icprl-sweep-"))
-        sweep.close_sweep(
-            cfg.tracking, cfg.tracking.experiment, sweep_id, rows, curves, out, cfg.preset,
-            {"sweep_seconds": time.perf_counter() - t0, "studies_done": len({(r.study, r.variant) for r in rows})},
-            status,
-        )  # fmt: skip
-    print("\nSweep results (mean ± 95% CI; also results.csv in the sweep run)\n" + sweep.format_markdown(rows))
-    print(
-        f"\nTotal wall time {time.perf_counter() - t0:.0f}s. Open the results: "
-        f"mlflow ui --backend-store-uri {cfg.tracking.tracking_uri}  (sweep run {sweep_id})"
+        costs = cli.costs(plan)
+        stages = {
+            (i, t.algo): tuple(s.name for s in t.stages) if len(t.stages) > 1 else ()
+            for i, c in enumerate(costs)
+            for t in c.trials
+        }
+        try:
+            results = distributed.drive_all(
+                gens, console, labels, stages, est["trials"], lambda i, s: console.study(heads[i], s)
+            )
+            for v, result in zip(plan.variants, results, strict=True):
+                rows += sweep.rows_of(v.study, v.label, result)
+                if v.study == "dueling_bandit":
+                    curves[v.label] = result.curves
+            status, code = "FINISHED", 0
+        except distributed.TrialsFailed as e:
+            console.error(str(e))
+        except KeyboardInterrupt:
+            status = "KILLED"
+            raise
+        finally:
+            console.close()
+            files = sweep.close_sweep(
+                cfg.tracking, cfg.tracking.experiment, sweep_id, rows, curves, logs, cfg.preset,
+                {"sweep_seconds": time.perf_counter() - t0, "studies_done": len({(r.study, r.variant) for r in rows})},
+                status, logs / "ray.log",
+            )  # fmt: skip
+    if rows:
+        console.text("\nResults (mean ± 95% CI over held-out tasks x seeds)\n\n" + sweep.paper_tables(rows))
+        tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
+        console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
+    console.text(
+        f"Sweep {status.lower()} in {cli.minutes(time.perf_counter() - t0)}. See the runs: {_mlflow_ui(cfg)}  "
+        f"(sweep run {sweep_id})"
     )
-    return 0
+    return code
 
 
-def _announced(name: str, label: str, cfg: ExperimentConfig, resume: bool, tags: dict[str, str]):
-    """A study's steps, with a header line when its data stage begins."""
-    print(f"=== study {name} (preset {cfg.preset}, variant {label}) ===", flush=True)
-    return (yield from studies.get(name).steps()(cfg, lambda m: print(m, flush=True), resume, tags))
+def _mlflow_ui(cfg) -> str:
+    uri = cfg.tracking.tracking_uri
+    if uri.startswith(("http://", "https://")):
+        return f"open {uri}"
+    return f"mlflow ui --backend-store-uri {uri}"
+
+
+def _warn_local_storage(store: str, log) -> None:
+    """A path on this node's disk cannot be read by a cluster's other nodes."""
+    import ray
+
+    from icprl import storage
+
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    if len(nodes) > 1 and not storage.is_uri(store):
+        log.warning(
+            f"storage {store} is a path on this node and the cluster has {len(nodes)} nodes: unless every node "
+            "mounts it, pass --storage s3://bucket/prefix"
+        )
 
 
 if __name__ == "__main__":

@@ -18,13 +18,49 @@ def smoke_dataset(tmp_path_factory, smoke_cfg):
     return build.write_local(plan, tmp_path_factory.mktemp("datasets"))
 
 
-def job_env() -> dict[str, str]:
-    """The environment for running the job as a user would: no inherited cluster, no Ray token auth."""
+def job_env(tmpdir: str | None = None) -> dict[str, str]:
+    """The environment for running the job as a user would: no inherited cluster, no Ray token auth,
+    no ICPRL_HOME; with ``tmpdir``, Ray's session folders (and every temporary file) go there."""
     import os
 
     env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
-    env.pop("RAY_ADDRESS", None)
+    for key in ("RAY_ADDRESS", "ICPRL_HOME"):
+        env.pop(key, None)
+    if tmpdir:
+        env["TMPDIR"] = tmpdir
     return env
+
+
+def fresh_copy(dest):
+    """A copy of the repository as a fresh clone has it (tracked and unignored files; no stores)."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    listed = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=root, capture_output=True, text=True, check=True
+    ).stdout.splitlines()
+    for rel in listed:
+        src = root / rel
+        if src.is_file():
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / rel)
+    return dest
+
+
+def short_tmp(prefix: str) -> str:
+    """A fresh folder with a short path under /tmp: Ray puts its sockets under TMPDIR (108-byte limit)."""
+    import tempfile
+
+    return tempfile.mkdtemp(prefix=prefix, dir="/tmp")
+
+
+def written_files(top) -> set[str]:
+    """Every file under ``top``, as paths relative to it."""
+    from pathlib import Path
+
+    return {str(p.relative_to(top)) for p in Path(top).rglob("*") if p.is_file()}
 
 
 def sweep_command(tmp_path, uri: str, *extra: str) -> list[str]:

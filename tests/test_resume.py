@@ -5,57 +5,63 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import signal
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
-from conftest import job_env, sweep_command
+from conftest import fresh_copy, job_env
 from mlflow.tracking import MlflowClient
 
 
 @pytest.mark.slow
 def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
+    """Run from a fresh copy with the default locations, one setting changed with ``--set``."""
+    repo = fresh_copy(tmp_path / "repo")
     env = job_env()
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cmd = sweep_command(tmp_path, uri, "--studies", "darkroom_iprl")
+    uri, store = f"sqlite:///{repo / 'mlflow.db'}", repo / "icprl_store"
+    cmd = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl",
+           "--set", "train.max_steps=24", "--set", "eval.action_selection=sample"]  # fmt: skip
     first = subprocess.Popen(
-        cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+        cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
     )
     deadline, seen = time.time() + 600, []
     for line in first.stdout:
         seen.append(line)
-        if "trial: finished" in line:
+        if "trial finished: " in line:
             break
         assert time.time() < deadline, "the first trial never finished"
     os.killpg(first.pid, signal.SIGKILL)  # the driver and the Ray it started, mid-sweep
     first.wait(timeout=60)
     # the trials whose record was committed before the kill (one, or two that ended together)
-    records = {
-        f: pickle.loads(f.read_bytes())["job"] for f in sorted((tmp_path / "store" / "trials").glob("*/trial.pkl"))
-    }
+    records = {f: pickle.loads(f.read_bytes())["job"] for f in sorted((store / "trials").glob("*/trial.pkl"))}
     assert 1 <= len(records) < 3, "".join(seen[-60:])
     finished = [f"{algo} seed {seed}" for algo, seed in records.values()]
     stamps = {f: f.stat().st_mtime_ns for f in records}
 
     # the resumed sweep: the ICPO trial's first attempt kills its own process right after its fit
     crash = {**env, "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
-    proc = subprocess.run(cmd + ["--resume"], cwd=tmp_path, env=crash, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd + ["--resume"], cwd=repo, env=crash, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
+    assert f"darkroom_iprl: {len(finished)} trial(s) finished before, not run again: {', '.join(finished)}" in out
     for job in finished:
-        assert f"trial: darkroom_iprl {job} finished before; not run again" in out
-        assert f"trial: started darkroom_iprl {job}" not in out
+        assert f"trial started: darkroom_iprl {job}" not in out
     assert {f: f.stat().st_mtime_ns for f in records} == stamps  # their records were not rewritten
-    assert "| darkroom | iprl | icpo | high |" in out
+    assert "| method | low | medium | high |  (return, n = 20)" in out
     assert "icpo seed 0" not in finished  # the grid's third trial: never among the first two
-    assert "crash_after_fit: killing the trial process" in out
-    assert "trial: retrying darkroom_iprl icpo seed 0" in out
-    assert "[darkroom_iprl icpo seed 0] reusing the finished fit" in out
-    icpo_runs = list((tmp_path / "store" / "ray_results").glob("darkroom-iprl-icpo-s0-*"))
+    assert "trial darkroom_iprl icpo seed 0: retrying after a failure" in out
+    (log,) = re.findall(r"Ray's own output: (\S+)", out)  # what the trial processes printed
+    ray_log = Path(log).read_text()
+    assert "crash_after_fit: killing the trial process" in ray_log
+    assert "[darkroom_iprl icpo seed 0] reusing the finished fit" in ray_log
+    icpo_runs = list((store / "ray_results").glob("darkroom-iprl-icpo-s0-*"))
     fits = [d for d in icpo_runs[0].glob("checkpoint_*") if d.is_dir()]
     assert len(icpo_runs) == 1 and len(fits) == 1  # fitted once, evaluated by the retry
-    assert len(list((tmp_path / "store" / "trials").glob("*/trial.pkl"))) == 3
+    assert len(list((store / "trials").glob("*/trial.pkl"))) == 3
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("icprl")
     parents = client.search_runs([exp.experiment_id], "tags.kind = 'study'")
@@ -64,5 +70,13 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
     assert set(sweeps) == {"KILLED", "FINISHED"}  # the killed driver's sweep run, closed by the resume
     assert sweeps["KILLED"].data.tags["resumed_by"] == sweeps["FINISHED"].info.run_id
     assert parents[0].data.tags["mlflow.parentRunId"] == sweeps["FINISHED"].info.run_id
-    datasets = [d for d in (tmp_path / "store" / "datasets").iterdir() if not d.name.startswith(".")]
+    # the --set values are the run's settings: in its params, its fits and its sweep's tag
+    assert (
+        parents[0].data.params["train.max_steps"] == "24"
+        and parents[0].data.params["eval.action_selection"] == "sample"
+    )
+    assert sweeps["FINISHED"].data.tags["overrides"] == "train.max_steps=24 eval.action_selection=sample"
+    trains = client.search_runs([exp.experiment_id], "tags.kind = 'train'")
+    assert {int(m.step) for t in trains for m in client.get_metric_history(t.info.run_id, "val_loss")} == {15, 24}
+    datasets = [d for d in (store / "datasets").iterdir() if not d.name.startswith(".")]
     assert len(datasets) == 1

@@ -3,38 +3,66 @@
 from __future__ import annotations
 
 import pickle
+import re
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
-from conftest import job_env, sweep_command
+from conftest import fresh_copy, job_env, short_tmp, written_files
 from mlflow.tracking import MlflowClient
 
-from icprl import sweep
+from icprl import studies, sweep
 from icprl.config import preset
+
+FORBIDDEN = ("trial.pkl", "manifest.json", "policy.pt", "mlflow.db", "results.csv")
+"""Files of a store (trial records, datasets, experts, checkpoints, MLflow): only where the user said."""
 
 
 @pytest.mark.slow
 def test_full_sweep_smoke(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    """The README's main command as a new user runs it: from a fresh copy of the repo, no flag but
+    ``--preset smoke``; then the same command with ``--resume`` reuses every trial."""
+    repo = fresh_copy(tmp_path / "repo")
+    before = written_files(repo)
+    tmp = short_tmp("icprl-smoke-")  # Ray's session folders, where the old default stranded results
+    env = job_env(tmp)
     proc = subprocess.run(
-        sweep_command(tmp_path, uri),
-        cwd=tmp_path,
-        env=job_env(),
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "| darkroom | iprl | icpo | high |" in proc.stdout  # the results table is printed
-    assert "trial: started" in proc.stdout and "trial: finished" in proc.stdout  # progress display
-    assert "Sweep results" in proc.stdout and "| metaworld_iprl | default | metaworld | iprl | icpo |" in proc.stdout
+        [sys.executable, "jobs/full_sweep.py", "--preset", "smoke"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    out = proc.stdout
+    assert proc.returncode == 0, out[-3000:] + proc.stderr[-3000:]
+    uri, store = f"sqlite:///{repo / 'mlflow.db'}", repo / "icprl_store"
+
+    # a console a person can read: each trial's start and end, the tables, the MLflow command
+    lines = out.splitlines()
+    assert len(lines) < 120, f"{len(lines)} lines:\n{out}"
+    assert sum("trial started: " in ln for ln in lines) == 12 and sum("trial finished: " in ln for ln in lines) == 12
+    assert "estimated time: about" in out and "PlacementGroupCleaner" not in out and "TrainController" not in out
+    assert f"See the runs: mlflow ui --backend-store-uri {uri}" in out
+    for title in studies.REGISTRY.values():  # the paper-shaped table of every study
+        assert f"{title.title} ({title.name})" in out
+    assert "| method | low | medium | high |  (return, n = 20)" in out and "| icpo | " in out
+    assert "| method | context | h10 | h50 | h100 | h200 |  (weak regret, n = 20)" in out
+    (log,) = re.findall(r"Ray's own output: (\S+)", out)
+    ray_log = Path(log).read_text()  # the rest went to the log file under the store
+    assert Path(log).is_relative_to(store) and "Reporting training result" in ray_log
+    assert "TrainController" in ray_log and "Starting execution of Dataset" in ray_log
+    assert ray_log.count("step 10 train") == len(set(re.findall(r"\[[^\]]+ seed 0\] step 10 train.*", ray_log)))
+
+    # everything was written under the folder the command ran in, and nothing in Ray's session folders
+    new = written_files(repo) - before
+    assert all(f.startswith(("icprl_store/", "mlruns/")) or f == "mlflow.db" for f in new), sorted(new)[:20]
+    stranded = [f for f in written_files(tmp) if Path(f).name in FORBIDDEN or "icprl_store" in f]
+    assert not stranded, stranded[:10]
 
     # every trial evaluated on one of the sweep's two evaluation actors (2 CPUs: two trials at once)
-    records = [pickle.loads(f.read_bytes()) for f in tmp_path.glob("**/trials/*/trial.pkl")]
+    records = [pickle.loads(f.read_bytes()) for f in store.glob("trials/*/trial.pkl")]
     assert len(records) == 12
     on = {r["evaluated_on"] for r in records}
     assert len(on) == 2 and all(n.startswith("icprl-evaluator-") for n in on), on
+    stamps = {f: f.stat().st_mtime_ns for f in store.glob("trials/*/trial.pkl")}
 
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("icprl")  # one experiment: sweep -> studies -> trials
@@ -90,7 +118,7 @@ def test_full_sweep_smoke(tmp_path):
     assert client.get_metric_history(trains[0].info.run_id, "val_loss")
 
     # the dueling-bandit study: ICPO and the DPT oracle against DTS on three context kinds
-    assert "| icpo | dts |" in proc.stdout and "| dts | dirichlet |" in proc.stdout
+    assert "| icpo | dts |" in out and "| dts | dirichlet |" in out
     runs = study_runs("dueling_bandit")
     parent = studies["dueling_bandit"]
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
@@ -105,7 +133,7 @@ def test_full_sweep_smoke(tmp_path):
     }
 
     # DarkRoom T-PRL: DP²T and ICRG, the reward estimator's metrics on held-out tasks
-    assert "| darkroom | tprl | icrg | high |" in proc.stdout and "pref_accuracy:" in proc.stdout
+    assert "icrg pref_accuracy (all): " in out
     runs = study_runs("darkroom_tprl")
     parent = studies["darkroom_tprl"]
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
@@ -122,7 +150,7 @@ def test_full_sweep_smoke(tmp_path):
     assert parent.data.params["tprl.eta"] == str(smoke.eta) and parent.data.params["tprl.reward_gauge"] == "pair"
 
     # Meta-World reach: SAC experts, then DPT / DP²T / ICPO with return and success rate
-    assert "| icpo | high |" in proc.stdout and "| sac_scratch | - |" in proc.stdout
+    assert "sac_scratch success (-): " in out
     runs = study_runs("metaworld_iprl")
     parent = studies["metaworld_iprl"]
     experts = [r for r in runs if r.data.tags.get("kind") == "expert"]
@@ -140,7 +168,6 @@ def test_full_sweep_smoke(tmp_path):
     }
 
     # Meta-World T-PRL: ICRG and DP²T deployed in MuJoCo, on the I-PRL study's experts (trained once)
-    assert "| metaworld_tprl | default | metaworld | tprl | icrg | high | return |" in proc.stdout
     runs = study_runs("metaworld_tprl")
     parent = studies["metaworld_tprl"]
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
@@ -155,9 +182,21 @@ def test_full_sweep_smoke(tmp_path):
         f.path for f in client.list_artifacts(parent.info.run_id)
     }
     assert parent.data.params["metaworld_tprl.pair_fraction"] == "0.5" and "pref_accuracy_mean" in parent.data.metrics
-    experts_dir = tmp_path / "store" / "experts"
+    experts_dir = store / "experts"
     assert len([d for d in experts_dir.iterdir() if (d / "manifest.json").is_file()]) == 4
 
     # one dataset folder per study, complete, with no staging folder left behind
-    datasets = list((tmp_path / "store" / "datasets").iterdir())
+    datasets = list((store / "datasets").iterdir())
     assert len(datasets) == 5 and all((d / "manifest.json").is_file() for d in datasets)
+    assert "logs/ray.log" in {f.path for f in client.list_artifacts(sweep_id, "logs")}
+
+    # the same command with --resume: every trial is reused, none runs, the tables come back
+    again = subprocess.run(
+        [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--resume"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    reused = [int(n) for n in re.findall(r"(\d+) trial\(s\) finished before, not run again", again.stdout)]
+    assert sum(reused) == 12 and "trial started: " not in again.stdout
+    assert {f: f.stat().st_mtime_ns for f in store.glob("trials/*/trial.pkl")} == stamps
+    assert "| method | low | medium | high |  (return, n = 20)" in again.stdout

@@ -10,7 +10,6 @@ import logging
 import os
 import socket
 import subprocess
-from pathlib import Path
 
 import pytest
 import ray
@@ -61,7 +60,8 @@ def s3(tmp_path_factory):
 def test_refs_files_and_folders_round_trip(s3, tmp_path):
     root = storage.root(f"s3://{BUCKET}/unit/")
     assert root == f"s3://{BUCKET}/unit" and storage.join(root, "a", "b") == f"s3://{BUCKET}/unit/a/b"
-    assert storage.root("relative/dir") == str(Path("relative/dir").resolve())
+    with pytest.raises(storage.StorageError, match="'relative/dir' is a relative path"):
+        storage.root("relative/dir")  # resolved at the CLI (icprl.locations), never against a cwd
     with pytest.raises(storage.StorageError, match="query parameters"):
         storage.root(f"s3://{BUCKET}/x?endpoint_override=localhost")
     with pytest.raises(storage.StorageError, match="nosuch://b/k"):
@@ -143,7 +143,7 @@ def test_smoke_study_runs_on_the_bucket(s3, tmp_path, smoke_cfg):
     env = {**job_env(), **s3}
     first = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    assert "Sweep results" in first.stdout
+    assert "Results (mean ± 95% CI" in first.stdout
     assert not (tmp_path / "store").exists()  # nothing went to the local default
     trials = storage.subdirs(storage.join(uri, "trials"))
     n = len(smoke_cfg.algos) * len(smoke_cfg.seeds)

@@ -1,0 +1,115 @@
+"""How long a sweep will take, estimated from its plan before anything runs.
+
+Each study states its work (:class:`StudyCost`: its data stage, SAC experts to train, and per trial
+the optimiser steps and sequence length of every training stage); this module prices it with a
+model of this kind of machine and of Ray's fixed costs:
+
+- one optimiser step, on one torch thread: ``STEP_OVERHEAD * n_layer + FLOPs / FLOPS``, with
+  ``FLOPs = 6 B T (12 L d^2) + 6 B L T^2 d`` (weights and attention, forward and backward). The two
+  constants fit the bench's two measured steps (``python -m icprl.bench``: 4 x 32 at batch 64 and
+  126 tokens, 110 ms; 6 x 256 at batch 32 and 201 tokens, 2,016 ms);
+- each fit pays ``FIT_STARTUP`` seconds of Ray Train start-up (measured on the smoke sweep: a
+  controller, a worker and helper actors, about 24 s of CPU on 2 cores) and its evaluation;
+- SAC experts run ``SAC_STEPS_PER_S`` environment steps a second per actor (the bench: 69-77);
+- trials run ``concurrent`` at a time (the sweep's rule: cluster CPUs // CPUs per fit).
+
+Early stopping usually ends a fit before ``max_steps``, which the estimate assumes it reaches, so
+the estimate is meant as an upper-end figure of the right order, not a promise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from icprl.config import ModelConfig, TrainConfig
+
+STEP_OVERHEAD = 0.02
+"""Seconds per optimiser step and layer that do not scale with FLOPs (kernel launches, Python)."""
+FLOPS = 1.0e11
+"""Effective FLOP/s of one torch thread on these CPUs for our transformer shapes."""
+FIT_STARTUP = 30.0
+"""Seconds of Ray Train start-up per fit, in wall time with two fits side by side on 2 cores."""
+SAC_STEPS_PER_S = 70.0
+"""SB3 SAC environment steps per second per expert actor."""
+
+
+def step_seconds(model: ModelConfig, batch: int, tokens: int) -> float:
+    """Estimated seconds of one training step of ``model`` on ``batch`` sequences of ``tokens``."""
+    L, d, B, T = model.n_layer, model.n_embd, batch, tokens  # noqa: N806 - the formula's names
+    flops = 6 * B * T * 12 * L * d * d + 6 * B * L * T * T * d
+    return STEP_OVERHEAD * L + flops / FLOPS
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One model a trial trains: its name (ICRG: reward, value, policy), steps and step cost."""
+
+    name: str
+    max_steps: int
+    seconds_per_step: float
+    eval_every: int
+
+    @classmethod
+    def of(cls, name: str, model: ModelConfig, train: TrainConfig, tokens: int, models: int = 1) -> Stage:
+        """``models`` transformers trained side by side on each step (ICRG's Q and V)."""
+        per = models * step_seconds(model, train.batch_size, tokens)
+        # each validation pass scores about 8 batches' worth of held-apart rows, forward only
+        per *= 1 + 8 / 3 / max(1, train.eval_every)
+        return cls(name, train.max_steps, per, train.eval_every)
+
+
+@dataclass(frozen=True)
+class TrialCost:
+    algo: str
+    seed: int
+    stages: tuple[Stage, ...]
+    eval_seconds: float
+
+    @property
+    def max_steps(self) -> int:
+        """Steps of the longest stage (the display shows stage k's step s as k * max_steps + s)."""
+        return max(s.max_steps for s in self.stages)
+
+    @property
+    def seconds(self) -> float:
+        return FIT_STARTUP + sum(s.max_steps * s.seconds_per_step for s in self.stages) + self.eval_seconds
+
+
+@dataclass(frozen=True)
+class StudyCost:
+    data_seconds: float
+    """Dataset generation (and calibration) in the driver and Ray Data."""
+    experts: tuple[str, ...]
+    """Digests of the SAC experts the study needs (each trained once per sweep, unless cached)."""
+    expert_steps: int
+    """SAC steps of each expert."""
+    trials: tuple[TrialCost, ...]
+    report_seconds: float = 5.0
+    """Its summaries and MLflow logging, after the trials."""
+
+
+def sweep_seconds(costs: list[StudyCost], cpus: int, fit_cpus: float, cached_experts: set[str]) -> dict[str, float]:
+    """``{"data": ..., "experts": ..., "trials": ..., "report": ..., "total": ...}`` in seconds."""
+    concurrent = max(1, int(cpus // max(fit_cpus, 1e-9)))
+    todo: dict[str, int] = {}
+    for c in costs:
+        for e in c.experts:
+            if e not in cached_experts:
+                todo[e] = c.expert_steps
+    rounds = math.ceil(len(todo) / max(1, cpus))
+    experts = rounds * (max(todo.values()) / SAC_STEPS_PER_S) if todo else 0.0
+    trials = sorted((t.seconds for c in costs for t in c.trials), reverse=True)
+    # greedy: each trial goes to the slot that frees first (what Tune's FIFO queue does)
+    slots = [0.0] * concurrent
+    for s in trials:
+        i = slots.index(min(slots))
+        slots[i] += s
+    out = {
+        "data": sum(c.data_seconds for c in costs),
+        "experts": experts,
+        "trials": max(slots) if trials else 0.0,
+        "report": sum(c.report_seconds for c in costs),
+    }
+    out["total"] = sum(out.values())
+    return out

@@ -1,0 +1,197 @@
+"""The command line before Ray: every bad input gets one line naming the flag and exit status 2 with no
+Ray session started; ``--set`` and ``--dry-run``; locations resolved against where the command ran;
+``import icprl`` registers the DarkRoom env; the paper-shaped tables and the console's plain mode."""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import ray
+
+from icprl import cli, locations, settings, storage, sweep
+from icprl.config import preset
+from icprl.console import Console
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _job():
+    spec = importlib.util.spec_from_file_location("full_sweep", ROOT / "jobs" / "full_sweep.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def job():
+    return _job()
+
+
+@pytest.fixture()
+def in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("ICPRL_HOME", raising=False)
+    return tmp_path
+
+
+def _space(tmp_path: Path, study: str = "darkroom_iprl") -> str:
+    f = tmp_path / "space.json"
+    f.write_text(json.dumps({"study": study, "axes": {"algo": ["icpo"]}, "ablations": {"lam": {"train.lam": [1.0]}}}))
+    return str(f)
+
+
+BAD = {
+    "preset": (["--preset", "huge"], "argument --preset: invalid choice: 'huge'"),
+    "studies": (["--studies", "darkroom_iprl,nosuch"], "--studies 'darkroom_iprl,nosuch': unknown ['nosuch']"),
+    "seeds-zero": (["--seeds", "0"], "argument --seeds: expected a whole number >= 1, got '0'"),
+    "seeds-negative": (["--seeds", "-1"], "argument --seeds: expected a whole number >= 1, got '-1'"),
+    "num-cpus": (["--num-cpus", "0"], "argument --num-cpus: expected a whole number >= 1, got '0'"),
+    "device": (["--device", "tpu"], "argument --device: invalid choice: 'tpu'"),
+    "storage": (["--storage", "nosuch://bucket/x"], "--storage 'nosuch://bucket/x': storage 'nosuch://bucket/x'"),
+    "tracking-uri": (["--tracking-uri", "sqlite:///no/such/dir/m.db"], "--tracking-uri 'sqlite:///no/such/dir/m.db'"),
+    "space-missing": (["--space", "nosuch.json"], "--space 'nosuch.json': nosuch.json: cannot read"),
+    "ablation-without-space": (["--ablation", "beta"], "--ablation 'beta': needs a --space file"),
+    "set-key": (
+        ["--set", "train.lrr=1e-3"],
+        "--set 'train.lrr=1e-3': the config has no field 'train.lrr'; did you mean",
+    ),
+    "set-value": (["--set", "train.max_steps=many"], "--set 'train.max_steps=many': train.max_steps takes int"),
+    "set-literal": (["--set", "env.start=corner"], "env.start takes one of 'random', 'origin', got 'corner'"),
+    "set-form": (["--set", "train.lr"], "--set 'train.lr': expected dotted.key=value"),
+    "set-range": (["--set", "train.num_workers=0"], "train.num_workers = 0: a sweep's fits need at least one"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_input_is_one_line_before_ray(name, job, in_tmp, capsys):
+    argv, message = BAD[name]
+    assert job.main(["--preset", "smoke", *argv] if name != "preset" else argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert err[0].startswith("full_sweep.py: error: ")
+    assert not ray.is_initialized()
+    assert not (in_tmp / "icprl_store").exists() and not (in_tmp / "mlflow.db").exists()  # nothing written
+
+
+def test_space_and_ablation_are_checked_against_the_file(job, in_tmp, capsys):
+    space = _space(in_tmp)
+    cases = {
+        ("--space", space, "--ablation", "nosuch"): f"--ablation 'nosuch': {space} has no such grid; it has ['lam']",
+        ("--studies", "dueling_bandit", "--space", space): "its study 'darkroom_iprl' is not among --studies",
+    }
+    for argv, message in cases.items():
+        assert job.main(["--preset", "smoke", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert not ray.is_initialized()
+
+
+def test_set_parses_to_the_field_type_and_reaches_every_variant(in_tmp):
+    plan = cli.build(["--preset", "smoke", "--set", "train.lr=3e-4", "--set", "tprl.algos=icrg",
+                      "--set", "metaworld.sac.max_steps=450", "--set", "tprl.resample_contexts=false",
+                      "--studies", "darkroom_iprl,darkroom_tprl"])  # fmt: skip
+    cfg = plan.cfg
+    assert cfg.train.lr == 3e-4 and cfg.tprl.algos == ("icrg",) and cfg.metaworld.sac.max_steps == 450
+    assert cfg.tprl.resample_contexts is False
+    assert plan.n_trials == 3 + 1  # darkroom_iprl: 3 algos x 1 seed; darkroom_tprl: icrg only
+    assert settings.parse("data.target_fractions=0.1,0.5,0.9") == ("data.target_fractions", [0.1, 0.5, 0.9])
+    assert settings.parse("seeds=[0, 1]") == ("seeds", [0, 1])
+
+
+def test_dry_run_prints_the_plan_and_starts_nothing(job, in_tmp, capsys):
+    assert job.main(["--preset", "smoke", "--dry-run", "--set", "train.max_steps=40"]) == 0
+    out = capsys.readouterr().out
+    assert "Plan: preset smoke, 5 study run(s), 12 trials" in out
+    assert f"storage: {in_tmp / 'icprl_store'}" in out and f"sqlite:///{in_tmp / 'mlflow.db'}" in out
+    assert "settings: train.max_steps=40" in out and "estimated time: about" in out
+    assert not ray.is_initialized() and not list(in_tmp.iterdir())
+
+
+def test_estimate_grows_with_the_plan(in_tmp):
+    smoke = cli.estimate_seconds(cli.build(["--preset", "smoke"]), 2)
+    laptop = cli.estimate_seconds(cli.build([]), 2)
+    longer = cli.estimate_seconds(cli.build(["--preset", "smoke", "--set", "train.max_steps=3000"]), 2)
+    assert 60 < smoke["total"] < 20 * 60 < laptop["total"]
+    assert longer["trials"] > smoke["trials"] and longer["data"] == smoke["data"]
+    assert cli.estimate_seconds(cli.build(["--preset", "smoke"]), 4)["trials"] < smoke["trials"]
+
+
+def test_locations_resolve_against_the_base(tmp_path, monkeypatch):
+    base = tmp_path / "here"
+    assert locations.resolve_path("icprl_store", base) == str(base / "icprl_store")
+    assert locations.resolve_path("/abs/x", base) == "/abs/x"
+    assert locations.resolve_path("s3://b/k", base) == "s3://b/k"
+    assert locations.resolve_tracking_uri("sqlite:///mlflow.db", base) == f"sqlite:///{base / 'mlflow.db'}"
+    assert locations.resolve_tracking_uri("sqlite:////abs/m.db", base) == "sqlite:////abs/m.db"
+    assert locations.resolve_tracking_uri("http://127.0.0.1:5000", base) == "http://127.0.0.1:5000"
+    assert locations.resolve_tracking_uri("mlruns", base) == f"file://{base / 'mlruns'}"
+    cfg = locations.resolve(preset("smoke"), base)
+    assert cfg.storage == str(base / "icprl_store")
+    # a `ray job submit` driver runs in Ray's temporary copy of the working dir: not there
+    job_copy = tmp_path / "session_x" / "runtime_resources" / "working_dir_files" / "_ray_pkg_1"
+    job_copy.mkdir(parents=True)
+    monkeypatch.chdir(job_copy)
+    monkeypatch.delenv("ICPRL_HOME", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert locations.default_base() == tmp_path / "home" / "icprl_runs"
+    monkeypatch.setenv("ICPRL_HOME", str(tmp_path / "mine"))
+    assert locations.default_base() == tmp_path / "mine"
+    with pytest.raises(storage.StorageError, match="relative path"):
+        storage.root("icprl_store")
+
+
+def test_import_icprl_registers_darkroom_cheaply():
+    code = (
+        "import sys, icprl, gymnasium, importlib; env = gymnasium.make('icprl/DarkRoom-v0', goal=(1, 2)); "
+        "obs, _ = env.reset(seed=0); importlib.reload(icprl); "
+        "print(env.observation_space.contains(obs), 'torch' in sys.modules, 'ray' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["True", "False", "False"]  # registered, reload-safe, and no heavy import
+
+
+def _row(study, algo, quality, metric, mean, behavior=math.nan, optimum=1.0, env="darkroom"):
+    return sweep.SweepRow(study, "default", env, "iprl", algo, quality, metric, mean, 0.5, 60, behavior, optimum)
+
+
+def test_paper_tables_are_methods_by_quality_and_regret_by_h():
+    rows = []
+    for algo, base in (("dpt", 80), ("icpo", 60)):
+        for q, m, b in zip(("low", "medium", "high"), (base, base + 8, base + 9), (18.2, 36.9, 75.0), strict=True):
+            rows.append(_row("darkroom_iprl", algo, q, "return", m, b, 94.47))
+    rows += [_row("dueling_bandit", "icpo", k, f"weak_regret@h{h}", r, r + 0.1, 0.0, "dueling_bandit")
+             for k in ("uniform", "dts") for h, r in ((10, 0.34), (200, 0.2))]  # fmt: skip
+    rows.append(_row("darkroom_iprl", "icrg", "all", "pref_accuracy", 0.86))
+    text = sweep.paper_tables(rows)
+    assert "| method | low | medium | high |  (return, n = 60)" in text
+    assert "| dpt | 80 ± 0.5 | 88 ± 0.5 | 89 ± 0.5 |" in text
+    assert "| behavior | 18.2 | 36.9 | 75 |" in text and "| optimum | 94.5 | 94.5 | 94.5 |" in text
+    assert "| method | context | h10 | h200 |  (weak regret, n = 60)" in text
+    assert "| icpo | dts | 0.34 ± 0.5 | 0.2 ± 0.5 |" in text and "| behavior | dts | 0.44 | 0.3 |" in text
+    assert "icrg pref_accuracy (all): 0.86 ± 0.5 (n = 60)" in text
+
+
+def test_console_plain_lines_name_each_trial_and_the_eta():
+    buf = io.StringIO()
+    c = Console(buf, interactive=False, heartbeat=0)
+    c.trials_planned(2, 120.0)
+    c.trial_started("darkroom_iprl icpo seed 0", 30, ())
+    c.trial_result("darkroom_iprl icpo seed 0", 15, 1.25)
+    assert "darkroom_iprl icpo seed 0 15/30 val 1.250" in c.status()
+    c.trial_started("darkroom_tprl icrg seed 0", 20, ("reward", "values", "policy"))
+    c.trial_result("darkroom_tprl icrg seed 0", 10, 2.0, "values")
+    assert "darkroom_tprl icrg seed 0 30/60" in c.status()  # stage 2 of 3, step 10 of 20
+    c.trial_finished("darkroom_iprl icpo seed 0", "best val loss 1.2000")
+    c.trial_failed("darkroom_tprl icrg seed 0", "RuntimeError: boom; traceback: /x/error.txt")
+    c.close()
+    lines = buf.getvalue().splitlines()
+    assert len(lines) == 4 and "trial started: darkroom_iprl icpo seed 0 (1 of 2)" in lines[0]
+    assert "trial finished: darkroom_iprl icpo seed 0 in 0s, best val loss 1.2000 (1/2 done)" in lines[2]
+    assert "ERROR: trial FAILED: darkroom_tprl icrg seed 0" in lines[3] and "error.txt" in lines[3]
