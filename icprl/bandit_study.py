@@ -286,7 +286,6 @@ def steps(
         per_unit[("behavior", kind)] = [behavior_regret(b, thetas, phi)]
     curves = summarise(per_unit)
     parent = _log(cfg, curves, checkpoints, evals, dts, dataset, time.perf_counter() - t0, tags or {})
-    progress(f"{stamp()} bandit done: MLflow parent run {parent}")
     return BanditResult(tuple(curves), parent, dataset, time.perf_counter() - t0)
 
 

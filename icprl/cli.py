@@ -31,7 +31,7 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def _positive(text: str) -> int:
+def positive(text: str) -> int:
     """A count flag's value (argparse names the flag in front of the message)."""
     try:
         value = int(text)
@@ -47,14 +47,14 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--preset", default="laptop", choices=PRESETS, help="default: laptop")
     ap.add_argument("--studies", default=",".join(studies.NAMES), help=f"comma-separated, from {list(studies.NAMES)}")
     ap.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
-    ap.add_argument("--num-cpus", type=_positive, default=None, help="CPUs of the local Ray (default: all)")
+    ap.add_argument("--num-cpus", type=positive, default=None, help="CPUs of the local Ray (default: all)")
     ap.add_argument("--tracking-uri", default=None, help="MLflow store or server (default: sqlite:///mlflow.db here)")
     ap.add_argument(
         "--storage",
         default=None,
         help="datasets, checkpoints, trial records and logs: a path or a bucket URI (default: ./icprl_store)",
     )
-    ap.add_argument("--seeds", type=_positive, default=None, help="number of pretraining seeds")
+    ap.add_argument("--seeds", type=positive, default=None, help="number of pretraining seeds")
     ap.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"])
     ap.add_argument(
         "--space", action="append", default=[], help="a tune_spaces/*.json file; its study runs the file's grid"

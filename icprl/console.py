@@ -4,7 +4,7 @@ On a terminal, a ``rich`` progress display holds a bar for the whole sweep (tria
 a line per study (its stage: data, trials, logging, done) and a line per running trial (algorithm,
 seed, step of max steps, validation loss, elapsed, ETA); messages print above it. Where stdout is
 not a terminal (CI, ``ray job submit``, a pipe) the same events are plain lines: each trial's start
-and end, and every ``heartbeat`` seconds one line with the running trials and the sweep's ETA.
+and end, and every ``heartbeat`` seconds (two minutes) one line with the running trials and the sweep's ETA.
 
 Everything Ray prints goes to the sweep's log file instead (:func:`icprl.runtime_log.capture`);
 this module writes to the stream it was given, which is the real stdout.
@@ -57,7 +57,7 @@ class _Sweep:
 class Console:
     """The sweep's console. Thread-safe: Tune callbacks and the heartbeat thread both write."""
 
-    def __init__(self, stream: IO[str], interactive: bool | None = None, heartbeat: float = 60.0):
+    def __init__(self, stream: IO[str], interactive: bool | None = None, heartbeat: float = 120.0):
         self.rich = RichConsole(file=stream, highlight=False, soft_wrap=True)
         self.interactive = self.rich.is_terminal if interactive is None else interactive
         self.t0 = time.perf_counter()
@@ -106,16 +106,17 @@ class Console:
             self.rich.print(f"{self.stamp()} ERROR: {text}", markup=False, style="bold red")
 
     # ----------------------------------------------------------------------------------- studies
-    def study(self, name: str, stage: str) -> None:
-        """A study entered ``stage`` (``data``, ``trials``, ``logging``, ``done``)."""
+    def study(self, name: str, stage: str, trials: int = 0) -> None:
+        """A study entered ``stage`` (``data``, ``trials``, ``logging``, ``done``); its bar counts its
+        ``trials`` as they end (trial names start with the study's)."""
         with self._lock:
             if self.progress is None:  # plain lines: the study's own messages say as much
                 return
             task = self._studies.get(name)
             if task is None:
-                self._studies[name] = self.progress.add_task(f"{name}", total=None, info=stage)
+                self._studies[name] = self.progress.add_task(name, total=trials or None, info=stage)
             else:
-                self.progress.update(task, info=stage, total=1 if stage == "done" else None, completed=stage == "done")
+                self.progress.update(task, info=stage)
 
     # ------------------------------------------------------------------------------------ trials
     def trials_planned(self, total: int, estimate: float) -> None:
@@ -168,6 +169,9 @@ class Console:
             if self.progress is not None:
                 if t is not None and t.task is not None:
                     self.progress.remove_task(t.task)
+                for study, task in self._studies.items():
+                    if name.startswith(f"{study} "):
+                        self.progress.advance(task)
                 self.progress.update(self._sweep_task, completed=s.done + s.failed, info=f"ETA {self.eta()}")
             (self.line if what == "finished" else self.error)(msg)
 

@@ -582,13 +582,18 @@ def _trial_error(trial: Any) -> Any:
         return "the error could not be read back"
 
 
-def run_trials(
-    batches: list[TrialBatch],
-    display: Display | None = None,
-    labels: list[str] | None = None,
-    stages: dict[tuple[int, str], tuple[str, ...]] | None = None,
-    estimate: float = 0.0,
-) -> list[Outcome]:
+class TrialView(NamedTuple):
+    """How a sweep shows its trials: the display that hears of every trial's start, progress, end
+    and failure; the batches' grid variants (``labels``); the names of the models each (batch index,
+    algorithm) trains in turn (``stages``: ICRG's three); the planned seconds of the trials (the ETA)."""
+
+    display: Display
+    labels: list[str]
+    stages: dict[tuple[int, str], tuple[str, ...]]
+    estimate: float = 0.0
+
+
+def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list[Outcome]:
     """Run every job of every batch as a trial of **one** Ray Tune run (:func:`_trial`: a
     TorchTrainer fit, then its evaluation on a one-CPU task); return each batch's checkpoints and
     evaluations.
@@ -600,11 +605,9 @@ def run_trials(
     With ``resume``, trials that finished before (their record is in storage) are not run again, and
     a fit that finished before its evaluation is reused.
 
-    ``display`` hears of every trial's start, progress, end and failure (default: plain lines through
-    the first batch's progress printer); ``labels`` are the batches' grid variants, ``stages`` the
-    names of the models each (batch, algorithm) trains in turn (ICRG's three) and ``estimate`` the
-    planned seconds of the trials, for the ETA. A trial that fails after its retries ends the run
-    with :class:`TrialsFailed`, naming it, its error and the file with its traceback.
+    ``view`` says how to show the trials (default: plain lines through the first batch's progress
+    printer). A trial that fails after its retries ends the run with :class:`TrialsFailed`, naming
+    it, its error and the file with its traceback.
 
     Fault injection for the tests, read in the driver's environment: ``ICPRL_CRASH_AFTER_FIT=
     <study>/<algo>/<seed>`` makes that trial's first attempt kill its own process right after its
@@ -624,8 +627,8 @@ def run_trials(
     if fit_cost > slots:
         raise ValueError(f"a fit's Train workers book {fit_cost} CPUs, more than the cluster's {slots}")
     crash, fail = os.environ.get("ICPRL_CRASH_AFTER_FIT", ""), os.environ.get("ICPRL_FAIL_TRIAL", "")
-    display = display or PlainDisplay(batches[0].progress)
-    labels = labels or [""] * len(batches)
+    view = view or TrialView(PlainDisplay(batches[0].progress), [""] * len(batches), {})
+    display, labels = view.display, view.labels
     outcomes: list[Outcome] = []
     grid, crash_after_fit, fail_trial = [], [], []
     names: dict[str, str] = {}
@@ -646,7 +649,7 @@ def run_trials(
                 storage.delete(trial_dir(store, name))
             grid.append({"batch": i, "algo": job[0], "seed": job[1], "run_name": name})
             names[name] = trial_label(b.study, labels[i], job)
-            steps[name] = (b.train.max_steps, (stages or {}).get((i, job[0]), ()))
+            steps[name] = (b.train.max_steps, view.stages.get((i, job[0]), ()))
             key = f"{b.study}/{job[0]}/{job[1]}"
             if crash == key:
                 crash_after_fit.append(name)
@@ -691,7 +694,7 @@ def run_trials(
                 verbose=0,
             ),
         )
-        display.trials_planned(len(grid), estimate)
+        display.trials_planned(len(grid), view.estimate)
         try:
             results = tuner.fit()
         finally:
@@ -739,17 +742,12 @@ def drive(steps: StudySteps) -> Any:
 
 
 def drive_all(
-    studies: list[StudySteps],
-    display: Display | None = None,
-    labels: list[str] | None = None,
-    stages: dict[tuple[int, str], tuple[str, ...]] | None = None,
-    estimate: float = 0.0,
-    on_stage: Callable[[int, str], None] | None = None,
+    studies: list[StudySteps], view: TrialView | None = None, on_stage: Callable[[int, str], None] | None = None
 ) -> list[Any]:
     """Run several studies as one sweep: each builds its data in turn, then the trials of **all** of
-    them run in one Tune run, then each logs its results (from this process only) in turn.
-    ``on_stage(i, stage)`` hears when study ``i`` enters ``data``, ``trials``, ``logging``, ``done``;
-    the other arguments go to :func:`run_trials`."""
+    them run in one Tune run (shown through ``view``: :func:`run_trials`), then each logs its results
+    (from this process only) in turn. ``on_stage(i, stage)`` hears when study ``i`` enters ``data``,
+    ``trials``, ``logging``, ``done``."""
     stage = on_stage or (lambda i, s: None)
     batches = []
     for i, s in enumerate(studies):
@@ -757,7 +755,7 @@ def drive_all(
         batches.append(next(s))
     for i in range(len(studies)):
         stage(i, "trials")
-    outcomes = run_trials(batches, display, labels, stages, estimate)
+    outcomes = run_trials(batches, view)
     results = []
     for i, (s, outcome) in enumerate(zip(studies, outcomes, strict=True)):
         stage(i, "logging")

@@ -76,6 +76,27 @@ class TrialCost:
         return FIT_STARTUP + sum(s.max_steps * s.seconds_per_step for s in self.stages) + self.eval_seconds
 
 
+def tprl_trials(
+    algos: tuple[str, ...], seeds: tuple[int, ...], model: ModelConfig, train: TrainConfig, horizon: int,
+    queries: int, eval_seconds: float,
+) -> tuple[TrialCost, ...]:  # fmt: skip
+    """A T-PRL study's trials: DP²T one model on the pair (2H steps) and its query states; ICRG three
+    in turn: the reward estimator scoring a pair beside the conditioning pair (4H), Q and V side by
+    side, and the policy (a trajectory's context and the target trajectory's steps, 3H)."""
+    h = horizon
+    stages = {
+        "dp2t": (("dp2t", 2 * h + queries, 1),),
+        "icrg": (("reward", 4 * h, 1), ("values", 3 * h, 2), ("policy", 3 * h, 1)),
+    }
+    return tuple(
+        TrialCost(
+            a, s, tuple(Stage.of(n, model, train, k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))), eval_seconds
+        )
+        for a in algos
+        for s in seeds
+    )
+
+
 @dataclass(frozen=True)
 class StudyCost:
     data_seconds: float

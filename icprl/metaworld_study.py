@@ -384,7 +384,6 @@ def steps(
     )
     rows = summarise(cfg, evals, load(dataset, "test")[1], infos, splits)
     parent = _log(cfg, rows, checkpoints, evals, infos, manifest, dataset, time.perf_counter() - t0, tags or {})
-    progress(f"{stamp()} metaworld done: MLflow parent run {parent}")
     return MWResult(tuple(rows), tuple(infos), parent, dataset, time.perf_counter() - t0)
 
 

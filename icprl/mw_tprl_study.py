@@ -295,31 +295,18 @@ def steps(
         eval_extra={job: e["metrics"] for job, e in evals.items()},
         parent_metrics={f"{k}_mean": v.mean for k, v in reward_metrics.items()}, figures=figures,
     )  # fmt: skip
-    progress(f"{stamp()} metaworld tprl done: MLflow parent run {parent}")
     return MWTPRLResult(tuple(rows), reward_metrics, tuple(infos), parent, dataset, time.perf_counter() - t0)
 
 
 def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
     """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`): the I-PRL study's
-    experts (trained once per sweep), rollouts of pairs, DP²T and ICRG's three models."""
+    experts (trained once per sweep), rollouts of pairs, DP²T and ICRG."""
     m, t = cfg.metaworld, cfg.metaworld_tprl
-    h = m.horizon
-    stages = {
-        "dp2t": (("dp2t", 2 * h + t.queries_per_context, 1),),
-        "icrg": (("reward", 4 * h, 1), ("values", 3 * h, 2), ("policy", 3 * h, 1)),
-    }
-    steps_eval = m.n_test_tasks * t.eval_pairs_per_task * len(QUALITIES) * h
-    trials = tuple(
-        estimate.TrialCost(
-            a,
-            s,
-            tuple(estimate.Stage.of(n, t.model, t.train, k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))),
-            5 + steps_eval / 300,
-        )
-        for a in t.algos
-        for s in cfg.seeds
+    steps_eval = m.n_test_tasks * t.eval_pairs_per_task * len(QUALITIES) * m.horizon
+    trials = estimate.tprl_trials(
+        t.algos, cfg.seeds, t.model, t.train, m.horizon, t.queries_per_context, 5 + steps_eval / 300
     )
-    data = 5 + m.n_tasks * t.pairs_per_task * 2 * h / mws.MUJOCO_STEPS_PER_S
+    data = 5 + m.n_tasks * t.pairs_per_task * 2 * m.horizon / mws.MUJOCO_STEPS_PER_S
     return estimate.StudyCost(data, mws.expert_digests(m), m.sac.max_steps, trials, 10)
 
 

@@ -115,13 +115,12 @@ def steps(
     device = distributed.resolve_device(cfg.train.device)
     root = storage.root(cfg.storage)
 
-    progress(f"{stamp()} data: calibrating behavior policies and planning the dataset")
     plan = build.plan(cfg.env, cfg.data)
-    for q, c in zip(QUALITIES, plan.calibration, strict=True):
-        progress(
-            f"{stamp()}   {q:6s}: p = {c.p:.4f}, measured return {c.measured_fraction:.3f} of optimum "
-            f"(target {c.target})"
-        )
+    calibrated = ", ".join(
+        f"{q} p = {c.p:.3f} ({c.measured_fraction:.3f} of optimum, target {c.target})"
+        for q, c in zip(QUALITIES, plan.calibration, strict=True)
+    )
+    progress(f"{stamp()} data: behavior policies calibrated: {calibrated}")
     dataset = distributed.build_dataset(plan, storage.join(root, "datasets"), workers=distributed.cluster_cpus())
     manifest = io.read_manifest(dataset)
     progress(f"{stamp()} data: {dataset} ({manifest['row_counts']} rows, hash {plan.digest})")
@@ -159,7 +158,6 @@ def steps(
         time.perf_counter() - t0,
         tags or {},
     )
-    progress(f"{stamp()} done: MLflow parent run {parent} in {cfg.tracking.tracking_uri}")
     return StudyResult(tuple(rows), parent, dataset, time.perf_counter() - t0, out)
 
 

@@ -115,13 +115,16 @@ def format_markdown(rows: Sequence[SweepRow]) -> str:
     return "\n".join(lines)
 
 
-def paper_tables(rows: Sequence[SweepRow]) -> str:
+def paper_tables(rows: Sequence[SweepRow], run_ids: Mapping[tuple[str, str], str] | None = None) -> str:
     """Each study run's results in the paper's shape: methods x context quality (mean ± 95% CI),
     with the behavior and the optimum beside them; bandits: weak regret at each h; T-PRL: the reward
-    estimator's figures. The long format is ``results.csv``."""
+    estimator's figures. ``run_ids`` names each (study, variant)'s MLflow run in its title. The long
+    format is ``results.csv``."""
     blocks = []
     for (study, variant), rs in _groups(rows):
-        title = f"{TITLES.get(study, study)} ({study}" + (f", {variant})" if variant != "default" else ")")
+        title = f"{TITLES.get(study, study)} ({study}" + (f", {variant}" if variant != "default" else "")
+        run = (run_ids or {}).get((study, variant))
+        title += f"; MLflow run {run})" if run else ")"
         lines = [title]
         for metric in dict.fromkeys(r.metric for r in rs if r.quality in QUALITIES):
             sel = [r for r in rs if r.metric == metric and r.quality in QUALITIES]
@@ -131,9 +134,13 @@ def paper_tables(rows: Sequence[SweepRow]) -> str:
             hs = list(dict.fromkeys(r.metric.removeprefix("weak_regret@") for r in regret))
             lines += _pivot("weak regret", regret, hs, lambda r: f"{r.algo} | {r.quality}",
                             lambda r: r.metric.removeprefix("weak_regret@"), first="method | context")  # fmt: skip
+        others: dict[tuple[str, str], list[SweepRow]] = {}  # SAC from scratch; the reward estimator's figures
         for r in rs:
             if r.quality not in QUALITIES and not r.metric.startswith("weak_regret@h"):
-                lines.append(f"{r.algo} {r.metric} ({r.quality}): {r.mean:.4g} ± {r.ci95:.3g} (n = {r.n})")
+                others.setdefault((r.algo, r.quality), []).append(r)
+        for (algo, quality), group in others.items():
+            figures = ", ".join(f"{r.metric} {r.mean:.4g} ± {r.ci95:.3g}" for r in group)
+            lines.append(f"{algo} ({'no context' if quality == '-' else quality}): {figures} (n = {group[0].n})")
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
 
@@ -163,7 +170,7 @@ def _pivot(metric: str, rows: Sequence[SweepRow], cols: Sequence[str], row_of: A
         name = f"behavior | {context}" if context else "behavior"
         lines.append(f"| {name} | " + " | ".join(f"{vals[c]:.3g}" if c in vals else "-" for c in cols) + " |")
     optimum = rows[0].optimum
-    if first == "method" and not math.isnan(optimum):
+    if first == "method" and not math.isnan(optimum) and metric != "success":  # a success rate's is 1
         label = "expert" if rows[0].env == "metaworld" and metric == "return" else "optimum"
         lines.append(f"| {label} | " + " | ".join(f"{optimum:.3g}" for _ in cols) + " |")
     return lines

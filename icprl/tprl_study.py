@@ -719,7 +719,6 @@ def steps(
         load_ckpt=lambda ck: torch.load(Path(ck) / "policy.pt", map_location="cpu", weights_only=False),
         figures=figures,
     )  # fmt: skip
-    progress(f"{stamp()} tprl done: MLflow parent run {parent}")
     return TPRLResult(tuple(rows), reward_metrics, parent, dataset, time.perf_counter() - t0, bound)
 
 
@@ -728,24 +727,11 @@ def format_reward_metrics(metrics: dict[str, Summary]) -> str:
 
 
 def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
-    """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`): DP²T one model on
-    the pair and its query states; ICRG three, the reward estimator scoring a pair beside the
-    conditioning pair."""
-    t, h = cfg.tprl, cfg.env.horizon
-    stages = {
-        "dp2t": (("dp2t", 2 * h + t.queries_per_context, 1),),
-        "icrg": (("reward", 4 * h, 1), ("values", 3 * h, 2), ("policy", 3 * h, 1)),
-    }
+    """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`)."""
+    t = cfg.tprl
     episodes = cfg.env.n_test_tasks * t.eval_pairs_per_task * len(QUALITIES) * cfg.eval.episodes_per_context
-    trials = tuple(
-        estimate.TrialCost(
-            a,
-            s,
-            tuple(estimate.Stage.of(n, t.model, t.train, k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))),
-            3 + episodes / 400,
-        )
-        for a in t.algos
-        for s in cfg.seeds
+    trials = estimate.tprl_trials(
+        t.algos, cfg.seeds, t.model, t.train, cfg.env.horizon, t.queries_per_context, 3 + episodes / 400
     )
     return estimate.StudyCost(5 + (cfg.env.n_tasks * t.pairs_per_task) / 2000, (), 0, trials, 10)
 

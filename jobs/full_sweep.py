@@ -52,14 +52,13 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     )
     rows: list[sweep.SweepRow] = []
     curves: dict[str, object] = {}
+    run_ids: dict[tuple[str, str], str] = {}
     status, code = "FAILED", 1
     with runtime_log.capture(logs / "ray.log", args.verbose):
         distributed.init_ray(args.address, args.num_cpus)
         cpus = distributed.cluster_cpus()
         est = cli.estimate_seconds(plan, cpus)
         console.line(f"estimated time: {cli.describe_estimate(est, cpus)}")
-        if not args.verbose:
-            console.line(f"Ray's own output: {logs / 'ray.log'} (--verbose prints it here)")
         _warn_local_storage(cfg.storage, log)
         spec = {
             "preset": cfg.preset,
@@ -80,7 +79,8 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         sweep_id = sweep.open_sweep(
             cfg.tracking, cfg.tracking.experiment, name, sweep.sweep_key(spec), tags, args.resume
         )
-        console.line(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r})")
+        where = "" if args.verbose else f"; Ray's own output: {logs / 'ray.log'} (--verbose prints it here)"
+        console.line(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r}){where}")
         labels = [v.label for v in plan.variants]
         heads = [distributed.study_label(v.study, v.label) for v in plan.variants]
 
@@ -103,11 +103,11 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
             for t in c.trials
         }
         try:
-            results = distributed.drive_all(
-                gens, console, labels, stages, est["trials"], lambda i, s: console.study(heads[i], s)
-            )
+            view = distributed.TrialView(console, labels, stages, est["trials"])
+            results = distributed.drive_all(gens, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)))
             for v, result in zip(plan.variants, results, strict=True):
                 rows += sweep.rows_of(v.study, v.label, result)
+                run_ids[(v.study, v.label)] = result.parent_run_id
                 if v.study == "dueling_bandit":
                     curves[v.label] = result.curves
             status, code = "FINISHED", 0
@@ -124,7 +124,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
                 status, logs / "ray.log",
             )  # fmt: skip
     if rows:
-        console.text("\nResults (mean ± 95% CI over held-out tasks x seeds)\n\n" + sweep.paper_tables(rows))
+        console.text("\nResults (mean ± 95% CI over held-out tasks x seeds)\n\n" + sweep.paper_tables(rows, run_ids))
         tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
         console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
     console.text(

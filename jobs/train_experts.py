@@ -21,7 +21,7 @@ import sys
 
 import numpy as np
 
-from icprl import distributed, storage
+from icprl import cli, distributed, locations, storage
 from icprl.behavior import sac_experts
 from icprl.config import preset
 from icprl.data import metaworld as mwdata
@@ -32,21 +32,33 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="paper", choices=["smoke", "laptop", "paper"])
     ap.add_argument("--tasks", default="0,1", help="comma-separated task ids of the preset's task list")
-    ap.add_argument("--storage", default="icprl_store")
-    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument(
+        "--storage", default="icprl_store", help="the sweep's storage (default ./icprl_store, as the sweep's)"
+    )
+    ap.add_argument("--episodes", type=cli.positive, default=10)
     ap.add_argument("--address", default=None)
-    ap.add_argument("--num-cpus", type=int, default=None)
+    ap.add_argument("--num-cpus", type=cli.positive, default=None)
     args = ap.parse_args(argv)
     m = preset(args.preset).metaworld
     vecs = mw.task_vectors(m.env_name, m.n_tasks, m.split_seed)
-    ids = [int(t) for t in args.tasks.split(",") if t.strip()]
+    try:
+        ids = [int(t) for t in args.tasks.split(",") if t.strip()]
+    except ValueError:
+        ids = [-1]
     bad = [t for t in ids if not 0 <= t < len(vecs)]
-    if bad:
-        print(f"--tasks {bad}: the {args.preset} preset has tasks 0..{len(vecs) - 1}", file=sys.stderr)
+    if bad or not ids:
+        print(f"--tasks {args.tasks!r}: the {args.preset} preset has tasks 0..{len(vecs) - 1}", file=sys.stderr)
+        return 2
+    # resolved here, once: Ray's workers run in folders of their own (icprl.locations)
+    root = locations.resolve_path(args.storage, locations.default_base())
+    try:
+        storage.filesystem(storage.root(root))
+    except storage.StorageError as e:
+        print(f"--storage {args.storage!r}: {e}", file=sys.stderr)
         return 2
     distributed.init_ray(args.address, args.num_cpus)
     # train_experts numbers tasks by position: pass the chosen ones, then map back
-    paths = distributed.train_experts(m, vecs[ids], storage.join(storage.root(args.storage), "experts"), print)
+    paths = distributed.train_experts(m, vecs[ids], storage.join(storage.root(root), "experts"), print)
     print(
         "| task | steps | train seconds | converged return | success (last 3 evals) | "
         f"deterministic success | stochastic success ({args.episodes} episodes) |"

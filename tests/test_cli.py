@@ -175,7 +175,7 @@ def test_paper_tables_are_methods_by_quality_and_regret_by_h():
     assert "| behavior | 18.2 | 36.9 | 75 |" in text and "| optimum | 94.5 | 94.5 | 94.5 |" in text
     assert "| method | context | h10 | h200 |  (weak regret, n = 60)" in text
     assert "| icpo | dts | 0.34 ± 0.5 | 0.2 ± 0.5 |" in text and "| behavior | dts | 0.44 | 0.3 |" in text
-    assert "icrg pref_accuracy (all): 0.86 ± 0.5 (n = 60)" in text
+    assert "icrg (all): pref_accuracy 0.86 ± 0.5 (n = 60)" in text
 
 
 def test_console_plain_lines_name_each_trial_and_the_eta():

@@ -120,7 +120,13 @@ def _stop_head(temp_dir: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def ray_head(env):
+def head_home(tmp_path_factory):
+    """The head node's home folder: a submitted job with no --storage keeps its results under it."""
+    return tmp_path_factory.mktemp("head-home")
+
+
+@pytest.fixture(scope="module")
+def ray_head(env, head_home):
     import tempfile
 
     port, dash = _free_port(), _free_port()
@@ -162,7 +168,7 @@ def ray_head(env):
                 "--disable-usage-stats",
             ],
             check=True,
-            env=env,
+            env={**env, "HOME": str(head_home)},  # every Ray process of the head, and so the job's driver
             capture_output=True,
             timeout=120,
         )
@@ -175,19 +181,20 @@ def ray_head(env):
 
 
 @pytest.fixture(scope="module")
-def submitted(ray_head, mlflow_server, tmp_path_factory, env):
-    """The smoke DarkRoom study's λ grid, submitted to the head as a job, logging to the MLflow server."""
+def submitted(ray_head, mlflow_server, head_home, env):
+    """The smoke DarkRoom study's λ grid, submitted to the head as a job the README's way (from the
+    repo root, ``--working-dir .``, no ``--storage``), logging to the MLflow server."""
     address, ray = ray_head
-    store = tmp_path_factory.mktemp("store")
-    cmd = [ray, "job", "submit", "--address", address, "--working-dir", str(ROOT), "--", "python",
-           "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl", "--storage", str(store),
+    store = head_home / "icprl_runs" / "icprl_store"  # the default of a submitted job: the head's home
+    cmd = [ray, "job", "submit", "--address", address, "--working-dir", ".", "--", "python",
+           "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl",
            "--tracking-uri", mlflow_server, "--space", "tune_spaces/darkroom_iprl.json",
            "--ablation", "lambda_nonpreferred"]  # fmt: skip
     # the head answers /api/version before its node's job agent is up; under load that took over a
     # minute, and until then a submission is refused with "No available agent" (nothing started)
     deadline = time.time() + 180
     while True:
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
         if "No available agent to submit job" not in proc.stdout + proc.stderr or time.time() > deadline:
             break
         time.sleep(3)
@@ -195,10 +202,13 @@ def submitted(ray_head, mlflow_server, tmp_path_factory, env):
 
 
 def test_ray_job_submit_smoke_sweep_succeeds(submitted):
-    proc, _, _ = submitted
+    proc, _, store = submitted
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "succeeded" in proc.stdout + proc.stderr
-    assert "| darkroom | iprl | icpo | high |" in proc.stdout
+    assert "| method | low | medium | high |  (return, n = 20)" in proc.stdout
+    assert f"results in {store}" in proc.stdout  # not Ray's temporary copy of the working dir
+    assert len(list(store.glob("trials/*/trial.pkl"))) == 3 and list(store.glob("logs/*/ray.log"))
+    assert "TrainController" not in proc.stdout  # the job's console is as readable as a local run's
 
 
 def _runs(uri: str) -> tuple[list[dict], list[dict]]:

@@ -12,11 +12,14 @@ import pytest
 from conftest import fresh_copy, job_env, short_tmp, written_files
 from mlflow.tracking import MlflowClient
 
-from icprl import studies, sweep
+from icprl import studies as registry
+from icprl import sweep
 from icprl.config import preset
 
-FORBIDDEN = ("trial.pkl", "manifest.json", "policy.pt", "mlflow.db", "results.csv")
-"""Files of a store (trial records, datasets, experts, checkpoints, MLflow): only where the user said."""
+FORBIDDEN = ("trial.pkl", "policy.pt", "mlflow.db", "fit_done")
+"""Files of a store (trial records, checkpoints, MLflow; datasets are their .parquet files): only where
+the user said. (The studies stage copies of their tables and manifests in temporary folders for
+MLflow to upload; those are not stores.)"""
 
 
 @pytest.mark.slow
@@ -41,8 +44,8 @@ def test_full_sweep_smoke(tmp_path):
     assert sum("trial started: " in ln for ln in lines) == 12 and sum("trial finished: " in ln for ln in lines) == 12
     assert "estimated time: about" in out and "PlacementGroupCleaner" not in out and "TrainController" not in out
     assert f"See the runs: mlflow ui --backend-store-uri {uri}" in out
-    for title in studies.REGISTRY.values():  # the paper-shaped table of every study
-        assert f"{title.title} ({title.name})" in out
+    for title in registry.REGISTRY.values():  # the paper-shaped table of every study
+        assert f"{title.title} ({title.name}; MLflow run " in out
     assert "| method | low | medium | high |  (return, n = 20)" in out and "| icpo | " in out
     assert "| method | context | h10 | h50 | h100 | h200 |  (weak regret, n = 20)" in out
     (log,) = re.findall(r"Ray's own output: (\S+)", out)
@@ -54,7 +57,9 @@ def test_full_sweep_smoke(tmp_path):
     # everything was written under the folder the command ran in, and nothing in Ray's session folders
     new = written_files(repo) - before
     assert all(f.startswith(("icprl_store/", "mlruns/")) or f == "mlflow.db" for f in new), sorted(new)[:20]
-    stranded = [f for f in written_files(tmp) if Path(f).name in FORBIDDEN or "icprl_store" in f]
+    stranded = [
+        f for f in written_files(tmp) if Path(f).name in FORBIDDEN or f.endswith(".parquet") or "icprl_store" in f
+    ]
     assert not stranded, stranded[:10]
 
     # every trial evaluated on one of the sweep's two evaluation actors (2 CPUs: two trials at once)
@@ -133,7 +138,7 @@ def test_full_sweep_smoke(tmp_path):
     }
 
     # DarkRoom T-PRL: DP²T and ICRG, the reward estimator's metrics on held-out tasks
-    assert "icrg pref_accuracy (all): " in out
+    assert "icrg (all): pref_accuracy " in out
     runs = study_runs("darkroom_tprl")
     parent = studies["darkroom_tprl"]
     evals = [r for r in runs if r.data.tags.get("kind") == "eval"]
@@ -150,7 +155,7 @@ def test_full_sweep_smoke(tmp_path):
     assert parent.data.params["tprl.eta"] == str(smoke.eta) and parent.data.params["tprl.reward_gauge"] == "pair"
 
     # Meta-World reach: SAC experts, then DPT / DP²T / ICPO with return and success rate
-    assert "sac_scratch success (-): " in out
+    assert "sac_scratch (no context): return " in out and ", success " in out
     runs = study_runs("metaworld_iprl")
     parent = studies["metaworld_iprl"]
     experts = [r for r in runs if r.data.tags.get("kind") == "expert"]

@@ -1,0 +1,45 @@
+"""A trial that keeps failing ends the sweep with one line: which trial, its error, where the full
+traceback is; the sweep's MLflow run is marked FAILED and nothing prints a Python traceback."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import job_env
+from mlflow.tracking import MlflowClient
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_a_failing_trial_is_reported_in_one_line(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cmd = [sys.executable, str(ROOT / "jobs" / "full_sweep.py"), "--preset", "smoke", "--studies", "dueling_bandit",
+           "--set", "bandit.algos=icpo", "--storage", str(tmp_path / "store"), "--tracking-uri", uri]  # fmt: skip
+    env = {**job_env(), "ICPRL_FAIL_TRIAL": "dueling_bandit/icpo/0"}
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 1, out[-3000:]
+    assert "Traceback (most recent call last)" not in out
+    errors = [ln for ln in proc.stdout.splitlines() if "ERROR: " in ln]
+    assert len(errors) == 2, errors  # the live line when Tune gives up, then the sweep's verdict
+    final = re.search(
+        r"ERROR: trial dueling_bandit icpo seed 0 failed: RuntimeError: ICPRL_FAIL_TRIAL: dueling_bandit icpo seed 0 "
+        r"fails on purpose \(traceback: (\S+error\.txt)\)$",
+        errors[-1],
+    )
+    assert final, errors[-1]
+    trace = Path(final.group(1)).read_text()  # Ray's remote traceback: the frames and the error
+    assert (
+        'distributed.py", line' in trace
+        and "fails on purpose" in trace
+        and Path(final.group(1)).is_relative_to(tmp_path)
+    )
+    assert "trial dueling_bandit icpo seed 0: retrying after a failure" in proc.stdout  # Tune retried it first
+    client = MlflowClient(tracking_uri=uri)
+    (sweep,) = client.search_runs([client.get_experiment_by_name("icprl").experiment_id], "tags.kind = 'sweep'")
+    assert sweep.info.status == "FAILED"
