@@ -47,12 +47,15 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
     proc = subprocess.run(cmd + ["--resume"], cwd=repo, env=crash, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
-    assert f"darkroom_iprl: {len(finished)} trial(s) finished before, not run again: {', '.join(finished)}" in out
-    for job in finished:
+    # the trials recorded before the kill (a trial that was writing its record as the driver died
+    # may have finished too: Ray's worker processes outlive the driver by a moment)
+    (reused,) = re.findall(r"darkroom_iprl: \d trial\(s\) finished before, not run again: (.*)", out)
+    assert set(finished) <= set(reused.split(", "))
+    for job in reused.split(", "):
         assert f"trial started: darkroom_iprl {job}" not in out
     assert {f: f.stat().st_mtime_ns for f in records} == stamps  # their records were not rewritten
     assert "| method | low | medium | high |  (return, n = 20)" in out
-    assert "icpo seed 0" not in finished  # the grid's third trial: never among the first two
+    assert "icpo seed 0" not in reused  # the grid's third trial: never among the first two
     assert "trial darkroom_iprl icpo seed 0: retrying after a failure" in out
     (log,) = re.findall(r"Ray's own output: (\S+)", out)  # what the trial processes printed
     ray_log = Path(log).read_text()
