@@ -134,7 +134,7 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
     try:  # a URI whose scheme pyarrow cannot open is refused before any Ray or MLflow work
         storage.filesystem(storage.root(cfg.storage))
     except storage.StorageError as e:
-        raise UsageError(f"--storage {args.storage or cfg.storage!r}: {e}") from None
+        raise UsageError(f"--storage: {e}") from None  # the message names the value
     _check_tracking(cfg.tracking.tracking_uri, args.tracking_uri)
     files: dict[str, str] = {}
     for f in args.space:

@@ -54,7 +54,7 @@ BAD = {
     "seeds-negative": (["--seeds", "-1"], "argument --seeds: expected a whole number >= 1, got '-1'"),
     "num-cpus": (["--num-cpus", "0"], "argument --num-cpus: expected a whole number >= 1, got '0'"),
     "device": (["--device", "tpu"], "argument --device: invalid choice: 'tpu'"),
-    "storage": (["--storage", "nosuch://bucket/x"], "--storage 'nosuch://bucket/x': storage 'nosuch://bucket/x'"),
+    "storage": (["--storage", "nosuch://bucket/x"], "--storage: storage 'nosuch://bucket/x': cannot open it"),
     "tracking-uri": (["--tracking-uri", "sqlite:///no/such/dir/m.db"], "--tracking-uri 'sqlite:///no/such/dir/m.db'"),
     "space-missing": (["--space", "nosuch.json"], "--space 'nosuch.json': nosuch.json: cannot read"),
     "ablation-without-space": (["--ablation", "beta"], "--ablation 'beta': needs a --space file"),

@@ -64,8 +64,16 @@ def test_table_rows_csv_round_trip_and_figures(tmp_path):
     assert (pref.algo, pref.quality, pref.mean, pref.n) == ("icrg", "all", 0.83, 3)
     success = next(r for r in rows if r.study == "metaworld_iprl" and r.metric == "success" and r.algo == "icpo")
     assert (success.mean, success.behavior, success.optimum) == (0.3, 0.1, 1.0)
-    regret = next(r for r in rows if r.study == "dueling_bandit" and (r.algo, r.quality) == ("icpo", "dts"))
-    assert regret.metric == "weak_regret@h200" and regret.mean == 0.1 and abs(regret.behavior - 0.15) < 1e-12
+    regret = {r.metric: r for r in rows if r.study == "dueling_bandit" and (r.algo, r.quality) == ("icpo", "dts")}
+    assert list(regret) == [
+        "weak_regret@h10",
+        "weak_regret@h50",
+        "weak_regret@h100",
+        "weak_regret@h200",
+    ]  # Figure 7's h
+    last, h10 = regret["weak_regret@h200"], regret["weak_regret@h10"]
+    assert last.mean == 0.1 and abs(last.behavior - 0.15) < 1e-12
+    assert abs(h10.mean - np.linspace(0.4, 0.1, 200)[9]) < 1e-12 and abs(h10.behavior - 1.5 * h10.mean) < 1e-12
     assert not any(r.study == "dueling_bandit" and r.algo == "behavior" for r in rows)  # it is the column
 
     md, csv_path = sweep.write_tables(rows, tmp_path)
@@ -109,7 +117,7 @@ def test_sweep_cli_refuses_bad_input_before_starting_anything(tmp_path):
     for extra, message in (
         (["--storage", "nosuch://bucket/icprl"], "--storage: storage 'nosuch://bucket/icprl': cannot open it"),
         (["--storage", "s3://bucket/icprl?endpoint_override=x"], "query parameters are not supported"),
-        (["--studies", "darkroom_iprl,nope"], "unknown studies ['nope']"),
+        (["--studies", "darkroom_iprl,nope"], "--studies 'darkroom_iprl,nope': unknown ['nope']"),
     ):
         proc = subprocess.run(job + extra, cwd=tmp_path, env=job_env(), capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and message in proc.stderr
