@@ -268,7 +268,6 @@ def steps(
         lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, job[1]),
         run_name,
         progress,
-        stamp,
         resume,
     )
     dts_refs = {s: distributed.call_remote.remote(evaluate_dts, dataset, bc.dts_alpha, s) for s in cfg.seeds}
@@ -378,12 +377,3 @@ def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
     # DTS runs once per seed after the trials, on every held-out problem and context kind
     dts = len(cfg.seeds) * bc.n_test * len(bdata.KINDS) * bc.horizon / 20_000
     return estimate.StudyCost(5 + bc.n_train / 2000, (), 0, trials, 5 + dts)
-
-
-def describe(cfg: ExperimentConfig, result: BanditResult) -> str:
-    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
-    table = "weak regret at h (mean ± 95% CI over problems x seeds)\n" + format_table(result.curves)
-    return (
-        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
-        f"(dataset {result.dataset})\n{table}"
-    )

@@ -376,7 +376,6 @@ class TrialBatch(NamedTuple):
     launch_eval: Callable[[Job, str], ray.ObjectRef]
     run_name: Callable[[Job], str]
     progress: Callable[[str], None]
-    stamp: Callable[[], str]
     resume: bool = False
 
 

@@ -379,7 +379,6 @@ def steps(
         lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset),
         run_name,
         progress,
-        stamp,
         resume,
     )
     rows = summarise(cfg, evals, load(dataset, "test")[1], infos, splits)
@@ -607,17 +606,3 @@ def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
     )
     data = 5 + m.n_tasks * m.contexts_per_task * m.horizon / MUJOCO_STEPS_PER_S
     return estimate.StudyCost(data, expert_digests(m), m.sac.max_steps, trials, 10)
-
-
-def describe(cfg: ExperimentConfig, result: MWResult) -> str:
-    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
-    table = (
-        "return and success rate over held-out tasks x seeds (mean ± 95% CI)\n"
-        + format_table(result.rows)
-        + "\n\nSAC experts\n"
-        + format_experts(result.experts, io.read_manifest(result.dataset)["splits"])
-    )
-    return (
-        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
-        f"(dataset {result.dataset})\n{table}"
-    )

@@ -272,7 +272,7 @@ def steps(
     checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg), jobs, dataset, device, STUDY, t.train,
         lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, job[1]),
-        run_name, progress, stamp, resume,
+        run_name, progress, resume,
     )  # fmt: skip
     meta = load(dataset, "test")[1]
     rows = mws.summarise(cfg, evals, meta, infos, splits, algos=t.algos)
@@ -308,17 +308,3 @@ def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
     )
     data = 5 + m.n_tasks * t.pairs_per_task * 2 * m.horizon / mws.MUJOCO_STEPS_PER_S
     return estimate.StudyCost(data, mws.expert_digests(m), m.sac.max_steps, trials, 10)
-
-
-def describe(cfg: ExperimentConfig, result: MWTPRLResult) -> str:
-    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
-    table = (
-        "return and success rate over held-out tasks x seeds (mean ± 95% CI)\n"
-        + mws.format_table(result.rows)
-        + "\n\nreward estimator on held-out tasks\n"
-        + ts.format_reward_metrics(result.reward_metrics)
-    )
-    return (
-        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
-        f"(dataset {result.dataset})\n{table}"
-    )

@@ -1,7 +1,7 @@
 """The one registry of studies: what ``jobs/full_sweep.py``, the search spaces and the sweep table
 need to know of each. A new study is a module with ``steps(cfg, progress, resume, tags)`` (a
-generator, see :mod:`icprl.distributed`), ``describe(cfg, result) -> str`` and ``cost(cfg)`` (its
-work, for the time estimate: :mod:`icprl.estimate`), plus one entry here;
+generator, see :mod:`icprl.distributed`) and ``cost(cfg)`` (its work, for the time estimate:
+:mod:`icprl.estimate`), plus one entry here; the sweep tables its results (:func:`icprl.sweep.rows_of`);
 ``studies.get(name).run(cfg)`` runs one study alone.
 
 Modules are imported on first use, so reading the registry costs nothing.
@@ -19,7 +19,7 @@ from typing import Any
 class Study:
     name: str
     module: str
-    """Its module: ``steps`` and ``describe``."""
+    """Its module: ``steps`` and ``cost``."""
     algo_field: str
     """Dotted config path of its algorithm list (the search-space files' ``algo`` axis)."""
     train_field: str
@@ -32,9 +32,6 @@ class Study:
 
     def steps(self) -> Callable[..., Any]:
         return importlib.import_module(self.module).steps
-
-    def describe(self, cfg: Any, result: Any) -> str:
-        return importlib.import_module(self.module).describe(cfg, result)
 
     def cost(self, cfg: Any) -> Any:
         """Its :class:`icprl.estimate.StudyCost` under ``cfg`` (the sweep's time estimate)."""

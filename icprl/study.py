@@ -138,7 +138,6 @@ def steps(
         lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, cfg, job[1]),
         run_name,
         progress,
-        stamp,
         resume,
     )
     behavior, optimum = reference_returns(manifest, cfg)
@@ -355,12 +354,3 @@ def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
         for s in cfg.seeds
     )
     return estimate.StudyCost(5 + cfg.env.n_tasks * d.contexts_per_task / 5000, (), 0, trials)
-
-
-def describe(cfg: ExperimentConfig, result: StudyResult) -> str:
-    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
-    table = format_table(result.rows)
-    return (
-        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
-        f"(dataset {result.dataset})\n{table}"
-    )

@@ -693,7 +693,7 @@ def steps(
     checkpoints, evals = yield distributed.TrialBatch(
         to_dict(cfg), jobs, dataset, device, STUDY, t.train,
         lambda job, ck: distributed.evaluate(evaluate_checkpoint, ck, dataset, cfg, job[1]),
-        run_name, progress, stamp, resume,
+        run_name, progress, resume,
     )  # fmt: skip
     behavior, optimum = study.reference_returns(manifest, cfg)
     rows, per_seed = study._summarise(cfg, evals, behavior, optimum, algos=t.algos, setting=SETTING)
@@ -722,10 +722,6 @@ def steps(
     return TPRLResult(tuple(rows), reward_metrics, parent, dataset, time.perf_counter() - t0, bound)
 
 
-def format_reward_metrics(metrics: dict[str, Summary]) -> str:
-    return "\n".join(f"{k}: {v.mean:.3f} ± {v.ci95:.3f} (over {v.n} seeds)" for k, v in metrics.items())
-
-
 def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
     """The study's work, for the sweep's time estimate (:mod:`icprl.estimate`)."""
     t = cfg.tprl
@@ -734,14 +730,3 @@ def cost(cfg: ExperimentConfig) -> estimate.StudyCost:
         t.algos, cfg.seeds, t.model, t.train, cfg.env.horizon, t.queries_per_context, 3 + episodes / 400
     )
     return estimate.StudyCost(5 + (cfg.env.n_tasks * t.pairs_per_task) / 2000, (), 0, trials, 10)
-
-
-def describe(cfg: ExperimentConfig, result: TPRLResult) -> str:
-    """The study's results as printable text (what ``jobs/full_sweep.py`` prints)."""
-    table = study.format_table(result.rows)
-    table += "\n\nreward estimator on held-out tasks\n" + format_reward_metrics(result.reward_metrics)
-    table += f"\npref_accuracy of the Bayes-optimal in-context estimator: {result.pref_accuracy_bayes:.3f}"
-    return (
-        f"\nResults: {STUDY}, preset {cfg.preset}, {len(cfg.seeds)} seeds, {result.seconds:.0f}s "
-        f"(dataset {result.dataset})\n{table}"
-    )

@@ -127,7 +127,7 @@ def test_sweep_cli_refuses_bad_input_before_starting_anything(tmp_path):
 def test_trials_refuse_a_fit_without_train_workers():
     """Train's local mode (num_workers=0) raises inside a Tune trial: refused up front, by study."""
     batch = distributed.TrialBatch(
-        {}, [("dpt", 0)], Path("nowhere"), "cpu", "darkroom_iprl", TrainConfig(num_workers=0), None, str, print, str
+        {}, [("dpt", 0)], Path("nowhere"), "cpu", "darkroom_iprl", TrainConfig(num_workers=0), None, str, print
     )
     with pytest.raises(ValueError, match=r"darkroom_iprl: train.num_workers = 0"):
         distributed.run_trials([batch])
