@@ -210,26 +210,19 @@ def costs(plan: Plan) -> list[estimate.StudyCost]:
     return [studies.get(v.study).cost(v.cfg) for v in plan.variants]
 
 
-def estimate_seconds(plan: Plan, cpus: int) -> dict[str, float]:
-    """The sweep's estimated time by phase, with the experts already in storage counted as cached."""
-    cs = costs(plan)
+def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None = None) -> dict[str, float]:
+    """The sweep's estimated time by phase, with the experts already in storage counted as cached;
+    ``cs`` are the plan's :func:`costs` where the caller has them already."""
+    cs = costs(plan) if cs is None else cs
     root = storage.root(plan.cfg.storage)
     cached = {e for c in cs for e in c.experts if storage.exists(storage.join(root, "experts", e, "manifest.json"))}
     fit_cpus = max(_train(v).num_workers * _train(v).cpus_per_worker for v in plan.variants)
     return estimate.sweep_seconds(cs, cpus, fit_cpus, cached)
 
 
-def minutes(seconds: float) -> str:
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
 def describe_estimate(est: dict[str, float], cpus: int) -> str:
-    parts = ", ".join(f"{k} {minutes(v)}" for k, v in est.items() if k != "total" and v >= 1)
-    return f"about {minutes(est['total'])} on {cpus} CPUs ({parts}; a rough estimate from the plan)"
+    parts = ", ".join(f"{k} {estimate.duration(v)}" for k, v in est.items() if k != "total" and v >= 1)
+    return f"about {estimate.duration(est['total'])} on {cpus} CPUs ({parts}; a rough estimate from the plan)"
 
 
 def describe_plan(plan: Plan, cpus: int, logs: Path) -> str:

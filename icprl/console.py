@@ -20,14 +20,7 @@ from typing import IO, Any
 from rich.console import Console as RichConsole
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-
-def _minutes(seconds: float) -> str:
-    seconds = max(0.0, seconds)
-    if seconds < 90:
-        return f"{seconds:.0f}s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
+from icprl.estimate import duration
 
 
 @dataclass
@@ -162,7 +155,7 @@ class Console:
             t = self._sweep.trials.pop(name, None)
             s = self._sweep
             s.done, s.failed = s.done + (what == "finished"), s.failed + (what != "finished")
-            took = f" in {_minutes(time.perf_counter() - t.started)}" if t else ""
+            took = f" in {duration(time.perf_counter() - t.started)}" if t else ""
             msg = (
                 f"trial {what}: {name}{took}" + (f", {text}" if text else "") + f" ({s.done + s.failed}/{s.total} done)"
             )
@@ -187,7 +180,7 @@ class Console:
         ended = s.done + s.failed
         elapsed = time.perf_counter() - s.started
         left = s.estimate - elapsed if ended == 0 else elapsed / ended * (s.total - ended)
-        return _minutes(left)
+        return duration(left)
 
     def status(self) -> str:
         """One line: trials done, the running ones (step of total, validation loss), the ETA."""

@@ -34,6 +34,16 @@ SAC_STEPS_PER_S = 70.0
 """SB3 SAC environment steps per second per expert actor."""
 
 
+def duration(seconds: float) -> str:
+    """``45s``, ``12 min``, ``2.3 h``: how the job prints estimates, ETAs and wall times."""
+    seconds = max(0.0, seconds)
+    if seconds < 90:
+        return f"{seconds:.0f}s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def step_seconds(model: ModelConfig, batch: int, tokens: int) -> float:
     """Estimated seconds of one training step of ``model`` on ``batch`` sequences of ``tokens``."""
     L, d, B, T = model.n_layer, model.n_embd, batch, tokens  # noqa: N806 - the formula's names

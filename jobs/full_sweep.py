@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(plan: cli.Plan, name: str, logs: Path) -> int:
     """The sweep: a local Ray (or the cluster), every study's data, one Tune run of all trials, MLflow."""
-    from icprl import distributed, runtime_log, studies, sweep
+    from icprl import distributed, estimate, runtime_log, studies, sweep
     from icprl.console import Console
 
     args, cfg = plan.args, plan.cfg
@@ -57,7 +57,8 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     with runtime_log.capture(logs / "ray.log", args.verbose):
         distributed.init_ray(args.address, args.num_cpus)
         cpus = distributed.cluster_cpus()
-        est = cli.estimate_seconds(plan, cpus)
+        costs = cli.costs(plan)  # each study's work: the estimate here, the trials' stage names below
+        est = cli.estimate_seconds(plan, cpus, costs)
         console.line(f"estimated time: {cli.describe_estimate(est, cpus)}")
         _warn_local_storage(cfg.storage, log)
         spec = {
@@ -96,7 +97,6 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
             )
             for v, h in zip(plan.variants, heads, strict=True)
         ]
-        costs = cli.costs(plan)
         stages = {
             (i, t.algo): tuple(s.name for s in t.stages) if len(t.stages) > 1 else ()
             for i, c in enumerate(costs)
@@ -128,7 +128,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
         console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
     console.text(
-        f"Sweep {status.lower()} in {cli.minutes(time.perf_counter() - t0)}. See the runs: {_mlflow_ui(cfg)}  "
+        f"Sweep {status.lower()} in {estimate.duration(time.perf_counter() - t0)}. See the runs: {_mlflow_ui(cfg)}  "
         f"(sweep run {sweep_id})"
     )
     return code
