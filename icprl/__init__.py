@@ -10,4 +10,4 @@ import gymnasium as _gym
 __version__ = "0.1.0"
 
 if "icprl/DarkRoom-v0" not in _gym.registry:
-    _gym.register(id="icprl/DarkRoom-v0", entry_point="icprl.envs.darkroom:DarkRoomEnv")
+    _gym.register(id="icprl/DarkRoom-v0", entry_point="icprl.tasks.darkroom:DarkRoomEnv")

@@ -30,6 +30,8 @@ FLOPS = 1.0e11
 """Effective FLOP/s of one torch thread on these CPUs for our transformer shapes."""
 FIT_STARTUP = 30.0
 """Seconds of Ray Train start-up per fit, in wall time with two fits side by side on 2 cores."""
+MUJOCO_STEPS_PER_S = 1300.0
+"""Meta-World rollout steps a second over 2 Ray workers (the bench: 2,627 contexts of 150 steps in 299 s)."""
 SAC_STEPS_PER_S = 70.0
 """SB3 SAC environment steps per second per expert actor."""
 

@@ -18,7 +18,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from icprl import cli  # noqa: E402
+from icprl.app import cli  # noqa: E402
 
 STUDY_CLOCK = re.compile(r"^\s*\[\s*\d+s\]\s*")
 """A study's own lines start with its own clock (``[  12s] data: ...``); the console shows the sweep's."""
@@ -39,24 +39,31 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(plan: cli.Plan, name: str, logs: Path) -> int:
     """The sweep: a local Ray (or the cluster), every study's data, one Tune run of all trials, MLflow."""
-    from icprl import distributed, estimate, runtime_log, studies, sweep
-    from icprl.console import Console
+    # Ray, torch and MLflow load here, not at the top: --help and --dry-run answer without them
+    from icprl import estimate, studies
+    from icprl.app.console import Console
+    from icprl.report import tables
+    from icprl.report.records import ResultRow, StudyReport
+    from icprl.runtime import cluster, driver, progress
+    from icprl.runtime import output as runtime_log
+    from icprl.tracking import log as tracking
 
     args, cfg = plan.args, plan.cfg
     console = Console(sys.stdout)
+    titles = {name: s.title for name, s in studies.REGISTRY.items()}
     log = runtime_log.icprl_logger(console.warn)
     t0 = time.perf_counter()
     console.line(
         f"icprl {name}: {len(plan.variants)} study run(s) ({', '.join(plan.studies)}), {plan.n_trials} trials; "
         f"results in {cfg.storage}, MLflow {cfg.tracking.tracking_uri}"
     )
-    rows: list[sweep.SweepRow] = []
-    curves: dict[str, object] = {}
+    rows: list[ResultRow] = []
+    reports: list[StudyReport] = []
     run_ids: dict[tuple[str, str], str] = {}
     status, code = "FAILED", 1
     with runtime_log.capture(logs / "ray.log", args.verbose):
-        distributed.init_ray(args.address, args.num_cpus)
-        cpus = distributed.cluster_cpus()
+        cluster.init_ray(args.address, args.num_cpus)
+        cpus = cluster.cluster_cpus()
         costs = cli.costs(plan)  # each study's work: the estimate here, the trials' stage names below
         est = cli.estimate_seconds(plan, cpus, costs)
         console.line(f"estimated time: {cli.describe_estimate(est, cpus)}")
@@ -77,23 +84,25 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
             "ablation": args.ablation or "none",
             "overrides": " ".join(args.sets) or "none",
         }
-        sweep_id = sweep.open_sweep(
-            cfg.tracking, cfg.tracking.experiment, name, sweep.sweep_key(spec), tags, args.resume
+        sweep_id = tracking.open_sweep(
+            cfg.tracking, cfg.tracking.experiment, name, tracking.sweep_key(spec), tags, args.resume
         )
         where = "" if args.verbose else f"; Ray's own output: {logs / 'ray.log'} (--verbose prints it here)"
         console.line(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r}){where}")
         labels = [v.label for v in plan.variants]
-        heads = [distributed.study_label(v.study, v.label) for v in plan.variants]
+        heads = [progress.study_label(v.study, v.label) for v in plan.variants]
 
-        def progress(head: str):
+        def say(head: str):
             return lambda msg: console.line(f"{head}: {STUDY_CLOCK.sub('', msg).strip()}")
 
-        gens = [
-            studies.get(v.study).steps()(
+        runs = [
+            driver.StudyRun(
+                studies.get(v.study),
                 v.cfg,
-                progress(h),
-                args.resume,
+                v.label,
                 {"variant": v.label, "ablation": args.ablation or "none", "sweep_run_id": sweep_id},
+                say(h),
+                args.resume,
             )
             for v, h in zip(plan.variants, heads, strict=True)
         ]
@@ -103,28 +112,29 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
             for t in c.trials
         }
         try:
-            view = distributed.TrialView(console, labels, stages, est["trials"])
-            results = distributed.drive_all(gens, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)))
+            view = progress.TrialView(console, labels, stages, est["trials"])
+            results = driver.run_studies(runs, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)))
             for v, result in zip(plan.variants, results, strict=True):
-                rows += sweep.rows_of(v.study, v.label, result)
-                run_ids[(v.study, v.label)] = result.parent_run_id
-                if v.study == "dueling_bandit":
-                    curves[v.label] = result.curves
+                rows += result.report.rows
+                reports.append(result.report)
+                run_ids[(v.study, v.label)] = result.run_id
             status, code = "FINISHED", 0
-        except distributed.TrialsFailed as e:
+        except progress.TrialsFailed as e:
             console.error(str(e))
         except KeyboardInterrupt:
             status = "KILLED"
             raise
         finally:
             console.close()
-            files = sweep.close_sweep(
-                cfg.tracking, cfg.tracking.experiment, sweep_id, rows, curves, logs, cfg.preset,
+            files = tracking.close_sweep(
+                cfg.tracking, cfg.tracking.experiment, sweep_id, rows, reports, titles, logs, cfg.preset,
                 {"sweep_seconds": time.perf_counter() - t0, "studies_done": len({(r.study, r.variant) for r in rows})},
                 status, logs / "ray.log",
             )  # fmt: skip
     if rows:
-        console.text("\nResults (mean ± 95% CI over held-out tasks x seeds)\n\n" + sweep.paper_tables(rows, run_ids))
+        console.text(
+            "\nResults (mean ± 95% CI over held-out tasks x seeds)\n\n" + tables.paper_tables(rows, titles, run_ids)
+        )
         tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
         console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
     console.text(
@@ -145,7 +155,7 @@ def _warn_local_storage(store: str, log) -> None:
     """A path on this node's disk cannot be read by a cluster's other nodes."""
     import ray
 
-    from icprl import storage
+    from icprl.store import storage
 
     nodes = [n for n in ray.nodes() if n.get("Alive")]
     if len(nodes) > 1 and not storage.is_uri(store):

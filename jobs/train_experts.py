@@ -21,11 +21,13 @@ import sys
 
 import numpy as np
 
-from icprl import cli, distributed, locations, storage
+from icprl.app import cli
 from icprl.behavior import sac_experts
-from icprl.config import preset
-from icprl.data import metaworld as mwdata
-from icprl.envs import metaworld_reach as mw
+from icprl.config import locations, preset
+from icprl.datasets import metaworld as mwdata
+from icprl.runtime import cluster, experts
+from icprl.store import storage
+from icprl.tasks import metaworld_reach as mw
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,16 +51,16 @@ def main(argv: list[str] | None = None) -> int:
     if bad or not ids:
         print(f"--tasks {args.tasks!r}: the {args.preset} preset has tasks 0..{len(vecs) - 1}", file=sys.stderr)
         return 2
-    # resolved here, once: Ray's workers run in folders of their own (icprl.locations)
+    # resolved here, once: Ray's workers run in folders of their own (icprl.config.locations)
     root = locations.resolve_path(args.storage, locations.default_base())
     try:
         storage.filesystem(storage.root(root))
     except storage.StorageError as e:
         print(f"--storage {args.storage!r}: {e}", file=sys.stderr)
         return 2
-    distributed.init_ray(args.address, args.num_cpus)
+    cluster.init_ray(args.address, args.num_cpus)
     # train_experts numbers tasks by position: pass the chosen ones, then map back
-    paths = distributed.train_experts(m, vecs[ids], storage.join(storage.root(root), "experts"), print)
+    paths = experts.train_experts(m, vecs[ids], storage.join(storage.root(root), "experts"), print)
     print(
         "| task | steps | train seconds | converged return | success (last 3 evals) | "
         f"deterministic success | stochastic success ({args.episodes} episodes) |"

@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 
 from icprl.config import preset
-from icprl.data import build
+from icprl.datasets import build
 
 
 @pytest.fixture(scope="session")

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from icprl.baselines.dts import DoubleThompsonSampling
-from icprl.envs import dueling_bandit as db
+from icprl.behavior.dts import DoubleThompsonSampling
+from icprl.tasks import dueling_bandit as db
 
 
 def test_problems_shared_features_disjoint_draws():
@@ -98,24 +98,25 @@ def test_dts_online_regret_is_sublinear():
 # ------------------------------------------------------------------------------ data and ICPO
 import torch  # noqa: E402
 
-from icprl import bandit_study as bs  # noqa: E402
-from icprl import train  # noqa: E402
 from icprl.config import preset  # noqa: E402
-from icprl.data import bandit as bdata  # noqa: E402
-from icprl.data import build, io  # noqa: E402
+from icprl.datasets import bandit as bdata  # noqa: E402
+from icprl.datasets import build  # noqa: E402
+from icprl.deploy.bandit import behavior_regret, dts_regret, policy_regret  # noqa: E402
+from icprl.store import io  # noqa: E402
+from icprl.studies import dueling_bandit  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def bandit_dataset(tmp_path_factory):
     cfg = preset("smoke").bandit
-    p = bs.plan(cfg)
+    p = bdata.plan(cfg)
     tables = {"bandit": list(p.shards)}
     return build.write_tables_local(p.digest, tmp_path_factory.mktemp("bandit"), tables, p.table, p.manifest)
 
 
 def test_bandit_dataset_kinds_and_labels(bandit_dataset):
     cfg = preset("smoke").bandit
-    train_b, thetas, phi = bs.load(bandit_dataset, "train")
+    train_b, thetas, phi = bdata.load(bandit_dataset, "train")
     assert len(train_b) == cfg.n_train and train_b.first.shape == (cfg.n_train, cfg.horizon)
     assert (train_b.first != train_b.second).all()  # uniform pairs are distinct
     r = db.arm_rewards(thetas, phi)
@@ -126,25 +127,23 @@ def test_bandit_dataset_kinds_and_labels(bandit_dataset):
     assert y[gap > 0.3].mean() > 0.6 and y[gap < -0.3].mean() < 0.4  # Bradley-Terry on r(a) - r(a')
     test_ids = set(io.read_manifest(bandit_dataset)["splits"]["test"])
     for kind in bdata.KINDS:
-        b, th, _ = bs.load(bandit_dataset, "test", kind)
+        b, th, _ = bdata.load(bandit_dataset, "test", kind)
         assert len(b) == cfg.n_test
     assert not test_ids & set(io.read_manifest(bandit_dataset)["splits"]["train"])
     # DTS contexts are DTS's own online choices: it ends up comparing near-best arms
-    b, th, ph = bs.load(bandit_dataset, "test", "dts")
-    early, late = bs.behavior_regret(b, th, ph)[:, :20].mean(), bs.behavior_regret(b, th, ph)[:, -50:].mean()
+    b, th, ph = bdata.load(bandit_dataset, "test", "dts")
+    early, late = behavior_regret(b, th, ph)[:, :20].mean(), behavior_regret(b, th, ph)[:, -50:].mean()
     assert late < early
 
 
 def test_bandit_icpo_trains_and_deploys(bandit_dataset):
     cfg = preset("smoke")
-    out = train.train_policy(
-        cfg, "icpo", 0, bandit_dataset, torch.device("cpu"), lambda m, c: None, study="dueling_bandit"
-    )
-    assert out.checkpoint["study"] == "dueling_bandit" and out.history
-    policy = train.PROBLEMS["dueling_bandit"](cfg, "icpo", bandit_dataset, torch.device("cpu")).core
-    policy.load_state_dict(out.checkpoint["state_dict"])
-    b, thetas, phi = bs.load(bandit_dataset, "test", "uniform")
-    reg = bs.policy_regret(policy, b, thetas, phi, seed=0)
+    ck = dueling_bandit.STUDY.fit(cfg, "icpo", 0, bandit_dataset, torch.device("cpu"), lambda m, c: None)
+    assert ck["study"] == "dueling_bandit" and ck["history"]
+    policy = dueling_bandit.problem(cfg, "icpo", bandit_dataset, torch.device("cpu")).core
+    policy.load_state_dict(ck["state_dict"])
+    b, thetas, phi = bdata.load(bandit_dataset, "test", "uniform")
+    reg = policy_regret(policy, b, thetas, phi, seed=0)
     assert reg.shape == (cfg.bandit.n_test, cfg.bandit.horizon) and (reg >= 0).all()
-    dts = bs.dts_regret(b, thetas, phi, 0.51, seed=0)
+    dts = dts_regret(b, thetas, phi, 0.51, seed=0)
     assert dts.shape == reg.shape and (dts >= 0).all()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from icprl.behavior import darkroom as beh
-from icprl.envs import darkroom as dr
+from icprl.tasks import darkroom as dr
 
 
 def test_calibration_hits_targets_by_measurement():

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from icprl import bench
+from icprl.app import bench
 
 
 @pytest.mark.slow

@@ -15,9 +15,12 @@ from pathlib import Path
 import pytest
 import ray
 
-from icprl import cli, locations, settings, storage, sweep
-from icprl.config import preset
-from icprl.console import Console
+from icprl.app import cli
+from icprl.app.console import Console
+from icprl.config import locations, preset, settings
+from icprl.report import tables
+from icprl.report.records import ResultRow
+from icprl.store import storage
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -158,7 +161,7 @@ def test_import_icprl_registers_darkroom_cheaply():
 
 
 def _row(study, algo, quality, metric, mean, behavior=math.nan, optimum=1.0, env="darkroom"):
-    return sweep.SweepRow(study, "default", env, "iprl", algo, quality, metric, mean, 0.5, 60, behavior, optimum)
+    return ResultRow(study, "default", env, "iprl", algo, quality, metric, mean, 0.5, 60, behavior, optimum)
 
 
 def test_paper_tables_are_methods_by_quality_and_regret_by_h():
@@ -169,7 +172,7 @@ def test_paper_tables_are_methods_by_quality_and_regret_by_h():
     rows += [_row("dueling_bandit", "icpo", k, f"weak_regret@h{h}", r, r + 0.1, 0.0, "dueling_bandit")
              for k in ("uniform", "dts") for h, r in ((10, 0.34), (200, 0.2))]  # fmt: skip
     rows.append(_row("darkroom_iprl", "icrg", "all", "pref_accuracy", 0.86))
-    text = sweep.paper_tables(rows)
+    text = tables.paper_tables(rows, {})
     assert "| method | low | medium | high |  (return, n = 60)" in text
     assert "| dpt | 80 ± 0.5 | 88 ± 0.5 | 89 ± 0.5 |" in text
     assert "| behavior | 18.2 | 36.9 | 75 |" in text and "| optimum | 94.5 | 94.5 | 94.5 |" in text

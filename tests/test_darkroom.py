@@ -6,8 +6,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import icprl.envs  # noqa: F401  (registers icprl/DarkRoom-v0)
-from icprl.envs import darkroom as dr
+import icprl.tasks  # noqa: F401  (registers icprl/DarkRoom-v0)
+from icprl.tasks import darkroom as dr
 
 
 def brute_force_q(size: int, goal: tuple[int, int], horizon: int) -> np.ndarray:

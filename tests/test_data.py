@@ -12,9 +12,12 @@ import pyarrow.parquet as pq
 import pytest
 import ray
 
-from icprl import distributed
-from icprl.data import build, io, loader, schema
-from icprl.envs import darkroom as dr
+from icprl.datasets import build, loader
+from icprl.runtime import cluster
+from icprl.runtime import data as ray_data
+from icprl.store import io, schema
+from icprl.studies import darkroom_iprl
+from icprl.tasks import darkroom as dr
 
 
 def test_pyarrow_alone_reads_every_file(smoke_dataset, smoke_cfg):
@@ -126,15 +129,15 @@ def test_incomplete_directory_is_never_read(tmp_path, smoke_cfg):
 
 @pytest.fixture(scope="module")
 def local_ray():
-    distributed.init_ray(num_cpus=2)
+    cluster.init_ray(num_cpus=2)
     yield
     ray.shutdown()
 
 
 def test_ray_data_path_matches_local_path(tmp_path, smoke_cfg, smoke_dataset, local_ray):
-    plan = build.plan(smoke_cfg.env, smoke_cfg.data)
-    out = distributed.build_dataset(plan, tmp_path, workers=2)
+    plan = darkroom_iprl.STUDY.data(smoke_cfg, {}, lambda s: None)
+    out = ray_data.build_at(plan, tmp_path, workers=2)
     assert io.read_manifest(out)["row_counts"] == io.read_manifest(smoke_dataset)["row_counts"]
     assert io.content_hash(out) == io.content_hash(smoke_dataset)
-    assert distributed.build_dataset(plan, tmp_path) == out  # reused, not rebuilt
+    assert ray_data.build_at(plan, tmp_path) == out  # reused, not rebuilt
     assert not list(tmp_path.glob(".tmp-*"))

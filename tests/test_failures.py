@@ -34,11 +34,7 @@ def test_a_failing_trial_is_reported_in_one_line(tmp_path):
     )
     assert final, errors[-1]
     trace = Path(final.group(1)).read_text()  # Ray's remote traceback: the frames and the error
-    assert (
-        'distributed.py", line' in trace
-        and "fails on purpose" in trace
-        and Path(final.group(1)).is_relative_to(tmp_path)
-    )
+    assert 'trials.py", line' in trace and "fails on purpose" in trace and Path(final.group(1)).is_relative_to(tmp_path)
     assert "trial dueling_bandit icpo seed 0: retrying after a failure" in proc.stdout  # Tune retried it first
     client = MlflowClient(tracking_uri=uri)
     (sweep,) = client.search_runs([client.get_experiment_by_name("icprl").experiment_id], "tags.kind = 'sweep'")

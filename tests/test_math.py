@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from icprl.data import labels
 from icprl.objectives.dpt import dpt_loss
 from icprl.objectives.icpo import icpo_gaussian_loss, icpo_loss
-from icprl.stats import mean_ci95
+from icprl.report.stats import mean_ci95
+from icprl.tasks import preferences as labels
 
 
 def sig(x):

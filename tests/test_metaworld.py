@@ -13,15 +13,17 @@ import pytest
 import ray
 import torch
 
-from icprl import distributed, metaworld_study
 from icprl.behavior import sac_experts as se
 from icprl.config import MetaWorldConfig, ModelConfig, SACConfig, preset
-from icprl.data import io
-from icprl.data import metaworld as mwdata
-from icprl.envs import metaworld_reach as mw
+from icprl.datasets import metaworld as mwdata
 from icprl.models import transformer as tfm
 from icprl.models.gaussian import GaussianPolicy
 from icprl.objectives.dpt import dpt_gaussian_loss
+from icprl.pretrain import losses
+from icprl.runtime import cluster, experts
+from icprl.store import io
+from icprl.studies import metaworld_iprl
+from icprl.tasks import metaworld_reach as mw
 
 TINY = MetaWorldConfig(
     horizon=20,
@@ -38,7 +40,7 @@ TINY = MetaWorldConfig(
 
 @pytest.fixture(scope="module")
 def ray_local():
-    distributed.init_ray(num_cpus=2)
+    cluster.init_ray(num_cpus=2)
     yield
     ray.shutdown()
 
@@ -140,7 +142,7 @@ def test_gaussian_dpt_loss_closed_form():
 def test_policy_sees_only_the_hand():
     mask = mw.policy_obs_mask(39, "proprio")
     assert mask.sum() == 8 and mask[list(mw.PROPRIO)].all() and not mask[36:].any()  # no goal, no object
-    pol = metaworld_study.build_policy(dataclasses.replace(TINY, model=ModelConfig(1, 2, 16)), "icpo", 39, 4)
+    pol = metaworld_iprl.build_policy(dataclasses.replace(TINY, model=ModelConfig(1, 2, 16)), "icpo", 39, 4)
     obs = torch.randn(2, 39)
     moved = obs.clone()
     moved[:, 4:18] += 5.0  # another object position
@@ -204,23 +206,23 @@ def test_icpo_gaussian_objective_prefers_the_preferred_action():
     """One gradient step of eq. 11 moves the policy's mean towards the preferred action."""
     torch.manual_seed(0)
     m = dataclasses.replace(TINY, model=ModelConfig(n_layer=1, n_head=2, n_embd=16), policy_obs="all")
-    pol = metaworld_study.build_policy(m, "icpo", 3, 2)
+    pol = metaworld_iprl.build_policy(m, "icpo", 3, 2)
     b, h = 8, 5
     pos, neg = torch.full((b, h, 2), 0.5), torch.full((b, h, 2), -0.5)
-    batch = metaworld_study.MWBatch(
+    batch = mwdata.MWBatch(
         torch.randn(b, h, 3), torch.randn(b, h, 3), pos, neg, torch.ones(b, h), pos, torch.zeros(b, h),
         torch.randn(b, 2, 3), torch.zeros(b, 2, 2),
     )  # fmt: skip
     opt = torch.optim.SGD(pol.parameters(), lr=0.5)
-    before = metaworld_study.objective(pol, pol, batch, "icpo", m)
+    before = losses.gaussian(pol, pol, batch, "icpo", m.train, m.gamma)
     before.backward()
     opt.step()
-    after = metaworld_study.objective(pol, pol, batch, "icpo", m)
+    after = losses.gaussian(pol, pol, batch, "icpo", m.train, m.gamma)
     assert after < before
     fields = zip(batch._fields, batch, strict=True)
-    swapped = metaworld_study.MWBatch(*(torch.zeros(b, h) if f == "label" else x for f, x in fields))
+    swapped = mwdata.MWBatch(*(torch.zeros(b, h) if f == "label" else x for f, x in fields))
     # the same pair with the other action preferred
-    assert metaworld_study.objective(pol, pol, swapped, "icpo", m) > after
+    assert losses.gaussian(pol, pol, swapped, "icpo", m.train, m.gamma) > after
 
 
 # -------------------------------------------------------------------------------------- Ray actors
@@ -228,17 +230,17 @@ def test_icpo_gaussian_objective_prefers_the_preferred_action():
 def test_expert_actors_cache_and_retry_a_killed_actor(ray_local, tmp_path):
     tasks = mw.task_vectors(TINY.env_name, TINY.n_tasks, TINY.split_seed)[:2]
     lines: list[str] = []
-    paths = distributed.train_experts(TINY, tasks, tmp_path, lines.append)
+    paths = experts.train_experts(TINY, tasks, tmp_path, lines.append)
     assert sorted(paths) == [0, 1] and all(
         io.is_complete(io.final_dir(tmp_path, os.path.basename(p))) for p in paths.values()
     )
     lines.clear()
-    assert distributed.train_experts(TINY, tasks, tmp_path, lines.append) == paths
+    assert experts.train_experts(TINY, tasks, tmp_path, lines.append) == paths
     assert lines == ["experts: 2 cached, 0 to train under " + str(tmp_path)]  # a rerun trains nothing
 
     # kill the actor's process mid-training: Ray restarts it and retries the task
     slow = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, max_steps=600, eval_every=200))
-    actor = distributed.ExpertActor.remote()  # type: ignore[attr-defined]
+    actor = experts.ExpertActor.remote()  # type: ignore[attr-defined]
     pid = ray.get(actor.__ray_call__.remote(lambda self: os.getpid()))
     ref = actor.train.remote(dataclasses.asdict(slow), 2, [float(x) for x in tasks[1]], str(tmp_path / "retry"))
     time.sleep(4)

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import torch
 
-from icprl import train
 from icprl.config import ModelConfig
 from icprl.models import transformer as tfm
+from icprl.pretrain import checkpoint
+from icprl.pretrain.fit import mean_loss
+from icprl.runtime.cluster import resolve_device
+from icprl.studies import darkroom_iprl
 
 
 def _model(seed=0):
@@ -54,38 +57,36 @@ def test_cached_context_equals_full_forward():
 
 def test_training_reduces_loss_and_checkpoint_embeds_config(tmp_path, smoke_cfg, smoke_dataset):
     reports = []
-    out = train.train_policy(
+    ck_out = darkroom_iprl.STUDY.fit(
         smoke_cfg, "icpo", 0, smoke_dataset, torch.device("cpu"), lambda m, c: reports.append((m, c))
     )
-    hist = out.history
+    hist = ck_out["history"]
     assert hist and hist[-1]["step"] >= smoke_cfg.train.eval_every
-    assert hist[0]["train_loss"] > hist[-1]["train_loss"] or hist[0]["val_loss"] > out.checkpoint["best_val_loss"]
-    assert reports[-1][1] is out.checkpoint and all(c is None for _, c in reports[:-1])
-    train.save_checkpoint(out.checkpoint, tmp_path)
-    policy, ck = train.load_policy(tmp_path)
+    assert hist[0]["train_loss"] > hist[-1]["train_loss"] or hist[0]["val_loss"] > ck_out["best_val_loss"]
+    assert reports[-1][1] is ck_out and all(c is None for _, c in reports[:-1])
+    checkpoint.save(ck_out, tmp_path)
+    policy, ck = darkroom_iprl.load_policy(tmp_path)
     assert ck["config"]["model"] == {"n_layer": 1, "n_head": 2, "n_embd": 16, "dropout": 0.0}
     assert ck["config"]["train"]["beta"] == smoke_cfg.train.beta
-    problem = train.darkroom_problem(smoke_cfg, "icpo", smoke_dataset, torch.device("cpu"))
+    problem = darkroom_iprl.problem(smoke_cfg, "icpo", smoke_dataset, torch.device("cpu"))
     problem.core.load_state_dict(policy.state_dict())
-    val = train.evaluate_loss(problem.core, problem, problem.val_data)
+    val = mean_loss(problem.core, problem.loss, problem.val_data)
     assert abs(val - ck["best_val_loss"]) < 1e-5
 
 
 def test_same_seed_same_training(smoke_cfg, smoke_dataset):
     runs = [
-        train.train_policy(smoke_cfg, "dp2t", 3, smoke_dataset, torch.device("cpu"), lambda m, c: None)
+        darkroom_iprl.STUDY.fit(smoke_cfg, "dp2t", 3, smoke_dataset, torch.device("cpu"), lambda m, c: None)["history"]
         for _ in range(2)
     ]
-    assert runs[0].history == [{**r, "seconds": runs[0].history[i]["seconds"]} for i, r in enumerate(runs[1].history)]
+    assert runs[0] == [{**r, "seconds": runs[0][i]["seconds"]} for i, r in enumerate(runs[1])]
 
 
 def test_device_is_chosen_once_from_config():
-    from icprl import distributed
-
     expected = "cuda" if torch.cuda.is_available() else "cpu"
-    assert distributed.resolve_device("auto") == expected
-    assert distributed.resolve_device("cpu") == "cpu"
+    assert resolve_device("auto") == expected
+    assert resolve_device("cpu") == "cpu"
     import pytest
 
     with pytest.raises(ValueError, match="train.device"):
-        distributed.resolve_device("tpu")
+        resolve_device("tpu")

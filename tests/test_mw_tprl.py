@@ -9,16 +9,17 @@ import numpy as np
 import pytest
 import torch
 
-from icprl import mw_tprl_study as mts
-from icprl import tprl_study as ts
-from icprl import train
 from icprl.behavior import sac_experts as se
 from icprl.behavior.sac_experts import Expert
 from icprl.config import MWTPRLConfig, SACConfig, preset
-from icprl.data import build
-from icprl.data import mw_tprl as mtdata
-from icprl.models.tprl import BoxCodec
+from icprl.datasets import build
+from icprl.datasets import metaworld as mwdata
+from icprl.datasets import mw_tprl as mtdata
+from icprl.models.tprl import BoxCodec, DeployablePair, PairPolicy
 from icprl.objectives import icrg
+from icprl.pretrain import checkpoint
+from icprl.store import io
+from icprl.studies import metaworld_tprl
 
 CFG = preset("smoke")
 CFG = dataclasses.replace(
@@ -50,10 +51,10 @@ def test_box_codec_standardises_and_masks():
 def mw_tprl_data(tmp_path_factory):
     """Tiny real experts for the smoke preset's 4 tasks, and the T-PRL dataset they generate."""
     m = CFG.metaworld
-    tasks, _ = mts.mws.tasks_and_split(m)
+    tasks, _ = mwdata.tasks_and_split(m)
     root = tmp_path_factory.mktemp("experts")
     experts = {i: str(se.train_expert(m, i, tasks[i], root, progress=lambda s: None)) for i in range(len(tasks))}
-    p = mts.plan(CFG, experts)
+    p = mtdata.plan(CFG, experts)
     ds = build.write_tables_local(
         p.digest, tmp_path_factory.mktemp("mwtprl"), {mtdata.TABLE: list(p.shards)}, p.table, p.manifest
     )
@@ -62,7 +63,7 @@ def mw_tprl_data(tmp_path_factory):
 
 def test_pairs_labels_checkpoints_and_queries(mw_tprl_data):
     p, ds = mw_tprl_data
-    b, meta = mts.load(ds, "train")
+    b, meta = mtdata.load(ds, "train")
     h = CFG.metaworld.horizon
     assert b.obs_1.shape == (len(b), h, 39) and b.action_1.shape == (len(b), h, 4)
     r1, r2 = b.reward_1.sum(1), b.reward_2.sum(1)
@@ -70,9 +71,9 @@ def test_pairs_labels_checkpoints_and_queries(mw_tprl_data):
     assert torch.equal(b.label[decided].bool(), (r1 > r2)[decided])
     torch.testing.assert_close(b.next_obs_1[:, :-1], b.obs_1[:, 1:])  # one contiguous episode
     assert all(meta.task_id[meta.partner] == meta.task_id) and all(meta.partner != np.arange(len(meta.partner)))
-    _, tm = mts.load(ds, "test")
+    _, tm = mtdata.load(ds, "test")
     assert sorted(set(tm.quality)) == ["high", "low", "medium"]
-    np.testing.assert_allclose(tm.behavior_return, mts.load(ds, "test")[0].reward_3.sum(1).numpy(), rtol=1e-5)
+    np.testing.assert_allclose(tm.behavior_return, mtdata.load(ds, "test")[0].reward_3.sum(1).numpy(), rtol=1e-5)
     # DP²T's labels are the converged expert's deterministic actions at the query states
     expert = Expert.load(p.experts[int(meta.task_id[0])])
     np.testing.assert_allclose(expert.act(b.query_obs[0].numpy()), b.query_action[0].numpy(), atol=1e-5)
@@ -82,40 +83,38 @@ def test_plan_refuses_a_fraction_without_a_checkpoint(mw_tprl_data):
     p, _ = mw_tprl_data
     bad = dataclasses.replace(CFG, metaworld_tprl=MWTPRLConfig(pair_fraction=0.6))
     with pytest.raises(ValueError, match="fraction 0.6 .* not in metaworld.checkpoint_fractions"):
-        mts.plan(bad, p.experts)
+        mtdata.plan(bad, p.experts)
 
 
 @pytest.mark.parametrize("algo", ["icrg", "dp2t"])
 def test_train_and_deploy_in_mujoco(mw_tprl_data, tmp_path, algo):
     _, ds = mw_tprl_data
     seen: list[str] = []
-    out = train.train_policy(
-        CFG, algo, 0, ds, torch.device("cpu"), lambda m, ck: seen.append(m.get("stage", "")), study="metaworld_tprl"
-    )
-    ck = out.checkpoint
+    ck = metaworld_tprl.STUDY.fit(CFG, algo, 0, ds, torch.device("cpu"), lambda m, c: seen.append(m.get("stage", "")))
     if algo == "icrg":
         assert {"reward", "values", "policy"} <= set(seen) and set(ck["state_dict"]) == {"reward", "qv", "policy"}
         # the codec's normalisation travels in the checkpoint
         assert ck["state_dict"]["reward"]["codec.obs_std"].shape == (39,)
-    train.save_checkpoint(ck, tmp_path)
-    e = mts.evaluate_checkpoint(tmp_path, ds, 0)
-    n = len(e["task_id"])
-    assert e["returns"].shape == (n,) and np.all(e["returns"] >= 0) and set(e["success"]) <= {0.0, 1.0}
+    checkpoint.save(ck, tmp_path)
+    e = metaworld_tprl.STUDY.evaluate(CFG, str(tmp_path), str(ds), 0)
+    n = len(e.task_id)
+    assert e.values.shape == (n,) and np.all(e.values >= 0) and set(e.success) <= {0.0, 1.0}
     if algo == "icrg":
-        assert 0.0 <= e["metrics"]["pref_accuracy"] <= 1.0 and -1.0 <= e["metrics"]["reward_pearson"] <= 1.0
-        assert "reward_hat_goal" not in e["metrics"]  # dense rewards: no goal/other split
-        assert e["reward_points"]["true"].shape == e["reward_points"]["estimated"].shape
+        assert 0.0 <= e.metrics["pref_accuracy"] <= 1.0 and -1.0 <= e.metrics["reward_pearson"] <= 1.0
+        assert "reward_hat_goal" not in e.metrics  # dense rewards: no goal/other split
+        assert e.points["true"].shape == e.points["estimated"].shape
     # deployment is deterministic (mean actions, fixed resets)
-    again = mts.evaluate_checkpoint(tmp_path, ds, 0)
-    np.testing.assert_allclose(again["returns"], e["returns"])
+    again = metaworld_tprl.STUDY.evaluate(CFG, str(tmp_path), str(ds), 0)
+    np.testing.assert_allclose(again.values, e.values)
 
 
 def test_domain_models_round_trip(mw_tprl_data):
     _, ds = mw_tprl_data
-    dom = mts.dataset_domain(CFG, ds)
-    b, _ = mts.load(ds, "val")
+    manifest = io.read_manifest(ds)
+    dom = metaworld_tprl.domain(CFG, manifest["obs_dim"], manifest["act_dim"])
+    b, _ = mtdata.load(ds, "val")
     codec = dom.codec(b)
     assert codec.obs_mask.sum() == 8  # policy_obs=proprio: only the hand is seen
-    pol = ts.DeployablePair(ts.PairPolicy(codec, dom.horizon, CFG.metaworld_tprl.model))
+    pol = DeployablePair(PairPolicy(codec, dom.horizon, CFG.metaworld_tprl.model))
     mean = pol(pol.context_tokens(b), b.query_obs)
     assert mean.shape == b.query_action.shape and mean.abs().max() <= 1

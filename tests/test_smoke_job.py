@@ -13,8 +13,8 @@ from conftest import fresh_copy, job_env, short_tmp, written_files
 from mlflow.tracking import MlflowClient
 
 from icprl import studies as registry
-from icprl import sweep
 from icprl.config import preset
+from icprl.report import tables as sweep
 
 FORBIDDEN = ("trial.pkl", "policy.pt", "mlflow.db", "fit_done")
 """Files of a store (trial records, checkpoints, MLflow; datasets are their .parquet files): only where

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from icprl import spaces
+from icprl.app import spaces
 from icprl.config import override, preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,6 +74,7 @@ def test_registry_fields_name_real_config_paths():
         for key in s.train_field.split("."):
             node = getattr(node, key)
         assert node.device == "cpu", s.name
-        assert callable(s.steps()) and s.setting in ("iprl", "tprl")
+        assert all(callable(getattr(s, h)) for h in ("data", "trials", "fit", "evaluate", "report"))
+        assert s.setting in ("iprl", "tprl")
     with pytest.raises(ValueError, match="unknown study 'nope'"):
         studies.get("nope")

@@ -15,8 +15,13 @@ import pytest
 import ray
 from conftest import job_env, sweep_command
 
-from icprl import distributed, storage
-from icprl.data import build, io
+from icprl.behavior import sac_experts
+from icprl.config import MetaWorldConfig, SACConfig
+from icprl.runtime import cluster, experts
+from icprl.runtime import data as ray_data
+from icprl.store import io, storage
+from icprl.studies import darkroom_iprl
+from icprl.tasks import metaworld_reach as mw
 
 BUCKET = "icprl-test"
 
@@ -92,34 +97,30 @@ def test_refs_files_and_folders_round_trip(s3, tmp_path):
 
 @pytest.fixture(scope="module")
 def ray_local(s3):
-    distributed.init_ray(num_cpus=2)  # after the AWS_* variables: the workers inherit them
+    cluster.init_ray(num_cpus=2)  # after the AWS_* variables: the workers inherit them
     yield
     ray.shutdown()
 
 
 def test_ray_data_writes_a_dataset_to_the_bucket(s3, ray_local, smoke_cfg, smoke_dataset):
-    plan = build.plan(smoke_cfg.env, smoke_cfg.data)
+    plan = darkroom_iprl.STUDY.data(smoke_cfg, {}, lambda s: None)
     root = f"s3://{BUCKET}/datasets"
-    ref = distributed.build_dataset(plan, root, workers=2)
+    ref = ray_data.build_at(plan, root, workers=2)
     assert ref == f"{root}/{plan.digest}" and storage.exists(storage.join(ref, io.MANIFEST))
     assert not [d for d in storage.subdirs(root) if d.startswith(".tmp-")]  # staging removed
     # the same rows as the in-process writer's, read back from this node's copy
     assert io.content_hash(ref) == io.content_hash(smoke_dataset)
-    assert distributed.build_dataset(plan, root) == ref  # complete: reused, not rebuilt
+    assert ray_data.build_at(plan, root) == ref  # complete: reused, not rebuilt
 
 
 def test_experts_are_trained_into_the_bucket_and_loaded_from_it(s3, ray_local):
-    from icprl.behavior import sac_experts
-    from icprl.config import MetaWorldConfig, SACConfig
-    from icprl.envs import metaworld_reach as mw
-
     m = MetaWorldConfig(
         horizon=20, n_tasks=4, n_test_tasks=1, n_val_tasks=1, sac=SACConfig(max_steps=100, eval_every=50)
     )
     task = mw.task_vectors(m.env_name, m.n_tasks, m.split_seed)[:1]
     root = f"s3://{BUCKET}/experts"
     lines: list[str] = []
-    paths = distributed.train_experts(m, task, root, lines.append)
+    paths = experts.train_experts(m, task, root, lines.append)
     ref = paths[0]
     assert ref == f"{root}/{sac_experts.expert_digest(m, task[0])}" and io.is_complete(ref)
     assert not list((storage.cache_dir() / "staging").glob("*"))  # the local staging folder is gone
@@ -128,7 +129,7 @@ def test_experts_are_trained_into_the_bucket_and_loaded_from_it(s3, ray_local):
         f"{f:g}" for f in m.checkpoint_fractions
     }
     lines.clear()
-    assert distributed.train_experts(m, task, root, lines.append) == paths
+    assert experts.train_experts(m, task, root, lines.append) == paths
     assert lines == [f"experts: 1 cached, 0 to train under {root}"]
 
 
@@ -149,7 +150,7 @@ def test_smoke_study_runs_on_the_bucket(s3, tmp_path, smoke_cfg):
     n = len(smoke_cfg.algos) * len(smoke_cfg.seeds)
     assert len(trials) == n
     for t in trials:
-        rec = distributed.read_trial(uri, t)
+        rec = trials.read_trial(uri, t)
         assert rec["checkpoint"].startswith(f"{uri}/ray_results/{t}/checkpoint_")
-    assert distributed.finished_checkpoint(uri, trials[0]) == distributed.read_trial(uri, trials[0])["checkpoint"]
+    assert trials.finished_checkpoint(uri, trials[0]) == trials.read_trial(uri, trials[0])["checkpoint"]
     assert storage.subdirs(storage.join(uri, "tune"))

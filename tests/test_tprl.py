@@ -9,15 +9,20 @@ import numpy as np
 import pytest
 import torch
 
-from icprl import tprl_study as ts
-from icprl import train
 from icprl.behavior import darkroom as beh
 from icprl.config import ModelConfig, TrainConfig, preset
-from icprl.data import build
-from icprl.data import tprl as tdata
-from icprl.envs import darkroom as dr
+from icprl.datasets import build
+from icprl.datasets import pairs as dpairs
+from icprl.datasets import tprl as tdata
+from icprl.deploy.preferences import preference_metrics
+from icprl.models import reward_labels
 from icprl.models.tprl import GridCodec, RewardEstimator
 from icprl.objectives import icrg
+from icprl.pretrain import checkpoint
+from icprl.pretrain import icrg as picrg
+from icprl.pretrain.fit import fit_module
+from icprl.studies import darkroom_tprl
+from icprl.tasks import darkroom as dr
 
 
 def test_pair_reward_loss_hand_computed():
@@ -47,7 +52,7 @@ def test_returns_to_go_and_dit_weights_on_a_small_trajectory():
     assert nll.item() == pytest.approx(-(2 * math.log(0.75) + math.log(0.5)) / 2)
 
 
-def _toy_pairs(goals: np.ndarray, n: int, seed: int) -> ts.PairBatch:
+def _toy_pairs(goals: np.ndarray, n: int, seed: int) -> dpairs.PairBatch:
     """Pairs of DarkRoom rollouts (mixture p ~ U(0, 1)) on the given goals, labelled by true return."""
     rng = np.random.default_rng(seed)
     g = goals[rng.integers(0, len(goals), n)]
@@ -64,7 +69,7 @@ def _toy_pairs(goals: np.ndarray, n: int, seed: int) -> ts.PairBatch:
     t = lambda x, dt=torch.float32: torch.as_tensor(np.asarray(x)).to(dt)  # noqa: E731
     fields = {name: t(v, torch.long if name.startswith("action") else torch.float32) for name, v in out.items()}
     q = torch.zeros(n, 1, 2)
-    return ts.PairBatch(**fields, label=t(label), query_obs=q, query_action=torch.zeros(n, 1, dtype=torch.long)), g
+    return dpairs.PairBatch(**fields, label=t(label), query_obs=q, query_action=torch.zeros(n, 1, dtype=torch.long)), g
 
 
 @pytest.mark.slow
@@ -79,15 +84,15 @@ def test_reward_estimator_learns_a_two_task_toy():
         partner[rows] = np.roll(rows, -1)
     torch.manual_seed(0)
     model = RewardEstimator(GridCodec(5, dr.N_ACTIONS), 20, ModelConfig(n_layer=2, n_head=2, n_embd=32))
-    data = ts.reward_data(b, partner)
+    data = picrg.reward_data(b, partner)
     tc = TrainConfig(lr=2e-3, batch_size=32, max_steps=400, eval_every=400, patience=1)
-    train.fit_module(
-        model, lambda m, d, _: ts.reward_loss(m, model, d), data, data, tc, 0, torch.device("cpu"), lambda *a: None
+    fit_module(
+        model, lambda m, d, _: picrg.reward_loss(m, model, d), data, data, tc, 0, torch.device("cpu"), lambda *a: None
     )
     test, tg = _toy_pairs(goals, 200, 1)
     ttask = (tg[:, 0] == 4).astype(np.int64)
-    meta = ts.Meta(ttask, np.array(["x"] * 200), np.zeros(200, np.int64), np.zeros(200))
-    metrics = ts.preference_metrics(model, test, meta)
+    meta = tdata.Meta(ttask, np.array(["x"] * 200), np.zeros(200, np.int64), np.zeros(200))
+    metrics = preference_metrics(model, test, meta)
     assert metrics["pref_accuracy"] >= 0.9, metrics
     assert metrics["reward_hat_goal"] > metrics["reward_hat_other"]
 
@@ -107,24 +112,24 @@ def test_pair_gauge_removes_the_per_context_offset():
     b, _ = _toy_pairs(np.array([[0, 0], [4, 4]]), 6, 3)
     core = _SumCore()
     pos, neg = b.ordered()
-    (raw,) = ts.label_rewards(core, b, (b.traj(3),), "none")
+    (raw,) = reward_labels.label_rewards(core, b, (b.traj(3),), "none")
     torch.testing.assert_close(raw, b.obs_3[..., 0] + pos.obs[:, :1, 0] + 10 * b.action_3.float())
     # the gauge: mean reward over the context pair's own 2 H steps
     want = torch.cat([pos.obs[..., 0] + 10 * pos.action, neg.obs[..., 0] + 10 * neg.action], 1).float().mean(1)
-    torch.testing.assert_close(ts.pair_gauge(core, b)[:, 0], want + pos.obs[:, 0, 0])
-    gauged, gauged_1 = ts.label_rewards(core, b, (b.traj(3), b.traj(1)), "pair")
+    torch.testing.assert_close(reward_labels.pair_gauge(core, b)[:, 0], want + pos.obs[:, 0, 0])
+    gauged, gauged_1 = reward_labels.label_rewards(core, b, (b.traj(3), b.traj(1)), "pair")
     torch.testing.assert_close(gauged, raw - (want + pos.obs[:, 0, 0])[:, None])
     # the context's offset is gone: the gauged labels no longer depend on it
     torch.testing.assert_close(gauged, b.obs_3[..., 0] + 10 * b.action_3.float() - want[:, None])
     torch.testing.assert_close(gauged_1, b.obs_1[..., 0] + 10 * b.action_1.float() - want[:, None])
     with pytest.raises(ValueError, match="reward_gauge"):
-        ts.label_rewards(core, b, (b.traj(3),), "trajectory")
+        reward_labels.label_rewards(core, b, (b.traj(3),), "trajectory")
 
 
 def test_partner_sampler_draws_uniformly_from_the_other_rows_of_the_task():
     task = np.array([3, 1, 3, 2, 1, 3, 3])  # rows need not be grouped; task 2 has a single row
     rows = torch.arange(len(task)).repeat(300)
-    got = ts.PartnerSampler(task, seed=0)(rows).numpy()
+    got = picrg.PartnerSampler(task, seed=0)(rows).numpy()
     r = rows.numpy()
     assert (task[got] == task[r]).all()
     alone = task[r] == 2
@@ -132,13 +137,13 @@ def test_partner_sampler_draws_uniformly_from_the_other_rows_of_the_task():
     counts = np.bincount(got[r == 0], minlength=len(task))  # row 0's task-mates: rows 2, 5 and 6
     assert set(np.flatnonzero(counts)) == {2, 5, 6} and counts[[2, 5, 6]].min() > 70, counts
     assert (np.bincount(got[r == 1], minlength=len(task)) == np.eye(len(task))[4] * 300).all()
-    np.testing.assert_array_equal(ts.PartnerSampler(task, seed=0)(rows).numpy(), got)  # seeded
+    np.testing.assert_array_equal(picrg.PartnerSampler(task, seed=0)(rows).numpy(), got)  # seeded
 
 
 @pytest.fixture(scope="module")
 def smoke_tprl(tmp_path_factory):
     cfg = preset("smoke")
-    p, make = ts.plan(cfg)
+    p, make = tdata.plan(cfg)
     return cfg, build.write_tables_local(
         p.digest, tmp_path_factory.mktemp("tprl"), {tdata.TABLE: list(p.shards)}, make, p.manifest
     )
@@ -146,7 +151,7 @@ def smoke_tprl(tmp_path_factory):
 
 def test_tprl_rows_labels_and_partners(smoke_tprl):
     cfg, ds = smoke_tprl
-    b, m = ts.load(ds, "train")
+    b, m = tdata.load(ds, "train")
     r1, r2 = b.reward_1.sum(1), b.reward_2.sum(1)
     decided = (r1 - r2).abs() > 10  # BT on returns at temperature 1: a gap of 10 is decided
     assert decided.any() and torch.equal(b.label[decided].bool(), (r1 > r2)[decided])
@@ -154,7 +159,7 @@ def test_tprl_rows_labels_and_partners(smoke_tprl):
     pos, neg = b.ordered()
     torch.testing.assert_close(pos.obs[b.label.bool()], b.obs_1[b.label.bool()])
     torch.testing.assert_close(neg.obs[b.label.bool()], b.obs_2[b.label.bool()])
-    _, tm = ts.load(ds, "test")
+    _, tm = tdata.load(ds, "test")
     assert sorted(set(tm.quality)) == ["high", "low", "medium"]
     # the true reward is the goal indicator of the next cell (DarkRoom), stored only for metrics
     goals = np.asarray(build.plan(cfg.env, cfg.data).goals)[m.task_id]
@@ -166,23 +171,20 @@ def test_tprl_rows_labels_and_partners(smoke_tprl):
 def test_icrg_stages_and_deployment_run(smoke_tprl, tmp_path):
     cfg, ds = smoke_tprl
     seen: list[str] = []
-    out = train.train_policy(
-        cfg, "icrg", 0, ds, torch.device("cpu"), lambda m, ck: seen.append(m.get("stage", "")), study="darkroom_tprl"
-    )
+    ck = darkroom_tprl.STUDY.fit(cfg, "icrg", 0, ds, torch.device("cpu"), lambda m, c: seen.append(m.get("stage", "")))
     assert {"reward", "values", "policy"} <= set(seen)
-    ck = out.checkpoint
     assert set(ck["state_dict"]) == {"reward", "qv", "policy"} and ck["best_step"] > 0
-    train.save_checkpoint(ck, tmp_path)
-    e = ts.evaluate_checkpoint(tmp_path, ds, cfg, 0)
-    assert e["returns"].shape == (len(e["task_id"]), cfg.eval.episodes_per_context)
-    assert 0.0 <= e["metrics"]["pref_accuracy"] <= 1.0 and -1.0 <= e["metrics"]["reward_pearson"] <= 1.0
-    assert -1.0 <= e["metrics"]["reward_pearson_dit"] <= 1.0
+    checkpoint.save(ck, tmp_path)
+    e = darkroom_tprl.STUDY.evaluate(cfg, str(tmp_path), str(ds), 0)
+    assert e.values.shape == (len(e.task_id), cfg.eval.episodes_per_context)
+    assert 0.0 <= e.metrics["pref_accuracy"] <= 1.0 and -1.0 <= e.metrics["reward_pearson"] <= 1.0
+    assert -1.0 <= e.metrics["reward_pearson_dit"] <= 1.0
     # the checkpoint's gauge labels the behavior trajectory: its own config, not the caller's
     assert ck["config"]["tprl"]["reward_gauge"] == cfg.tprl.reward_gauge == "pair"
 
 
 def test_bayes_bound_closed_form_pieces():
-    from icprl import tprl_bound as tb
+    from icprl.report import bayes_bound as tb
 
     # returns under every goal of a 3x3 grid: next cells (0,0), (1,1), (1,1)
     r = tb.goal_returns(np.array([[[0, 0], [1, 1], [1, 1]]]), 3)
@@ -196,7 +198,7 @@ def test_bayes_bound_closed_form_pieces():
 
 
 def test_bayes_bound_finds_the_goal_a_pair_dwells_on():
-    from icprl import tprl_bound as tb
+    from icprl.report import bayes_bound as tb
 
     size, h = 5, 12
     stay = lambda cell: (np.tile(cell, (1, h, 1)), np.full((1, h), 4), np.tile(cell, (1, h, 1)))  # noqa: E731
@@ -217,5 +219,5 @@ def test_bayes_bound_finds_the_goal_a_pair_dwells_on():
 
 def test_bayes_reference_on_the_smoke_data(smoke_tprl):
     cfg, ds = smoke_tprl
-    acc, n = ts.bayes_reference(ds, cfg)
+    acc, n = darkroom_tprl.bayes_reference(str(ds), cfg)
     assert n > 0 and 0.8 <= acc <= 1.0  # the context's actions all but give the goal away

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from icprl.envs import darkroom as dr
+from icprl.tasks import darkroom as dr
 
 
 class Rollout(NamedTuple):

@@ -22,11 +22,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import Logger
 
-from icprl import storage
 from icprl.config import MetaWorldConfig, SACConfig, config_hash, to_dict
-from icprl.data import io, schema
-from icprl.envs import metaworld_reach as mw
+from icprl.store import io, schema, storage
+from icprl.tasks import metaworld_reach as mw
 
 MODEL_FILE, ACTORS_FILE, HISTORY_FILE = "sac_final.zip", "actors.pt", "history.json"
 
@@ -112,9 +113,6 @@ def train_expert(
     if io.is_complete(final):
         progress(f"[expert task {task_id}] cache hit: {final}")
         return final
-    from stable_baselines3 import SAC
-    from stable_baselines3.common.logger import Logger
-
     sc: SACConfig = m.sac
     torch.set_num_threads(1)
     device = (
@@ -211,8 +209,6 @@ class Expert:
 
     @classmethod
     def load(cls, path: str | Path) -> Expert:
-        from stable_baselines3 import SAC
-
         path = storage.local(path, last=io.MANIFEST)  # an object-store expert: this node's copy
         manifest = io.read_manifest(path)
         model = SAC.load(path / MODEL_FILE, device="cpu")

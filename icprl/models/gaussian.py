@@ -9,7 +9,7 @@ as buffers, so a checkpoint carries them); the mean action is squashed by tanh i
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -79,3 +79,10 @@ class GaussianPolicy(nn.Module):
     def mean_cached(self, cache: list[tuple[torch.Tensor, torch.Tensor]], query_obs: torch.Tensor) -> torch.Tensor:
         """Same as ``forward`` with the whole context visible, from :meth:`encode_context`'s cache."""
         return torch.tanh(self.head(self.net.query_cached(cache, self.features(query_obs))))
+
+
+def gaussian_tokens(core: GaussianPolicy, b: Any) -> torch.Tensor:
+    """A Meta-World context's tokens: compared action pairs (I-PRL) or actions and rewards (DPT)."""
+    if core.context_kind == "iprl":
+        return core.context_tokens(b.obs, b.next_obs, first=b.first, second=b.second, label=b.label)
+    return core.context_tokens(b.obs, b.next_obs, action=b.action, reward=b.reward)

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from icprl.config import ModelConfig
-from icprl.data.loader import ContextBatch
+from icprl.datasets.loader import ContextBatch
 from icprl.models.transformer import ContextQueryTransformer
 
 

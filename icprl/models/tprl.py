@@ -21,7 +21,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from icprl.config import ModelConfig
+from icprl.datasets.pairs import PairBatch
 from icprl.models.gaussian import obs_statistics
+from icprl.models.policy import PolicySpec
 from icprl.models.transformer import ContextQueryTransformer, full_visible
 
 
@@ -168,5 +170,36 @@ class PairPolicy(nn.Module):
 
     def logits_cached(self, cache, query_obs: torch.Tensor) -> torch.Tensor:
         return self._out(self.net.query_cached(cache, self.codec.state(query_obs)))
+
+    mean_cached = logits_cached
+
+
+class DeployablePair(nn.Module):
+    """PairPolicy behind the interface the deployment loops expect (a context's tokens, then cached
+    queries)."""
+
+    def __init__(self, core: PairPolicy):
+        super().__init__()
+        self.core = core
+        if core.codec.discrete:
+            assert isinstance(core.codec, GridCodec)
+            self.spec = PolicySpec("iprl", core.codec.size, core.codec.n_actions, core.horizon)
+        self.act_dim = core.codec.action_dim
+
+    def context_tokens(self, c: PairBatch) -> torch.Tensor:
+        return self.core.context_tokens(
+            (c.obs_1, c.action_1, c.next_obs_1), (c.obs_2, c.action_2, c.next_obs_2), c.label
+        )
+
+    def forward(
+        self, tokens: torch.Tensor, query_obs: torch.Tensor, visible: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return self.core(tokens, query_obs)
+
+    def encode_context(self, tokens):
+        return self.core.encode_context(tokens)
+
+    def logits_cached(self, cache, query_obs):
+        return self.core.logits_cached(cache, query_obs)
 
     mean_cached = logits_cached

@@ -1,0 +1,387 @@
+"""Benchmarks of every stage, side by side in one run: ``python -m icprl.bench [--tiny] [--out FILE]``.
+
+Prints a table and writes JSON. Ratios are what matter; absolute times depend on the machine.
+Stages: environment steps (vectorised vs a plain Python loop), I-PRL data generation on 1 and 2 Ray
+workers, pretraining step time (ours vs Hugging Face ``GPT2Model`` used the DPT way), deployment
+(batched over tasks vs one task at a time), SB3 SAC steps on reach-v3 in one and two Ray actors, and
+end-to-end study wall times read from an MLflow store.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import metaworld  # noqa: F401  (registers Meta-World/*)
+import numpy as np
+import ray
+import torch
+from mlflow.tracking import MlflowClient
+from stable_baselines3 import SAC
+
+from icprl.config import ModelConfig, TrainConfig, preset
+from icprl.datasets import build
+from icprl.datasets.loader import ContextBatch
+from icprl.deploy.darkroom import deploy_offline
+from icprl.models import transformer as tfm
+from icprl.models.policy import DiscretePolicy, PolicySpec
+from icprl.objectives.dpt import dpt_loss
+from icprl.runtime import cluster
+from icprl.runtime import data as ray_data
+from icprl.tasks import darkroom as dr
+
+
+def _timeit(fn: Callable[[], Any], min_seconds: float = 0.5, repeats: int = 3) -> float:
+    """Best seconds per call over ``repeats`` rounds of at least ``min_seconds`` each."""
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        n, t0 = 0, time.perf_counter()
+        while True:
+            fn()
+            n += 1
+            dt = time.perf_counter() - t0
+            if dt >= min_seconds:
+                break
+        best = min(best, dt / n)
+    return best
+
+
+# ---------------------------------------------------------------------------------- environment
+def plain_python_step(states: list[list[int]], actions: list[int], goals: list[list[int]], size: int) -> float:
+    """The same DarkRoom dynamics one episode at a time, in plain Python (the reference loop)."""
+    moves = ((1, 0), (-1, 0), (0, 1), (0, -1), (0, 0))
+    total = 0.0
+    for s, a, g in zip(states, actions, goals, strict=True):
+        dx, dy = moves[a]
+        s[0] = min(max(s[0] + dx, 0), size - 1)
+        s[1] = min(max(s[1] + dy, 0), size - 1)
+        total += 1.0 if (s[0] == g[0] and s[1] == g[1]) else 0.0
+    return total
+
+
+def bench_env(sizes: tuple[int, ...], min_seconds: float) -> list[dict[str, Any]]:
+    rows = []
+    rng = np.random.default_rng(0)
+    for n in sizes:
+        goals = rng.integers(0, 10, (n, 2))
+        states = rng.integers(0, 10, (n, 2))
+        actions = rng.integers(0, 5, n)
+
+        env = dr.VecDarkRoom(goals, 10)
+        env.reset(states)
+
+        def vec(env=env, actions=actions) -> None:
+            env.step(actions)
+
+        py_states, py_actions, py_goals = states.tolist(), actions.tolist(), goals.tolist()
+        t_vec = _timeit(vec, min_seconds)
+        t_py = _timeit(functools.partial(plain_python_step, py_states, py_actions, py_goals, 10), min_seconds)
+        rows.append(
+            {
+                "episodes": n,
+                "vectorised_steps_per_s": n / t_vec,
+                "python_steps_per_s": n / t_py,
+                "speedup": t_py / t_vec,
+            }
+        )
+    return rows
+
+
+# -------------------------------------------------------------------------------- data generation
+def bench_data(contexts_per_task: int) -> dict[str, Any]:
+
+    cfg = preset("laptop")
+    data = dataclasses.replace(cfg.data, contexts_per_task=contexts_per_task, n_shards=8, calibration_episodes=500)
+    plan = build.plan(cfg.env, data)
+    specs = [s for s in plan.specs if s.table == "iprl" and s.split == "train"]
+    n_contexts = sum(len(s.task_ids) for s in specs) * contexts_per_task
+    cluster.init_ray(num_cpus=2)
+    with tempfile.TemporaryDirectory() as root:  # warm-up: start Ray Data and its worker processes
+        ray_data.build_tables(
+            plan.digest, root, {"iprl": specs[:2]}, lambda s: build.run_spec(plan, s), plan.manifest, workers=2
+        )
+    rates = {}
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as root:
+            t0 = time.perf_counter()
+            ray_data.build_tables(
+                plan.digest, root, {"iprl": specs}, lambda s: build.run_spec(plan, s), plan.manifest, workers=workers
+            )
+            rates[workers] = n_contexts / (time.perf_counter() - t0)
+    ray.shutdown()
+    one_process = n_contexts / _timeit(lambda: [build.run_spec(plan, s) for s in specs], 0.0, 1)
+    return {
+        "contexts": n_contexts,
+        "contexts_per_s_1_worker": rates[1],
+        "contexts_per_s_2_workers": rates[2],
+        "contexts_per_s_in_process": one_process,
+        "scaling_efficiency": rates[2] / (2 * rates[1]),
+    }
+
+
+# ----------------------------------------------------------------------------------- pretraining
+def _ours_step(model_cfg: ModelConfig, batch: int, n_queries: int) -> Callable[[], None]:
+
+    h = 100
+    policy = DiscretePolicy(PolicySpec("iprl", 10, 5, h), model_cfg)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    b = ContextBatch(
+        obs=torch.randint(0, 10, (batch, h, 2), generator=g).float(),
+        next_obs=torch.randint(0, 10, (batch, h, 2), generator=g).float(),
+        query_obs=torch.randint(0, 10, (batch, n_queries, 2), generator=g).float(),
+        query_action=torch.randint(0, 5, (batch, n_queries), generator=g),
+        action_a=torch.randint(0, 5, (batch, h), generator=g),
+        action_b=torch.randint(0, 5, (batch, h), generator=g),
+        label=torch.randint(0, 2, (batch, h), generator=g).float(),
+    )
+    visible = tfm.prefix_visible(n_queries, h)
+
+    def step() -> None:
+        loss = dpt_loss(policy(policy.context_tokens(b), b.query_obs, visible), b.query_action)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def _hf_step(model_cfg: ModelConfig, batch: int) -> Callable[[], None] | None:
+    """DPT reference style: [query, c_1..c_H] as 101 input embeddings, a prediction at every position."""
+    try:
+        from transformers import GPT2Config, GPT2Model
+    except ImportError:
+        return None
+    h, token_dim = 100, 51
+    config = GPT2Config(
+        n_positions=h + 1,
+        n_embd=model_cfg.n_embd,
+        n_layer=model_cfg.n_layer,
+        n_head=model_cfg.n_head,
+        resid_pdrop=0.0,
+        embd_pdrop=0.0,
+        attn_pdrop=0.0,
+        use_cache=False,
+    )
+    body, embed, head = (
+        GPT2Model(config),
+        torch.nn.Linear(token_dim, model_cfg.n_embd),
+        torch.nn.Linear(model_cfg.n_embd, 5),
+    )
+    params = list(body.parameters()) + list(embed.parameters()) + list(head.parameters())
+    opt = torch.optim.AdamW(params, lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(batch, h + 1, token_dim, generator=g)
+    y = torch.randint(0, 5, (batch, h + 1), generator=g)
+
+    def step() -> None:
+        out = body(inputs_embeds=embed(x)).last_hidden_state  # (B, H + 1, E)
+        loss = torch.nn.functional.cross_entropy(head(out).flatten(0, 1), y.flatten())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def bench_pretraining(
+    sizes: dict[str, tuple[ModelConfig, TrainConfig, int]], min_seconds: float
+) -> list[dict[str, Any]]:
+    rows = []
+    for name, (mc, tc, n_queries) in sizes.items():
+        t_ours = _timeit(_ours_step(mc, tc.batch_size, n_queries), min_seconds, 2)
+        hf = _hf_step(mc, tc.batch_size)
+        t_hf = _timeit(hf, min_seconds, 2) if hf else float("nan")
+        rows.append(
+            {
+                "size": name,
+                "layers": mc.n_layer,
+                "width": mc.n_embd,
+                "batch": tc.batch_size,
+                "ours_queries": n_queries,
+                "ours_step_ms": 1e3 * t_ours,
+                "hf_gpt2_step_ms": 1e3 * t_hf,
+                "ours_samples_per_s": tc.batch_size / t_ours,
+                "hf_samples_per_s": tc.batch_size / t_hf,
+                "speedup": t_hf / t_ours,
+            }
+        )
+    return rows
+
+
+# ------------------------------------------------------------------------------------ deployment
+def bench_deploy(n_tasks: int, contexts: int, episodes: int) -> dict[str, Any]:
+
+    torch.manual_seed(0)
+    policy = DiscretePolicy(PolicySpec("iprl", 10, 5, 100), preset("laptop").model).eval()
+    rng = np.random.default_rng(0)
+    n = n_tasks * contexts
+    b = ContextBatch(
+        obs=torch.from_numpy(rng.integers(0, 10, (n, 100, 2))).float(),
+        next_obs=torch.from_numpy(rng.integers(0, 10, (n, 100, 2))).float(),
+        query_obs=torch.zeros(n, 1, 2),
+        query_action=torch.zeros(n, 1, dtype=torch.long),
+        action_a=torch.from_numpy(rng.integers(0, 5, (n, 100))),
+        action_b=torch.from_numpy(rng.integers(0, 5, (n, 100))),
+        label=torch.from_numpy(rng.integers(0, 2, (n, 100))).float(),
+    )
+    goals = np.repeat(rng.integers(0, 10, (n_tasks, 2)), contexts, axis=0)
+    t0 = time.perf_counter()
+    deploy_offline(policy, b, goals, episodes, "random", "greedy", seed=0)
+    t_batched = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for t in range(n_tasks):
+        rows = torch.arange(t * contexts, (t + 1) * contexts)
+        deploy_offline(policy, b.select(rows), goals[rows.numpy()], episodes, "random", "greedy", seed=0)
+    t_single = time.perf_counter() - t0
+    # one episode at a time, on the first task's contexts only (the unbatched reference loop)
+    t0 = time.perf_counter()
+    for c in range(contexts):
+        for e in range(episodes):
+            deploy_offline(policy, b.select(torch.tensor([c])), goals[[c]], 1, "random", "greedy", seed=e)
+    per_episode = (time.perf_counter() - t0) / (contexts * episodes)
+    total = n * episodes
+    return {
+        "episodes": total,
+        "batched_episodes_per_s": total / t_batched,
+        "one_task_at_a_time_episodes_per_s": total / t_single,
+        "speedup": t_single / t_batched,
+        "one_episode_at_a_time_episodes_per_s": 1 / per_episode,
+        "speedup_vs_one_episode": per_episode * total / t_batched,
+    }
+
+
+# ------------------------------------------------------------------------------------------- SAC
+def _sac_steps(steps: int, seed: int) -> float:
+    torch.set_num_threads(1)
+    env = gym.make("Meta-World/MT1", env_name="reach-v3", seed=seed, max_episode_steps=150)
+    model = SAC("MlpPolicy", env, seed=seed, learning_starts=100, device="cpu", verbose=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_sac(steps: int) -> dict[str, Any]:
+
+    cluster.init_ray(num_cpus=2)
+    task = ray.remote(num_cpus=1)(_sac_steps)
+    one = ray.get(task.remote(steps, 0))
+    two = ray.get([task.remote(steps, 1), task.remote(steps, 2)])
+    ray.shutdown()
+    return {
+        "steps": steps,
+        "one_actor_steps_per_s": one,
+        "two_actors_steps_per_s_each": float(np.mean(two)),
+        "two_actors_total_steps_per_s": float(np.sum(two)),
+    }
+
+
+# ----------------------------------------------------------------------------------- end to end
+def e2e_from_mlflow(uri: str) -> list[dict[str, Any]]:
+    """Wall time of every finished study parent run in an MLflow store (``kind=study``)."""
+    client = MlflowClient(tracking_uri=uri)
+    rows = []
+    for exp in client.search_experiments():
+        for r in client.search_runs([exp.experiment_id], "tags.kind = 'study'", max_results=100):
+            if r.info.end_time and r.data.tags.get("preset"):
+                rows.append(
+                    {
+                        "experiment": exp.name,
+                        "preset": r.data.tags["preset"],
+                        "run_id": r.info.run_id,
+                        "driver_logging_seconds": (r.info.end_time - r.info.start_time) / 1000,
+                        "study_seconds": r.data.metrics.get("study_seconds", float("nan")),
+                    }
+                )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--tiny", action="store_true", help="seconds-long run of every stage (tests)")
+    ap.add_argument("--out", default="bench.json")
+    ap.add_argument("--mlflow-uri", default=None, help="store to read end-to-end study times from")
+    ap.add_argument("--skip", default="", help="comma-separated stages to skip (env,data,pretrain,deploy,sac)")
+    args = ap.parse_args(argv)
+    skip = set(filter(None, args.skip.split(",")))
+    tiny = args.tiny
+    torch.set_num_threads(1)
+    res: dict[str, Any] = {
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "cpus": torch.get_num_threads(),
+            "tiny": tiny,
+        }
+    }
+    if "env" not in skip:
+        res["env"] = bench_env((1, 100, 10_000), 0.05 if tiny else 0.5)
+    if "data" not in skip:
+        res["data"] = bench_data(2 if tiny else 400)
+    if "pretrain" not in skip:
+        lap, pap = preset("laptop"), preset("paper")
+        sizes = {"laptop": (lap.model, lap.train, lap.data.queries_per_context)}
+        if not tiny:
+            sizes["paper"] = (pap.model, pap.train, pap.env.horizon + 1)
+        res["pretrain"] = bench_pretraining(sizes, 0.1 if tiny else 2.0)
+    if "deploy" not in skip:
+        res["deploy"] = bench_deploy(4 if tiny else 20, 2 if tiny else 12, 1 if tiny else 4)
+    if "sac" not in skip:
+        res["sac"] = bench_sac(150 if tiny else 1500)
+    if args.mlflow_uri:
+        res["e2e"] = e2e_from_mlflow(args.mlflow_uri)
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    print(format_report(res))
+    return res
+
+
+def format_report(res: dict[str, Any]) -> str:
+    out = []
+    for r in res.get("env", []):
+        out.append(
+            f"env      {r['episodes']:>6} episodes: vectorised {r['vectorised_steps_per_s']:>12,.0f} steps/s, "
+            f"plain Python {r['python_steps_per_s']:>11,.0f} steps/s, x{r['speedup']:.1f}"
+        )
+    if "data" in res:
+        d = res["data"]
+        out.append(
+            f"data     {d['contexts']} I-PRL contexts: 1 worker {d['contexts_per_s_1_worker']:.0f}/s, 2 workers "
+            f"{d['contexts_per_s_2_workers']:.0f}/s, efficiency {d['scaling_efficiency']:.2f} "
+            f"(in-process generator alone {d['contexts_per_s_in_process']:.0f}/s)"
+        )
+    for r in res.get("pretrain", []):
+        out.append(
+            f"pretrain {r['size']:6s} ({r['layers']}x{r['width']}, batch {r['batch']}): "
+            f"ours {r['ours_step_ms']:.1f} ms/step ({r['ours_samples_per_s']:.0f} samples/s), "
+            f"HF GPT2Model {r['hf_gpt2_step_ms']:.1f} ms/step, x{r['speedup']:.2f}"
+        )
+    if "deploy" in res:
+        d = res["deploy"]
+        out.append(
+            f"deploy   {d['episodes']} episodes: batched {d['batched_episodes_per_s']:.0f}/s, one task at a time "
+            f"{d['one_task_at_a_time_episodes_per_s']:.0f}/s, x{d['speedup']:.1f}; one episode at a time "
+            f"{d['one_episode_at_a_time_episodes_per_s']:.1f}/s, x{d['speedup_vs_one_episode']:.0f}"
+        )
+    if "sac" in res:
+        s = res["sac"]
+        out.append(
+            f"sac      reach-v3, {s['steps']} steps: one actor {s['one_actor_steps_per_s']:.0f} steps/s, two actors "
+            f"{s['two_actors_steps_per_s_each']:.0f} steps/s each ({s['two_actors_total_steps_per_s']:.0f} total)"
+        )
+    for r in res.get("e2e", []):
+        out.append(f"e2e      {r['experiment']} ({r['preset']}): {r['study_seconds']:.0f} s")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""The command line of ``jobs/full_sweep.py``: flags, their checks and the sweep's plan, before Ray.
+
+Everything a user types is checked here, before any Ray session starts: a bad value ends the
+command with one line naming the flag, the value and what is allowed, and exit status 2. The
+plan (studies, grid variants, trials, where results go, the estimated time) is computed here too,
+so ``--dry-run`` prints it without starting anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from icprl import estimate, studies
+from icprl.app import spaces
+from icprl.config import ExperimentConfig, TrainConfig, locations, override, preset, settings
+from icprl.store import storage
+
+PRESETS = ("smoke", "laptop", "paper")
+
+
+class UsageError(ValueError):
+    """A command-line input that cannot be run; its message is the one line the user sees."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(message)
+
+
+def positive(text: str) -> int:
+    """A count flag's value (argparse names the flag in front of the message)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1 or str(value) != text.strip():
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def parser(doc: str | None = None) -> argparse.ArgumentParser:
+    ap = _Parser(prog="full_sweep.py", description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="laptop", choices=PRESETS, help="default: laptop")
+    ap.add_argument("--studies", default=",".join(studies.NAMES), help=f"comma-separated, from {list(studies.NAMES)}")
+    ap.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
+    ap.add_argument("--num-cpus", type=positive, default=None, help="CPUs of the local Ray (default: all)")
+    ap.add_argument("--tracking-uri", default=None, help="MLflow store or server (default: sqlite:///mlflow.db here)")
+    ap.add_argument(
+        "--storage",
+        default=None,
+        help="datasets, checkpoints, trial records and logs: a path or a bucket URI (default: ./icprl_store)",
+    )
+    ap.add_argument("--seeds", type=positive, default=None, help="number of pretraining seeds")
+    ap.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"])
+    ap.add_argument(
+        "--space", action="append", default=[], help="a tune_spaces/*.json file; its study runs the file's grid"
+    )
+    ap.add_argument("--ablation", default=None, help="run this grid of each --space file (e.g. lambda_nonpreferred)")
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config field, e.g. --set train.lr=3e-4 (repeatable; see icprl/config.py)",
+    )
+    ap.add_argument("--resume", action="store_true", help="reuse the trials and fits a killed run finished")
+    ap.add_argument("--dry-run", action="store_true", help="print the plan and the estimated time, start nothing")
+    ap.add_argument("--verbose", action="store_true", help="print Ray's own output too (default: to the log file)")
+    return ap
+
+
+@dataclass(frozen=True)
+class Variant:
+    study: str
+    label: str
+    cfg: ExperimentConfig
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A checked command: every location absolute, every variant's config built."""
+
+    args: argparse.Namespace
+    cfg: ExperimentConfig
+    studies: tuple[str, ...]
+    variants: tuple[Variant, ...]
+
+    @property
+    def n_trials(self) -> int:
+        return sum(len(v.cfg.seeds) * len(_algos(v)) for v in self.variants)
+
+
+def _field(cfg: ExperimentConfig, dotted: str) -> Any:
+    node: Any = cfg
+    for part in dotted.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def _algos(v: Variant) -> tuple[str, ...]:
+    return tuple(_field(v.cfg, studies.get(v.study).algo_field))
+
+
+def _train(v: Variant) -> TrainConfig:
+    return _field(v.cfg, studies.get(v.study).train_field)
+
+
+def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
+    """Parse and check ``argv``; raise :class:`UsageError` with the one line to print."""
+    args = parser(doc).parse_args(argv)
+    chosen = tuple(dict.fromkeys(s.strip() for s in args.studies.split(",") if s.strip()))
+    unknown = [s for s in chosen if s not in studies.REGISTRY]
+    if unknown or not chosen:
+        raise UsageError(f"--studies {args.studies!r}: unknown {unknown or 'empty'}; choose from {list(studies.NAMES)}")
+    cfg = preset(args.preset)
+    try:
+        cfg = settings.apply(cfg, args.sets)
+    except settings.SettingError as e:
+        raise UsageError(str(e)) from None
+    if args.tracking_uri:
+        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=args.tracking_uri))
+    if args.storage:
+        cfg = dataclasses.replace(cfg, storage=args.storage)
+    if args.seeds:
+        cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
+    if args.device:  # every study's TrainConfig
+        cfg = override(cfg, {f"{s.train_field}.device": args.device for s in studies.REGISTRY.values()})
+    cfg = locations.resolve(cfg)
+    try:  # a URI whose scheme pyarrow cannot open is refused before any Ray or MLflow work
+        storage.filesystem(storage.root(cfg.storage))
+    except storage.StorageError as e:
+        raise UsageError(f"--storage: {e}") from None  # the message names the value
+    _check_tracking(cfg.tracking.tracking_uri, args.tracking_uri)
+    files: dict[str, str] = {}
+    for f in args.space:
+        try:
+            space = spaces.load(f)
+        except ValueError as e:
+            raise UsageError(f"--space {f!r}: {e}") from None
+        if space["study"] not in chosen:
+            raise UsageError(f"--space {f!r}: its study {space['study']!r} is not among --studies {list(chosen)}")
+        files[space["study"]] = f
+        grids = sorted(space.get("ablations", {}))
+        if args.ablation and args.ablation not in grids:
+            raise UsageError(f"--ablation {args.ablation!r}: {f} has no such grid; it has {grids}")
+    if args.ablation and not files:
+        raise UsageError(f"--ablation {args.ablation!r}: needs a --space file that defines that grid")
+    variants = []
+    for name in chosen:
+        try:
+            pairs = spaces.variants(cfg, files[name], args.ablation) if name in files else [("default", cfg)]
+        except ValueError as e:
+            raise UsageError(f"--space {files[name]!r}: {e}") from None
+        variants += [Variant(name, label, v) for label, v in pairs]
+    for v in variants:
+        problem = check(v.cfg, v.study)
+        if problem:
+            raise UsageError(problem)
+    return Plan(args, cfg, chosen, tuple(variants))
+
+
+def _check_tracking(uri: str, given: str | None) -> None:
+    if uri.startswith("sqlite:///"):
+        parent = Path(uri[len("sqlite:///") :]).parent
+        if not parent.is_dir():
+            raise UsageError(f"--tracking-uri {given or uri!r}: the folder {parent} does not exist")
+    elif uri.startswith("file://"):
+        if not Path(uri[len("file://") :]).parent.is_dir():
+            raise UsageError(f"--tracking-uri {given or uri!r}: the folder of {uri} does not exist")
+
+
+def check(cfg: ExperimentConfig, study: str) -> str | None:
+    """The first setting of ``cfg`` that ``study`` cannot run with, as one line, or None."""
+    if not cfg.seeds:
+        return "seeds: empty; a study needs at least one pretraining seed"
+    info, v = studies.get(study), Variant(study, "", cfg)
+    tc = _train(v)
+    if tc.num_workers < 1:
+        return (
+            f"{info.train_field}.num_workers = {tc.num_workers}: a sweep's fits need at least one Ray Train "
+            "worker (Train's local mode, 0, does not run inside a Tune trial)"
+        )
+    for key in ("max_steps", "batch_size", "eval_every"):
+        if getattr(tc, key) < 1:
+            return f"{info.train_field}.{key} = {getattr(tc, key)}: must be >= 1"
+    if not _algos(v):
+        return f"{info.algo_field}: empty; the study has no algorithm to run"
+    if study.startswith("metaworld"):
+        m = cfg.metaworld
+        if m.sac_scratch_episodes * m.horizon > m.sac.max_steps:
+            return (
+                f"metaworld.sac_scratch_episodes = {m.sac_scratch_episodes} needs "
+                f"{m.sac_scratch_episodes * m.horizon} SAC steps, more than metaworld.sac.max_steps = {m.sac.max_steps}"
+            )
+        if m.n_test_tasks + m.n_val_tasks >= m.n_tasks:
+            return (
+                f"metaworld: n_test_tasks + n_val_tasks = {m.n_test_tasks + m.n_val_tasks} leaves no pretraining task"
+            )
+    if cfg.env.n_test_tasks >= cfg.env.n_tasks:
+        return f"env.n_test_tasks = {cfg.env.n_test_tasks}: must be below env.n_tasks = {cfg.env.n_tasks}"
+    return None
+
+
+def costs(plan: Plan) -> list[estimate.StudyCost]:
+    return [studies.get(v.study).cost(v.cfg) for v in plan.variants]
+
+
+def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None = None) -> dict[str, float]:
+    """The sweep's estimated time by phase, with the experts already in storage counted as cached;
+    ``cs`` are the plan's :func:`costs` where the caller has them already."""
+    cs = costs(plan) if cs is None else cs
+    root = storage.root(plan.cfg.storage)
+    cached = {e for c in cs for e in c.experts if storage.exists(storage.join(root, "experts", e, "manifest.json"))}
+    fit_cpus = max(_train(v).num_workers * _train(v).cpus_per_worker for v in plan.variants)
+    return estimate.sweep_seconds(cs, cpus, fit_cpus, cached)
+
+
+def describe_estimate(est: dict[str, float], cpus: int) -> str:
+    parts = ", ".join(f"{k} {estimate.duration(v)}" for k, v in est.items() if k != "total" and v >= 1)
+    return f"about {estimate.duration(est['total'])} on {cpus} CPUs ({parts}; a rough estimate from the plan)"
+
+
+def describe_plan(plan: Plan, cpus: int, logs: Path) -> str:
+    cfg = plan.cfg
+    lines = [f"Plan: preset {cfg.preset}, {len(plan.variants)} study run(s), {plan.n_trials} trials"]
+    for v in plan.variants:
+        algos = ", ".join(_algos(v))
+        lines.append(f"  {v.study} [{v.label}]: {algos} x seeds {list(v.cfg.seeds)}")
+    if plan.args.sets:
+        lines.append(f"  settings: {' '.join(plan.args.sets)}")
+    lines += [
+        f"  storage: {cfg.storage}",
+        f"  MLflow: {cfg.tracking.tracking_uri} (experiment {cfg.tracking.experiment!r})",
+        f"  Ray's log: {logs / 'ray.log'}",
+        f"  estimated time: {describe_estimate(estimate_seconds(plan, cpus), cpus)}",
+    ]
+    return "\n".join(lines)
+
+
+def log_dir(cfg: ExperimentConfig, sweep_name: str) -> Path:
+    """This machine's folder for the sweep's log files: under the storage when it is local, else
+    under the node's cache (the sweep run in MLflow gets a copy either way)."""
+    root = storage.root(cfg.storage)
+    base = Path(root) if not storage.is_uri(root) else storage.cache_dir()
+    return base / "logs" / sweep_name
+
+
+def local_cpus(plan: Plan) -> int:
+    return plan.args.num_cpus or os.cpu_count() or 1
+
+
+def fail(message: str) -> int:
+    print(f"full_sweep.py: error: {message}", file=sys.stderr)
+    return 2

@@ -1,1 +1,0 @@
-"""Baselines: Double Thompson Sampling for dueling bandits."""

@@ -1,0 +1,30 @@
+"""The typed configuration tree (:mod:`.schema`), its presets (:mod:`.presets`), its plain-data
+forms (:mod:`.serde`), ``--set`` parsing (:mod:`.settings`) and where results go (:mod:`.locations`).
+The bottom layer: it imports nothing else of icprl."""
+
+from icprl.config.presets import preset
+from icprl.config.schema import (
+    ALGOS,
+    QUALITIES,
+    Algo,
+    BanditConfig,
+    DataConfig,
+    EnvConfig,
+    EvalConfig,
+    ExperimentConfig,
+    MetaWorldConfig,
+    ModelConfig,
+    MWTPRLConfig,
+    Quality,
+    SACConfig,
+    TPRLConfig,
+    TrackingConfig,
+    TrainConfig,
+)
+from icprl.config.serde import config_hash, flatten, from_dict, override, to_dict
+
+__all__ = [
+    "ALGOS", "QUALITIES", "Algo", "BanditConfig", "DataConfig", "EnvConfig", "EvalConfig", "ExperimentConfig",
+    "MWTPRLConfig", "MetaWorldConfig", "ModelConfig", "Quality", "SACConfig", "TPRLConfig", "TrackingConfig",
+    "TrainConfig", "config_hash", "flatten", "from_dict", "override", "preset", "to_dict",
+]  # fmt: skip

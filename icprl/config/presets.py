@@ -1,0 +1,137 @@
+"""The three presets: ``smoke`` (every stage, tiny), ``laptop`` (2 CPU cores), ``paper`` (appendix G)."""
+
+from __future__ import annotations
+
+from icprl.config.schema import (
+    BanditConfig,
+    DataConfig,
+    EvalConfig,
+    ExperimentConfig,
+    MetaWorldConfig,
+    ModelConfig,
+    MWTPRLConfig,
+    SACConfig,
+    TPRLConfig,
+    TrainConfig,
+)
+
+
+def preset(name: str) -> ExperimentConfig:
+    """The named preset: ``smoke`` (tiny, for tests), ``laptop`` (2 CPU cores), ``paper`` (appendix G)."""
+    if name == "smoke":
+        return ExperimentConfig(
+            preset="smoke",
+            data=DataConfig(contexts_per_task=6, eval_contexts_per_task=1, calibration_episodes=500, n_shards=2),
+            model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+            train=TrainConfig(batch_size=16, max_steps=30, eval_every=15, patience=2),
+            eval=EvalConfig(episodes_per_context=1),
+            bandit=BanditConfig(
+                n_train=300,
+                n_val=30,
+                n_test=20,
+                n_shards=2,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=16, max_steps=20, eval_every=10, patience=2, icpo_queries=20),
+            ),
+            metaworld=MetaWorldConfig(
+                horizon=20,
+                n_tasks=4,
+                n_test_tasks=1,
+                n_val_tasks=1,
+                sac=SACConfig(max_steps=300, eval_every=150),
+                contexts_per_task=4,
+                eval_contexts_per_task=1,
+                queries_per_context=4,
+                advantage_samples=4,
+                sac_scratch_episodes=15,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10),
+            ),
+            tprl=TPRLConfig(
+                pairs_per_task=4,
+                eval_pairs_per_task=2,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=8, max_steps=20, eval_every=10, patience=2),
+            ),
+            metaworld_tprl=MWTPRLConfig(
+                pairs_per_task=4,
+                eval_pairs_per_task=1,
+                queries_per_context=4,
+                model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
+                train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2),
+            ),
+            seeds=(0,),
+        )
+    if name == "laptop":
+        # lr 1e-3 (not the paper's 3e-4, meant for 256-wide models) and the step budget were chosen on
+        # the validation (pretraining) tasks' losses and returns, never on the held-out goals.
+        return ExperimentConfig(
+            preset="laptop",
+            train=TrainConfig(lr=1e-3, max_steps=1200, patience=4),
+            bandit=BanditConfig(
+                algos=("icpo",),
+                train=TrainConfig(lr=1e-3, batch_size=32, max_steps=2000, eval_every=200, patience=3),
+            ),
+            # 16 tasks x 15k SAC steps is about 32 minutes on 2 cores; the SAC settings are the paper's
+            # (SB3 defaults) with a step budget instead of training to convergence.
+            metaworld=MetaWorldConfig(
+                n_tasks=16,
+                n_test_tasks=3,
+                n_val_tasks=2,
+                sac=SACConfig(max_steps=15_000),
+                contexts_per_task=200,
+                sac_scratch_episodes=100,
+                train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
+            ),
+            # 4 x 64 x 2 rather than appendix G's 4 x 32: on the validation tasks the reward estimator's
+            # best loss went 0.341 -> 0.314 and its preference accuracy 0.892 -> 0.930 (the paper
+            # preset keeps 4 x 32 x 4)
+            tprl=TPRLConfig(
+                pairs_per_task=100,
+                model=ModelConfig(n_embd=64),
+                train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1500, eval_every=100, patience=4),
+            ),
+            metaworld_tprl=MWTPRLConfig(
+                pairs_per_task=100,
+                train=TrainConfig(lr=1e-3, batch_size=16, max_steps=600, eval_every=100, patience=3),
+            ),
+        )
+    if name == "paper":
+        return ExperimentConfig(
+            preset="paper",
+            data=DataConfig(contexts_per_task=1000, eval_contexts_per_task=10, n_shards=16, queries_per_context=0),
+            model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
+            train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10, icpo_queries=0),
+            eval=EvalConfig(episodes_per_context=10),
+            bandit=BanditConfig(
+                n_train=100_000,
+                n_val=2000,
+                n_test=500,
+                n_shards=16,
+                dpt_queries=201,
+                model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
+                train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10, icpo_queries=0),
+            ),
+            metaworld=MetaWorldConfig(
+                sac=SACConfig(max_steps=150_000, converge_patience=4),
+                contexts_per_task=1000,
+                eval_contexts_per_task=10,
+                queries_per_context=150,
+                model=ModelConfig(n_layer=6, n_head=8, n_embd=256),
+                train=TrainConfig(
+                    batch_size=32, max_steps=100_000, eval_every=1000, patience=10, lam=1.0, icpo_queries=0
+                ),
+            ),
+            tprl=TPRLConfig(
+                model=ModelConfig(n_layer=4, n_head=4, n_embd=32),
+                train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10),
+            ),
+            metaworld_tprl=MWTPRLConfig(
+                eval_pairs_per_task=10,
+                queries_per_context=150,
+                model=ModelConfig(n_layer=8, n_head=8, n_embd=256),
+                train=TrainConfig(batch_size=32, lr=3e-4, max_steps=100_000, eval_every=1000, patience=10),
+            ),
+            seeds=(0, 1, 2, 3, 4),
+        )
+    raise ValueError(f"unknown preset {name!r}; choose smoke, laptop or paper")

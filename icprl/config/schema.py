@@ -1,0 +1,317 @@
+"""One frozen, typed configuration tree (the presets are :mod:`icprl.config.presets`).
+
+Every setting of an experiment lives in one :class:`ExperimentConfig`. Models' settings are kept
+apart from training's (``ModelConfig`` vs ``TrainConfig``), and nothing crosses a module boundary as
+a free-form dict: :func:`to_dict` / :func:`from_dict` are only used to serialise (checkpoints, dataset
+manifests, MLflow params) and to hash.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+Quality = Literal["low", "medium", "high"]
+QUALITIES: tuple[Quality, ...] = ("low", "medium", "high")
+Algo = Literal["dpt", "dp2t", "icpo"]
+ALGOS: tuple[Algo, ...] = ("dpt", "dp2t", "icpo")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    name: str = "darkroom"
+    """Environment family, dispatched by :mod:`icprl.tasks.registry` only."""
+    size: int = 10
+    """DarkRoom: side of the square grid."""
+    horizon: int = 100
+    """Steps per episode (context trajectories and deployment alike)."""
+    n_tasks: int = 100
+    """Number of tasks (DarkRoom: goals); the grid has ``size**2`` cells, one goal per cell."""
+    n_test_tasks: int = 20
+    """Held-out tasks, never used for training, tuning or early stopping."""
+    split_seed: int = 0
+    """Seed of the fixed train/test task split, independent of every training seed."""
+    start: Literal["random", "origin"] = "random"
+    """Start state: uniformly random cell (the paper) or (0, 0) (DPT parity)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    seed: int = 0
+    """Seed of data generation; shards derive their own seeds from it."""
+    contexts_per_task: int = 100
+    """Pretraining contexts (one trajectory of ``horizon`` steps each) per training task."""
+    eval_contexts_per_task: int = 4
+    """Deployment contexts per held-out task and quality."""
+    val_fraction: float = 0.1
+    """Fraction of the pretraining tasks kept apart for validation and early stopping."""
+    queries_per_context: int = 26
+    """Query states with optimal-action labels per context, query k seeing an evenly spaced prefix
+    length from 0 to ``horizon``; 0 means ``horizon + 1`` (every prefix)."""
+    target_fractions: tuple[float, float, float] = (0.2, 0.4, 0.8)
+    """Return of the low / medium / high behavior policies as a fraction of the optimum."""
+    bt_temperature: float = 1.0
+    """Bradley-Terry temperature: P(a > a') = sigmoid((A*(s,a) - A*(s,a')) / temperature) (eq. 3)."""
+    calibration_episodes: int = 4000
+    """Episodes simulated per bisection step when calibrating the mixing probability p."""
+    n_shards: int = 4
+    """Units of parallel work (Ray Data blocks) the generation is split into."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """GPT-2 style causal transformer (appendix G)."""
+
+    n_layer: int = 4
+    n_head: int = 2
+    n_embd: int = 32
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 3e-4
+    """Adam learning rate (appendix G)."""
+    weight_decay: float = 1e-4
+    batch_size: int = 64
+    max_steps: int = 2000
+    """Upper bound on optimiser steps; early stopping usually ends training first."""
+    eval_every: int = 100
+    """Validation (on held-apart *pretraining* tasks) every this many steps."""
+    patience: int = 5
+    """Stop after this many validations without improvement; the best checkpoint is kept."""
+    beta: float = 1.0
+    """ICPO inverse temperature beta (eq. 9)."""
+    lam: float = 0.1
+    """ICPO lambda scaling the non-preferred log-probability (eq. 9; appendix L)."""
+    icpo_query_mask: Literal["leave_one_out", "prefix"] = "prefix"
+    """Which context steps an ICPO query state s_h sees: the steps before h (default), or all but h.
+    ``leave_one_out`` leaks the label: step h+1's token holds s_{h+1}, the result of the preferred action."""
+    icpo_queries: int = 50
+    """Context steps scored per ICPO training batch (a random subset); 0 scores all of them."""
+    grad_clip: float = 1.0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Chosen once by :func:`icprl.runtime.cluster.resolve_device`."""
+    num_workers: int = 1
+    """Ray Train workers per fit (at least 1: Train's in-process local mode, 0, cannot run inside a
+    Tune trial, where ``ray.train.get_context`` raises; measured with ray 2.60)."""
+    cpus_per_worker: float = 1.0
+    """CPUs each Train worker books (fractions let several small fits share a core; measured on the
+    smoke sweep on 2 cores, 0.5 did not help: a fit's ~40 s of process start-up is CPU-bound)."""
+    torch_threads: int = 1
+    """Intra-op threads per training worker (CPU)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes_per_context: int = 4
+    """Deployment episodes from random start states per deployment context."""
+    action_selection: Literal["sample", "greedy"] = "greedy"
+    """Take the argmax of T(a|s, D), or sample from it (appendix H's wording)."""
+
+
+@dataclass(frozen=True)
+class BanditConfig:
+    """The dueling-bandit study (appendix K.1): problems, data, and its own model and training."""
+
+    n_arms: int = 20
+    dim: int = 10
+    horizon: int = 200
+    n_train: int = 20_000
+    """Pretraining problems, one uniform context each (the paper: 100k)."""
+    n_val: int = 1000
+    """Pretraining problems kept apart for validation and early stopping."""
+    n_test: int = 200
+    """Held-out problems; each gets one context of every kind (uniform, Dirichlet, DTS)."""
+    feature_seed: int = 0
+    """Seed of the arm features shared by every problem."""
+    problem_seed: int = 0
+    """Seed of the problem draws (pretraining and held-out come from separate streams)."""
+    data_seed: int = 0
+    dts_alpha: float = 0.51
+    """DTS exploration parameter alpha (Wu & Liu, 2016)."""
+    n_shards: int = 4
+    dpt_queries: int = 26
+    """DPT oracle: optimal-arm queries per context at evenly spaced prefixes."""
+    algos: tuple[str, ...] = ("icpo", "dpt")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1500, patience=4))
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Stable-Baselines3 SAC for the per-task Meta-World experts (SB3 defaults unless stated)."""
+
+    max_steps: int = 150_000
+    """Environment steps at most (the ``paper`` preset: 1000 episodes of 150 steps)."""
+    eval_every: int = 2500
+    """Evaluate the deterministic policy (one episode: reach-v3 is deterministic given its task) and
+    snapshot the actor every this many steps."""
+    converge_patience: int = 0
+    """0: train for ``max_steps``. Otherwise stop once the evaluated return has not improved by more
+    than ``converge_tol`` (relative) for this many evaluations in a row *and* success is 1."""
+    converge_tol: float = 0.02
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    learning_starts: int = 100
+    net_arch: tuple[int, ...] = (256, 256)
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """SB3's device. Small MLPs at batch 256 run faster on a CPU core than on a GPU; ``auto`` takes CUDA."""
+    gpus_per_expert: float = 0.0
+    """Ray GPU share of each expert actor (set with ``device: cuda`` on GPU nodes)."""
+    max_actors: int = 0
+    """Expert actors alive at once; 0 = one per CPU of the cluster now (a local Ray: its cores)."""
+
+
+@dataclass(frozen=True)
+class MetaWorldConfig:
+    """The Meta-World reach I-PRL study (appendices D-F): tasks, experts, data, model and training."""
+
+    env_name: str = "reach-v3"
+    horizon: int = 150
+    n_tasks: int = 50
+    """Tasks drawn from ML1's 50 training goals (seeded by ``split_seed``)."""
+    n_test_tasks: int = 5
+    """Held-out tasks, never used for training, tuning or early stopping."""
+    n_val_tasks: int = 4
+    """Pretraining tasks kept apart for validation and early stopping."""
+    split_seed: int = 0
+    sac: SACConfig = field(default_factory=SACConfig)
+    checkpoint_fractions: tuple[float, ...] = (0.2, 0.3, 0.4, 0.5, 0.8)
+    """Snapshots kept per expert, chosen by measured return as these fractions of the converged return."""
+    pair_fractions: tuple[float, float] = (0.2, 0.8)
+    """I-PRL pretraining: each step one action from each of these two checkpoints (appendix F)."""
+    quality_fractions: tuple[float, float, float] = (0.2, 0.4, 0.8)
+    """Deployment contexts of low / medium / high quality: both actions of every pair from this checkpoint."""
+    advantage_samples: int = 32
+    """Monte-Carlo actions from the converged policy for E_{a'~pi}[Q(s, a')] in A*(s, a)."""
+    bt_temperature: float = 1.0
+    """P(a > a') = sigmoid((A*(s,a) - A*(s,a')) / temperature)."""
+    contexts_per_task: int = 1000
+    eval_contexts_per_task: int = 3
+    """Deployment contexts per held-out task and quality (each deployed for one episode)."""
+    queries_per_context: int = 16
+    """Query states (from another trajectory of the same task) with the expert's action, for DPT/DP²T."""
+    data_seed: int = 0
+    reward_scale: float = 0.1
+    """Rewards enter DPT's context tokens multiplied by this (reach-v3 rewards lie in [0, 10])."""
+    policy_obs: Literal["all", "proprio"] = "proprio"
+    """What the transformer policies see of each observation: everything, or only the hand
+    (:data:`icprl.tasks.metaworld_reach.PROPRIO`). The object's position is fixed per task and
+    irrelevant to reach, so it identifies pretraining tasks without saying anything about the goal."""
+    sac_scratch_episodes: int = 1000
+    """SAC-from-scratch baseline: the best evaluated snapshot of the held-out task's SAC run within
+    this many episodes (section 7); must not exceed ``sac.max_steps / horizon``."""
+    gamma: float = 0.1
+    """Fixed variance of the Gaussian policy N(a; T(s, D), gamma I) (eq. 11 and the DPT likelihood)."""
+    algos: tuple[str, ...] = ("dpt", "dp2t", "icpo")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lam=1.0, icpo_queries=50))
+    """ICPO's ``lam`` scales the *preferred* squared distance here (appendix L, Meta-World)."""
+
+
+@dataclass(frozen=True)
+class TPRLConfig:
+    """The DarkRoom T-PRL study (section 6.2, appendices F, H, J): trajectory-pair contexts, ICRG
+    (in-context reward estimator + DIT) and DP²T. Tasks, horizon and behavior mixtures are ``env`` and
+    ``data``'s (the I-PRL study's calibration)."""
+
+    pairs_per_task: int = 5000
+    """Pretraining trajectory pairs per task (appendix F)."""
+    eval_pairs_per_task: int = 4
+    """Deployment pairs per held-out task and quality."""
+    bt_temperature: float = 1.0
+    """P(tau1 > tau2) = sigmoid((R(tau1) - R(tau2)) / temperature) on true returns (eq. 4)."""
+    discount: float = 0.95
+    """gamma of DIT's in-trajectory returns-to-go (eq. 12)."""
+    eta: float = 2.0
+    """DIT's temperature: weights exp(A / eta) (eq. 14); the paper gives no value. 2.0 was chosen on
+    the validation goals (laptop, seed 0, gauged rewards: returns 36.0 / 38.4 / 1.7 at eta 0.5,
+    49.1 / 81.4 / 83.3 at 1.0, 76.4 / 93.1 / 94.6 at 2.0)."""
+    weight_clip: float = 20.0
+    """DIT weights are normalised to mean 1 over each batch, then clipped at this value."""
+    resample_contexts: bool = True
+    """Eq. 10: every scored pair of every batch is conditioned on a freshly drawn other pair of its
+    task (False: always the same partner row, ``same_task_partners``)."""
+    reward_gauge: Literal["pair", "none"] = "pair"
+    """The rewards DIT trains and deploys on: R_psi's minus their mean over the conditioning pair's own
+    steps (``"pair"``; eq. 10 fixes them only up to a constant per context), or as R_psi gives them
+    (``"none"``, the paper's literal reading)."""
+    queries_per_context: int = 26
+    """DP²T: query states with optimal actions per pair."""
+    algos: tuple[str, ...] = ("dp2t", "icrg")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Every T-PRL transformer (reward estimator, Q, V, policies): appendix G's 4 x 32 x 4 for DarkRoom."""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1200, patience=4))
+    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings."""
+
+
+@dataclass(frozen=True)
+class MWTPRLConfig:
+    """The Meta-World reach T-PRL study (section 7, appendices F, H, J): pairs of rollouts of each
+    task's 50 %-return SAC checkpoint, labelled by Bradley-Terry on their true returns; ICRG and DP²T.
+    Tasks, split, experts, horizon and what the policies see are ``metaworld``'s (the experts are
+    shared with the I-PRL study)."""
+
+    pair_fraction: float = 0.5
+    """Pretraining pairs: both trajectories from this checkpoint (appendix F); one of
+    ``metaworld.checkpoint_fractions``."""
+    pairs_per_task: int = 5000
+    eval_pairs_per_task: int = 3
+    """Deployment pairs per held-out task and quality (``metaworld.quality_fractions``' checkpoints)."""
+    bt_temperature: float = 1.0
+    """P(tau1 > tau2) = sigmoid((R(tau1) - R(tau2)) / temperature) on true returns (eq. 4)."""
+    discount: float = 0.95
+    """gamma of DIT's in-trajectory returns-to-go (eq. 12)."""
+    eta: float = 1.0
+    """DIT's temperature: weights exp(A / eta) (eq. 14)."""
+    weight_clip: float = 20.0
+    """DIT weights are normalised to mean 1 over each batch, then clipped at this value."""
+    resample_contexts: bool = True
+    """Eq. 10: every scored pair of every batch is conditioned on a freshly drawn other pair of its
+    task (False: always the same partner row)."""
+    reward_gauge: Literal["pair", "none"] = "none"
+    """As ``tprl.reward_gauge``; ``"none"`` here until it is measured on Meta-World (the README's
+    Meta-World T-PRL figures were taken without it)."""
+    queries_per_context: int = 16
+    """DP²T: query states (from another trajectory of the task) with the converged expert's action."""
+    gamma: float = 0.1
+    """Fixed variance of the Gaussian policies N(a; T(s, D), gamma I) (DP²T's and DIT's likelihoods)."""
+    reward_scale: float = 1.0
+    """Estimated rewards enter the DIT policy's context tokens multiplied by this."""
+    algos: tuple[str, ...] = ("dp2t", "icrg")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Every transformer of the study (reward estimator, Q, V, policies); appendix G: 8 x 256 x 8."""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1000, patience=4))
+    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings."""
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    tracking_uri: str = "sqlite:///mlflow.db"
+    """MLflow store or server; the default is MLflow's local SQLite store in the working directory."""
+    experiment: str = "icprl"
+    """The one MLflow experiment of every study, so nesting shows sweep -> study -> trial runs; studies
+    are told apart by the tag ``study`` (``darkroom_iprl``, ...)."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    preset: str = "laptop"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    bandit: BanditConfig = field(default_factory=BanditConfig)
+    metaworld: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+    tprl: TPRLConfig = field(default_factory=TPRLConfig)
+    metaworld_tprl: MWTPRLConfig = field(default_factory=MWTPRLConfig)
+    algos: tuple[str, ...] = ALGOS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Pretraining seeds; results are reported over tasks and these seeds."""
+    storage: str = "icprl_store"
+    """Root for datasets, checkpoints and Ray results (a shared path on a cluster)."""

@@ -1,0 +1,84 @@
+"""Config trees as plain data: dicts (checkpoints, manifests), flat params (MLflow), hashes, overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any, TypeVar
+
+from icprl.config import schema
+from icprl.config.schema import ExperimentConfig
+
+T = TypeVar("T")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict of a config dataclass (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(cls: type[T], data: dict[str, Any]) -> T:
+    """Rebuild a (nested) config dataclass; unknown keys raise with their name."""
+    kwargs: dict[str, Any] = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for key, value in data.items():
+        if key not in fields:
+            raise ValueError(f"{cls.__name__} has no field {key!r}")
+        ftype = fields[key].type
+        sub = _CONFIG_CLASSES.get(ftype if isinstance(ftype, str) else getattr(ftype, "__name__", ""))
+        if sub is not None and isinstance(value, dict):
+            kwargs[key] = from_dict(sub, value)
+        elif isinstance(value, list):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
+    """``{"train.beta": "1.0", ...}``: every hyperparameter as one flat string map (MLflow params)."""
+    out: dict[str, str] = {}
+    for key, value in (to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg).items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = json.dumps(value) if isinstance(value, list) else str(value)
+    return out
+
+
+def config_hash(*parts: Any) -> str:
+    """Short content hash of config dataclasses (canonical JSON), used to name datasets."""
+    blob = json.dumps([to_dict(p) if dataclasses.is_dataclass(p) else p for p in parts], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+_CONFIG_CLASSES: dict[str, type] = {
+    name: c for name, c in vars(schema).items() if isinstance(c, type) and dataclasses.is_dataclass(c)
+}
+"""Every config dataclass of this module by name (how :func:`from_dict` finds nested types)."""
+
+
+def override(cfg: ExperimentConfig, changes: dict[str, Any]) -> ExperimentConfig:
+    """A copy of ``cfg`` with dotted-path fields replaced, e.g. ``{"train.lam": 5.0, "algos": ["icpo"]}``.
+
+    An unknown path, or a value of another type than the field's, raises naming the path.
+    """
+    tree = to_dict(cfg)
+    for path, value in changes.items():
+        *sections, leaf = path.split(".")
+        node = tree
+        for key in sections:
+            if not isinstance(node.get(key), dict):
+                raise ValueError(f"config has no section {key!r} (in {path!r})")
+            node = node[key]
+        if leaf not in node or isinstance(node[leaf], dict):
+            raise ValueError(f"config has no field {path!r}")
+        old = node[leaf]
+        if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not type(old):
+            raise ValueError(f"config field {path!r} is a {type(old).__name__}, got {value!r}")
+        node[leaf] = value
+    return from_dict(ExperimentConfig, tree)

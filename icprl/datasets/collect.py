@@ -1,0 +1,126 @@
+"""Pure generators of DarkRoom context datasets (appendix F). No Ray here: :mod:`icprl.distributed`
+runs :func:`generate_shard` in parallel and writes the tables through Ray Data.
+
+I-PRL context (eq. 2): at each step one action from the calibrated mixture and one from the uniform
+policy, y ~ Bradley-Terry on A*(s, a) - A*(s, a') (eq. 3) at the step's time-to-go, and the next state
+follows the preferred action. DPT context: a trajectory of the same mixture with its rewards. Every
+row also carries query states with optimal-action labels (for DPT and DP²T).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from icprl.behavior import darkroom as beh
+from icprl.store import schema
+from icprl.tasks import darkroom as dr
+from icprl.tasks import preferences as labels
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """One unit of parallel generation: some tasks of one split, one table."""
+
+    table: str
+    split: str
+    """``train`` / ``val`` (pretraining tasks, mixed qualities) or ``test`` (held-out, per quality)."""
+    task_ids: tuple[int, ...]
+    goals: tuple[tuple[int, int], ...]
+    qualities: tuple[str, ...]
+    """Qualities to cycle through, context by context."""
+    ps: tuple[float, ...]
+    """Calibrated mixing probability of each quality."""
+    contexts_per_quality: int
+    """For test: contexts per (task, quality). For train/val: contexts per task (qualities cycle)."""
+    seed: tuple[int, ...]
+    """Entropy of this shard's SeedSequence (data seed, table, split, shard index)."""
+
+
+def iprl_rollout(
+    goals: np.ndarray,
+    p: np.ndarray,
+    horizon: int,
+    size: int,
+    start: str,
+    temperature: float,
+    rng: np.random.Generator,
+) -> dict[str, np.ndarray]:
+    """N I-PRL contexts at once; returns obs/next_obs ``(N, H, 2)``, action_a/b, label ``(N, H)``."""
+    n = len(goals)
+    s = dr.start_states(n, size, start, rng)
+    obs = np.empty((n, horizon, 2), np.int64)
+    act_a = np.empty((n, horizon), np.int64)
+    act_b = np.empty((n, horizon), np.int64)
+    lab = np.empty((n, horizon), np.int8)
+    ret = np.zeros(n, np.float32)
+    for h in range(horizon):
+        a = beh.mixed_actions(s, goals, p, rng)
+        b = rng.integers(0, dr.N_ACTIONS, n)
+        adv = dr.optimal_advantage(s, goals, horizon - h, size)  # (N, 5)
+        y = labels.bt_labels(adv[np.arange(n), a], adv[np.arange(n), b], temperature, rng)
+        nxt = dr.step_states(s, np.where(y == 1, a, b), size)
+        obs[:, h], act_a[:, h], act_b[:, h], lab[:, h] = s, a, b, y
+        ret += dr.rewards(nxt, goals)
+        s = nxt
+    next_obs = np.concatenate([obs[:, 1:], s[:, None]], axis=1)
+    return {"obs": obs, "next_obs": next_obs, "action_a": act_a, "action_b": act_b, "label": lab, "context_return": ret}
+
+
+def dpt_rollout(
+    goals: np.ndarray, p: np.ndarray, horizon: int, size: int, start: str, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """N reward-annotated behavior trajectories of the mixture (the DPT context)."""
+    ro = beh.rollout_mixed(goals, p, horizon, size, start, rng)
+    return {
+        "obs": ro.states,
+        "next_obs": ro.next_states,
+        "action": ro.actions,
+        "reward": ro.rewards,
+        "context_return": ro.rewards.sum(1),
+    }
+
+
+def queries(goals: np.ndarray, n_queries: int, size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Uniform query cells ``(N, Q, 2)`` and their optimal actions ``(N, Q)``."""
+    n = len(goals)
+    q = rng.integers(0, size, size=(n, n_queries, 2))
+    a = dr.optimal_action(q.reshape(-1, 2), np.repeat(goals, n_queries, axis=0)).reshape(n, n_queries)
+    return {"query_obs": q, "query_action": a}
+
+
+def generate_shard(
+    spec: ShardSpec, horizon: int, size: int, start: str, temperature: float, n_queries: int
+) -> pa.Table:
+    """All rows of one shard as an Arrow table of the ``spec.table`` schema."""
+    rng = np.random.default_rng(np.random.SeedSequence(list(spec.seed)))
+    n_q = len(spec.qualities)
+    per_task = spec.contexts_per_quality * (n_q if spec.split == "test" else 1)
+    ctx = np.tile(np.arange(per_task), len(spec.task_ids))  # (N,)
+    task_ids = np.repeat(np.asarray(spec.task_ids, np.int32), per_task)
+    goals = np.repeat(np.asarray(spec.goals, np.int64).reshape(-1, 2), per_task, axis=0)  # (N, 2)
+    if spec.split == "test":
+        q_idx = ctx // spec.contexts_per_quality  # contexts_per_quality in a row for each quality
+    else:
+        q_idx = ctx % n_q
+    p = np.asarray(spec.ps, np.float64)[q_idx]
+    if spec.table == "iprl":
+        cols = iprl_rollout(goals, p, horizon, size, start, temperature, rng)
+    else:
+        cols = dpt_rollout(goals, p, horizon, size, start, rng)
+    cols.update(queries(goals, n_queries, size, rng))
+    n = len(goals)
+    cols.update(
+        split=np.full(n, spec.split),
+        task_id=task_ids,
+        task=goals.astype(np.float32),
+        context_idx=ctx.astype(np.int32),
+        quality=np.asarray(spec.qualities)[q_idx],
+        p=p.astype(np.float32),
+    )
+    cols["obs"], cols["next_obs"] = cols["obs"].astype(np.float32), cols["next_obs"].astype(np.float32)
+    cols["query_obs"] = cols["query_obs"].astype(np.float32)
+    dims = schema.Dims(horizon=horizon, n_queries=n_queries, obs_dim=2, task_dim=2)
+    return schema.to_arrow(cols, schema.schema(spec.table, dims))

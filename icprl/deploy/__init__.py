@@ -1,0 +1,1 @@
+"""Deployment on held-out tasks: offline (a fixed context) per environment, batched and KV-cached."""

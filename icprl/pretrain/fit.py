@@ -1,0 +1,139 @@
+"""The pretraining loop of one model, as plain Python (the runtime runs it in a Ray Train worker).
+
+It names no study: a study hands it a :class:`Problem` (the model, its data and its loss) and gets a
+checkpoint back. Validation uses held-apart *pretraining* tasks only, with each method's own
+objective (ICPO never sees optimal-action labels, not even for early stopping). The best validation
+state is kept.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import torch
+from torch import nn
+
+from icprl.config import TrainConfig, to_dict
+from icprl.datasets.loader import select_rows
+
+Report = Callable[[dict[str, float], dict[str, Any] | None], None]
+"""``report(metrics, checkpoint or None)``: every validation row, then the summary with the checkpoint."""
+Loss = Callable[[nn.Module, Any, bool], torch.Tensor]
+"""``loss(policy, batch, training)``; ``policy`` may be a DDP wrapper of the problem's ``core``."""
+
+
+class Problem(NamedTuple):
+    """What a study hands the loop: a model, its training and validation data, its loss."""
+
+    study: str
+    core: nn.Module
+    spec: dict[str, Any]
+    """Enough to rebuild ``core`` (with the config) when the study loads the checkpoint."""
+    train_data: Any
+    val_data: Any
+    loss: Loss
+    tc: TrainConfig
+
+
+def fit_module(
+    core: nn.Module,
+    loss_fn: Loss,
+    train_data: Any,
+    val_data: Any,
+    tc: TrainConfig,
+    seed: int,
+    device: torch.device,
+    report: Report,
+    rank: int = 0,
+    wrap: Callable[[nn.Module], nn.Module] | None = None,
+) -> tuple[dict[str, torch.Tensor], dict[str, float], list[dict[str, float]]]:
+    """AdamW on ``loss_fn`` over random batches of ``train_data`` with early stopping on
+    ``val_data``; returns the best state dict, a summary and the validation history."""
+    t0 = time.perf_counter()
+    policy = wrap(core) if wrap else core
+    opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    gen = torch.Generator().manual_seed(seed * 1000 + rank)
+    best_val, best_step, best_state, bad = float("inf"), 0, copy.deepcopy(core.state_dict()), 0
+    history: list[dict[str, float]] = []
+    running, n_run, step = 0.0, 0, 0
+    for step in range(1, tc.max_steps + 1):
+        idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen).to(device)
+        loss = loss_fn(policy, select_rows(train_data, idx), True)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
+        opt.step()
+        running, n_run = running + loss.item(), n_run + 1
+        if step % tc.eval_every == 0 or step == tc.max_steps:
+            val = mean_loss(policy, loss_fn, val_data)
+            row = {
+                "step": float(step),
+                "train_loss": running / n_run,
+                "val_loss": val,
+                "samples": float(step * tc.batch_size),
+                "seconds": time.perf_counter() - t0,
+            }
+            history.append(row)
+            running, n_run = 0.0, 0
+            if val < best_val - 1e-6:
+                best_val, best_step, bad = val, step, 0
+                best_state = copy.deepcopy(core.state_dict())
+            else:
+                bad += 1
+            report(row, None)
+            if bad >= tc.patience:
+                break
+    core.load_state_dict(best_state)
+    summary = {"best_val_loss": best_val, "best_step": float(best_step), "steps": float(step)}
+    return {k: v.cpu() for k, v in best_state.items()}, summary, history
+
+
+@torch.no_grad()
+def mean_loss(policy: nn.Module, loss_fn: Loss, data: Any, chunk: int = 256) -> float:
+    """Mean loss over ``data`` in chunks (every query scored), in eval mode."""
+    policy.eval()
+    total, n = 0.0, 0
+    for i in range(0, len(data), chunk):
+        b = select_rows(data, slice(i, i + chunk))
+        total += float(loss_fn(policy, b, False)) * len(b)
+        n += len(b)
+    policy.train()
+    return total / n
+
+
+def train(
+    make: Callable[[], Problem],
+    cfg: Any,
+    algo: str,
+    seed: int,
+    device: torch.device,
+    report: Report,
+    rank: int = 0,
+    wrap: Callable[[nn.Module], nn.Module] | None = None,
+) -> dict[str, Any]:
+    """Seed torch, build the problem (its model's initial weights follow the seed), fit it, report the
+    summary with the checkpoint and return the checkpoint (:mod:`icprl.pretrain.checkpoint`)."""
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    problem = make()
+    state, summary, history = fit_module(
+        problem.core, problem.loss, problem.train_data, problem.val_data, problem.tc, seed, device, report, rank, wrap
+    )
+    ckpt = {
+        "state_dict": state,
+        "study": problem.study,
+        "spec": problem.spec,
+        "config": to_dict(cfg),
+        "algo": algo,
+        "seed": seed,
+        **summary,
+        "best_step": int(summary["best_step"]),
+        "steps": int(summary["steps"]),
+        "history": history,
+        "seconds": time.perf_counter() - t0,
+    }
+    report(summary, ckpt)
+    return ckpt

@@ -1,0 +1,206 @@
+"""Study reports of the two environment families that have two studies each (I-PRL and T-PRL):
+DarkRoom (returns against the optimum) and Meta-World (returns and success against the SAC expert
+and SAC from scratch). Each builds the whole :class:`~icprl.report.records.StudyReport`: result
+rows, MLflow child runs, tables and figures; the study hands in what is its own (the setting, extra
+metrics, extra figures, T-PRL's reward-estimator rows)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from icprl.config import QUALITIES, MetaWorldConfig
+from icprl.report import plots, tables
+from icprl.report.records import Evaluation, Job, ResultRow, RunRecord, StudyReport
+from icprl.report.stats import Summary, mean_ci95
+from icprl.report.summaries import MetaWorldRow, darkroom_returns, expert_history, per_task
+
+
+@dataclass(frozen=True)
+class Common:
+    """What every report needs from its study and its run."""
+
+    study: str
+    title: str
+    env: str
+    setting: str
+    variant: str
+    preset: str
+    run_name: str
+    dataset_hash: str
+    manifest: Mapping[str, Any]
+    checkpoints: Mapping[Job, str]
+    out: Path
+    figures: tuple[Path, ...] = ()
+    """Figures of the study's own (ICRG's reward estimates)."""
+    metrics: Mapping[str, float] = field(default_factory=dict)
+    """The study run's own metrics beyond the returns (ICRG's reward-estimator means)."""
+    extra_rows: tuple[ResultRow, ...] = ()
+
+
+def reward_rows(c: Common, summaries: Mapping[str, Summary]) -> tuple[ResultRow, ...]:
+    """T-PRL: the reward estimator's figures on held-out pairs (over seeds), quality ``all``."""
+    return tuple(
+        ResultRow(c.study, c.variant, c.env, c.setting, "icrg", "all", k, *s, math.nan, 1.0)
+        for k, s in summaries.items()
+    )
+
+
+def _manifest(c: Common) -> dict[str, tuple[Path, ...]]:
+    path = c.out / "manifest.json"
+    path.write_text(json.dumps(c.manifest, indent=2))
+    return {"dataset": (path,)}
+
+
+def _params(algo: str, seed: int | str) -> dict[str, str]:
+    return {"algo": algo, "seed": str(seed)}
+
+
+def _results_tables(c: Common, rows: Sequence[ResultRow], extra: str = "") -> dict[str, str]:
+    md = tables.paper_tables(rows, {c.study: c.title})
+    return {"results.md": md + "\n" + extra, "results.csv": tables.csv_text(rows)}
+
+
+def darkroom(
+    c: Common,
+    evals: Mapping[Job, Evaluation],
+    algos: Sequence[str],
+    seeds: Sequence[int],
+    behavior: Mapping[str, Summary],
+    optimum: Summary,
+) -> StudyReport:
+    """DarkRoom returns per (algo, quality) over held-out goals x seeds, beside the calibrated behavior
+    and the optimum; an eval run per (algo, seed, quality), a summary run per (algo, quality)."""
+    results, per_seed = darkroom_returns(evals, algos, seeds)
+    rows = tuple(
+        ResultRow(c.study, c.variant, c.env, c.setting, r.algo, r.quality, "return", *r.summary,
+                  behavior[r.quality].mean, optimum.mean)
+        for r in results
+    ) + c.extra_rows  # fmt: skip
+    runs = []
+    for (algo, seed, q), (s, ctx_ret) in per_seed.items():
+        e = evals[(algo, seed)]
+        metrics = {
+            "return_mean": s.mean, "return_ci95": s.ci95, "n_tasks": s.n, "behavior_return_mean": behavior[q].mean,
+            "optimal_return_mean": optimum.mean, "context_return_mean": ctx_ret,
+            "deploy_episodes_per_s": e.episodes / e.seconds, **e.metrics,
+        }  # fmt: skip
+        tags = {"kind": "eval", "algo": algo, "quality": q, "seed": str(seed)}
+        runs.append(RunRecord(f"eval-{algo}-{q}-s{seed}", tags, metrics, _params(algo, seed), train_job=(algo, seed)))
+    for r in results:
+        metrics = {
+            "return_mean": r.summary.mean, "return_ci95": r.summary.ci95, "n_units": r.summary.n,
+            "behavior_return_mean": behavior[r.quality].mean, "optimal_return_mean": optimum.mean,
+            "context_return_mean": r.context_return, "fraction_of_optimum": r.summary.mean / optimum.mean,
+        }  # fmt: skip
+        tags = {"kind": "summary", "algo": r.algo, "quality": r.quality, "seed": "all"}
+        runs.append(RunRecord(f"summary-{r.algo}-{r.quality}", tags, metrics, _params(r.algo, "all")))
+    figure = plots.returns_by_quality(
+        c.out / "returns_by_quality.png",
+        f"DarkRoom {c.setting.upper()} ({c.preset})",
+        QUALITIES,
+        algos,
+        {(r.algo, r.quality): r.summary for r in results},
+        {q: behavior[q].mean for q in QUALITIES},
+        optimum.mean,
+    )
+    metrics = {f"return_mean.{r.algo}.{r.quality}": r.summary.mean for r in results}
+    return StudyReport(
+        c.study, c.env, c.setting, c.run_name, c.dataset_hash, rows, c.checkpoints, tuple(runs),
+        _results_tables(c, rows), (figure, *c.figures), _manifest(c), {**metrics, **c.metrics},
+    )  # fmt: skip
+
+
+def metaworld(
+    c: Common,
+    m: MetaWorldConfig,
+    evals: Mapping[Job, Evaluation],
+    rows_mw: Sequence[MetaWorldRow],
+    experts: Sequence[Mapping[str, Any]],
+    splits: Mapping[str, list[int]],
+    algos: Sequence[str],
+) -> StudyReport:
+    """Meta-World return and success per (algo, quality) beside the behavior, the converged SAC
+    expert and SAC from scratch; an expert run per task, eval runs per (algo, seed, quality)."""
+    rows = []
+    for r in rows_mw:
+        rows.append(ResultRow(c.study, c.variant, c.env, c.setting, r.algo, r.quality, "return", *r.return_,
+                              r.behavior_return, r.expert_return))  # fmt: skip
+        rows.append(ResultRow(c.study, c.variant, c.env, c.setting, r.algo, r.quality, "success", *r.success,
+                              r.behavior_success, 1.0))  # fmt: skip
+    rows += c.extra_rows
+    runs = []
+    for e in experts:
+        metrics = {
+            "converged_return": e["converged_return"], "converged_success": e["converged_success"],
+            "train_seconds": e["train_seconds"], "steps_total": e["steps"],
+            **{f"checkpoint_return.{f}": ck["return"] for f, ck in e["checkpoints"].items()},
+        }  # fmt: skip
+        tags = {"kind": "expert", "task_id": str(e["task_id"]), "expert_hash": e["hash"]}
+        history = tuple(expert_history(e["path"]))
+        runs.append(RunRecord(f"expert-task{e['task_id']}", tags, metrics, {"task_id": str(e["task_id"])}, history))
+    for (algo, seed), ev in evals.items():
+        assert ev.success is not None
+        for q in QUALITIES:
+            sel = ev.group == q
+            ret = mean_ci95(per_task(ev.values[sel], ev.task_id[sel]))
+            suc = mean_ci95(per_task(ev.success[sel], ev.task_id[sel]))
+            metrics = {
+                "return_mean": ret.mean, "return_ci95": ret.ci95, "success_rate": suc.mean,
+                "success_rate_ci95": suc.ci95, "n_tasks": ret.n, "deploy_episodes_per_s": ev.episodes / ev.seconds,
+                **ev.metrics,
+            }  # fmt: skip
+            tags = {"kind": "eval", "algo": algo, "quality": q, "seed": str(seed)}
+            runs.append(
+                RunRecord(f"eval-{algo}-{q}-s{seed}", tags, metrics, _params(algo, seed), train_job=(algo, seed))
+            )
+    for r in rows_mw:
+        metrics = {
+            "return_mean": r.return_.mean, "return_ci95": r.return_.ci95, "success_rate": r.success.mean,
+            "success_rate_ci95": r.success.ci95, "n_units": r.return_.n, "behavior_return_mean": r.behavior_return,
+            "context_return_mean": r.context_return, "expert_return_mean": r.expert_return,
+            "sac_scratch_return_mean": r.sac_scratch_return,
+        }  # fmt: skip
+        tags = {"kind": "summary", "algo": r.algo, "quality": r.quality, "seed": "all"}
+        runs.append(RunRecord(f"summary-{r.algo}-{r.quality}", tags, metrics, _params(r.algo, "all")))
+    results = {(r.algo, r.quality): r.return_ for r in rows_mw}
+    first = rows_mw[0]
+    figure = plots.returns_by_quality(
+        c.out / "returns_by_quality.png",
+        f"Meta-World {m.env_name} {c.setting.upper().replace('PRL', '-PRL')} ({c.preset})",
+        QUALITIES,
+        algos,
+        results,
+        {q: results[("behavior", q)].mean for q in QUALITIES},
+        first.expert_return,
+        {f"SAC from scratch ({m.sac_scratch_episodes} episodes)": first.sac_scratch_return},
+        optimum_label="SAC expert (converged)",
+    )
+    metrics = {f"return_mean.{r.algo}.{r.quality}": r.return_.mean for r in rows_mw if r.quality != "-"}
+    experts_md = "\nExperts\n\n" + format_experts(experts, splits) + "\n"
+    return StudyReport(
+        c.study, c.env, c.setting, c.run_name, c.dataset_hash, tuple(rows), c.checkpoints, tuple(runs),
+        _results_tables(c, rows, experts_md), (figure, *c.figures), _manifest(c), {**metrics, **c.metrics},
+    )  # fmt: skip
+
+
+def format_experts(experts: Sequence[Mapping[str, Any]], splits: Mapping[str, list[int]]) -> str:
+    """A line per SAC expert: its split, steps, seconds, converged return and checkpoints."""
+    split_of = {t: s for s, ids in splits.items() for t in ids}
+    fr = sorted(experts[0]["checkpoints"], key=float) if experts else []
+    head = " | ".join(f"{f} ckpt (step: return)" for f in fr)
+    lines = [
+        f"| task | split | steps | seconds | converged return | final success | {head} |",
+        "|" + "---|" * (6 + len(fr)),
+    ]
+    for e in experts:
+        ck = " | ".join(f"{e['checkpoints'][f]['step']}: {e['checkpoints'][f]['return']:.0f}" for f in fr)
+        lines.append(
+            f"| {e['task_id']} | {split_of.get(e['task_id'], '?')} | {e['steps']} | {e['train_seconds']:.0f} | "
+            f"{e['converged_return']:.1f} | {e['converged_success']:.0f} | {ck} |"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,79 @@
+"""The sweep's paper-style figures from its long-format rows: Figure 2 (I-PRL returns by quality),
+Figure 3 (T-PRL), Figure 7 (bandit regret) and Figure 9 (a study's grid variants)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from icprl.config import QUALITIES
+from icprl.report import plots
+from icprl.report.records import ResultRow
+from icprl.report.stats import Summary
+
+
+def _panel(rows: Sequence[ResultRow], title: str, label_of: Any) -> plots.Panel:
+    # bars for the methods measured at every quality; the behavior is drawn as a line, and rows like
+    # Meta-World's SAC-from-scratch (quality "-") stay in the table only
+    results = {(label_of(r), r.quality): Summary(r.mean, r.ci95, r.n) for r in rows}
+    bars = tuple(
+        b
+        for b in dict.fromkeys(label_of(r) for r in rows)
+        if b != "behavior" and all((b, q) in results for q in QUALITIES)
+    )
+    rows = [r for r in rows if r.quality in QUALITIES]
+    behavior = {r.quality: r.behavior for r in rows}
+    optimum_label = "expert" if rows[0].env == "metaworld_reach" else "optimum"
+    return plots.Panel(title, bars, results, behavior, rows[0].optimum, optimum_label)
+
+
+def figures(
+    rows: Sequence[ResultRow],
+    titles: Mapping[str, str],
+    curves: Sequence[Mapping[tuple[str, str], tuple[Any, Any]]],
+    out: Path,
+    preset: str,
+) -> list[Path]:
+    """Figure 2 (I-PRL returns by quality, a row per environment), Figure 3 (T-PRL), Figure 7 (bandit
+    regret) and Figure 9 (a row per study whose grid has several variants: ICPO by variant); each
+    only where the sweep ran what it needs. Panels show a study's first variant."""
+    out.mkdir(parents=True, exist_ok=True)
+    made = []
+    returns = [r for r in rows if r.metric == "return"]
+    by_study: dict[str, list[ResultRow]] = {}
+    for r in returns:
+        by_study.setdefault(r.study, []).append(r)
+    first = {s: rs[0].variant for s, rs in by_study.items()}
+    for name, setting, title in (
+        ("fig2_iprl.png", "iprl", "I-PRL: return by context quality"),
+        ("fig3_tprl.png", "tprl", "T-PRL: return by context quality"),
+    ):
+        panels = [
+            _panel([r for r in by_study[s] if r.variant == first[s]], titles.get(s, s), lambda r: r.algo)
+            for s in by_study
+            if by_study[s][0].setting == setting
+        ]
+        if panels:
+            made.append(plots.quality_grid(out / name, f"{title} ({preset})", QUALITIES, panels))
+    if curves:
+        first_curves = curves[0]
+        made.append(
+            plots.regret_curves(
+                out / "fig7_bandits.png",
+                f"Dueling bandits: weak regret ({preset})",
+                tuple(dict.fromkeys(kind for _, kind in first_curves)),
+                dict(first_curves),
+            )
+        )
+    ablation = []
+    for s, rs in by_study.items():
+        variants = tuple(dict.fromkeys(r.variant for r in rs))
+        if len(variants) < 2:
+            continue
+        algo = "icpo" if any(r.algo == "icpo" for r in rs) else rs[0].algo
+        chosen = [r for r in rs if r.algo == algo]
+        ablation.append(_panel(chosen, f"{titles.get(s, s)}: {algo}", lambda r: r.variant))
+    if ablation:
+        made.append(plots.quality_grid(out / "fig9_ablation.png", f"Ablations ({preset})", QUALITIES, ablation))
+    return made

@@ -1,0 +1,47 @@
+"""The Ray cluster: connect or start one, its CPUs, and the training device chosen once from config."""
+
+from __future__ import annotations
+
+import os
+
+import ray
+import torch
+
+
+def resolve_device(preference: str) -> str:
+    """Pick the training device once, from config, for the Train workers (not for this driver).
+
+    ``auto`` takes CUDA when the connected Ray cluster has GPUs now, or this machine does. On a
+    cluster whose GPU workers scale from zero, say ``cuda``: the fits then wait for GPU nodes.
+    """
+    if preference not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"train.device must be auto, cpu or cuda, got {preference!r}")
+    if preference == "auto":
+        cluster_gpus = ray.cluster_resources().get("GPU", 0) if ray.is_initialized() else 0
+        return "cuda" if cluster_gpus > 0 or torch.cuda.is_available() else "cpu"
+    return preference
+
+
+def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
+    """Connect to ``address`` (a cluster, or ``auto`` inside ``ray job submit``) or start a local Ray."""
+    if ray.is_initialized():
+        return
+    # Tune's automatic TensorBoard/CSV/JSON loggers write files nobody reads (results come back as
+    # trial records) and print a TensorBoard hint; the driver reads this when Tune starts
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
+    # RAY_TRAIN_ENABLE_PRINT_PATCH: Train V2 reroutes print() in its workers to a logger that prints
+    # it again, so every line of a worker came out twice
+    env = {"env_vars": {"PYTHONHASHSEED": "0", "OMP_NUM_THREADS": "1", "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}}
+    address = address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, runtime_env=env, log_to_driver=True)
+    else:
+        # One machine has no node that can be drained: Train's preemption watcher (an actor process
+        # per fit, polling for node drains) only costs start-up CPU here. Clusters keep it.
+        env["env_vars"]["RAY_TRAIN_ENABLE_PREEMPTION_WATCHER"] = "0"
+        # "local": a new Ray of our own, even where `ray start` left a cluster running on this machine
+        ray.init(address="local", num_cpus=num_cpus, runtime_env=env, include_dashboard=False, log_to_driver=True)
+
+
+def cluster_cpus() -> int:
+    return max(1, int(ray.cluster_resources().get("CPU", 1)))

@@ -1,0 +1,63 @@
+"""Evaluation on Ray: a sweep's evaluation actors (one per concurrent trial) and one-CPU tasks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import ray
+import torch
+
+
+@ray.remote(num_cpus=1, scheduling_strategy="DEFAULT")
+def call_remote(fn: Callable[..., Any], *args: Any) -> Any:
+    """Evaluation work on one CPU (one torch thread): deployment, baselines. Launched from a Tune
+    trial it must not join the trial's placement group (which books no CPU): hence ``DEFAULT``."""
+    torch.set_num_threads(1)
+    return fn(*args)
+
+
+_eval_actor: str | None = None
+"""Name of the evaluation actor of the trial running in this process (set by :func:`icprl.runtime.trials._trial`)."""
+_evaluated_on: str | None = None
+"""Where :func:`evaluate` last sent work: an evaluation actor's name, or ``task`` (for the record)."""
+
+
+@ray.remote(num_cpus=0, max_restarts=1, scheduling_strategy="DEFAULT")
+class Evaluator:
+    """A sweep's evaluation actor: one per concurrent trial, alive for the whole Tune run, so the
+    process that deploys a checkpoint (torch and the study modules imported) serves every trial
+    instead of a new one-CPU task process per trial (about 5 s of start-up CPU each, measured on the
+    smoke sweep on 2 cores). It books no CPU: a trial evaluates after its fit has released its
+    Train worker's, and the next fit's may start meanwhile (two fits and an evaluation share 2
+    cores for the evaluation's seconds; nothing waits on anything)."""
+
+    def run(self, fn: Callable[..., Any], *args: Any) -> Any:
+        torch.set_num_threads(1)
+        return fn(*args)
+
+
+def evaluate(fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
+    """``fn(*args)`` on this trial's evaluation actor, or on a one-CPU task outside a sweep (or
+    when that actor is gone): evaluation and baselines."""
+    global _evaluated_on
+    if _eval_actor is not None:
+        try:
+            ref = ray.get_actor(_eval_actor).run.remote(fn, *args)
+            _evaluated_on = _eval_actor
+            return ref
+        except ValueError:  # no such actor (not started by this sweep, or killed)
+            pass
+    _evaluated_on = "task"
+    return call_remote.remote(fn, *args)
+
+
+def use_actor(name: str | None) -> None:
+    """Send this process's next evaluations to the evaluation actor ``name`` (None: one-CPU tasks)."""
+    global _eval_actor
+    _eval_actor = name
+
+
+def evaluated_on() -> str | None:
+    """Where :func:`evaluate` last sent work (for the trial's record)."""
+    return _evaluated_on

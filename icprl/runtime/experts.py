@@ -1,0 +1,63 @@
+"""SAC experts (Meta-World) trained by parallel Ray actors, each cached by content hash."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ray
+import torch
+from ray.util import ActorPool
+
+from icprl.behavior import sac_experts
+from icprl.config import MetaWorldConfig, from_dict, to_dict
+from icprl.runtime.cluster import cluster_cpus
+from icprl.store import io
+
+
+@ray.remote(num_cpus=1, max_restarts=2, max_task_retries=2)
+class ExpertActor:
+    """Trains SAC experts one task at a time. A killed actor is restarted and its task retried; the
+    dead attempt's staging folder is never read (and is cleaned up by the next writer)."""
+
+    def train(self, m_dict: dict[str, Any], task_id: int, task: list[float], root: str) -> tuple[int, str]:
+        torch.set_num_threads(1)
+        m = from_dict(MetaWorldConfig, m_dict)
+        path = sac_experts.train_expert(m, task_id, np.asarray(task), root, lambda s: print(s, flush=True))
+        return task_id, str(path)
+
+
+def train_experts(m: Any, tasks: Any, root: str | Path, progress: Callable[[str], None]) -> dict[int, str]:
+    """Every task's expert folder: cached ones as they are, the others trained by parallel actors
+    (``sac.max_actors`` of them, default one per cluster CPU), each asking for 1 CPU and
+    ``sac.gpus_per_expert`` GPUs."""
+    paths: dict[int, str] = {}
+    todo = []
+    for t, task in enumerate(tasks):
+        final = io.final_dir(root, sac_experts.expert_digest(m, task))
+        if io.is_complete(final):
+            paths[t] = str(final)
+        else:
+            todo.append(t)
+    progress(f"experts: {len(paths)} cached, {len(todo)} to train under {root}")
+    if not todo:
+        return paths
+    n_actors = min(len(todo), m.sac.max_actors or cluster_cpus())
+    opts = {"num_cpus": 1, "num_gpus": m.sac.gpus_per_expert} if m.sac.gpus_per_expert else {"num_cpus": 1}
+    actors = [ExpertActor.options(**opts).remote() for _ in range(n_actors)]  # type: ignore[attr-defined]
+    pool = ActorPool(actors)
+    m_dict = to_dict(m)
+    for t, path in pool.map_unordered(
+        lambda a, t: a.train.remote(m_dict, t, [float(x) for x in tasks[t]], str(root)), todo
+    ):
+        paths[t] = path
+        e = io.read_manifest(path)
+        progress(
+            f"experts: task {t} done ({len(paths)}/{len(tasks)}): {e['steps']} steps in {e['train_seconds']:.0f}s, "
+            f"converged return {e['converged_return']:.1f}, success {e['converged_success']:.2f}"
+        )
+    for a in actors:
+        ray.kill(a)
+    return paths

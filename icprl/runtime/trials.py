@@ -1,0 +1,281 @@
+"""Every trial of a sweep in one Ray Tune run: a TorchTrainer fit, then its evaluation on an
+evaluation actor, recorded under ``<storage>/trials/<run name>`` so a ``--resume`` skips it."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import ray
+from ray import tune
+from ray.tune.integration.ray_train import TuneReportCallback
+
+from icprl.config import ExperimentConfig, from_dict
+from icprl.report.records import Evaluation, Job
+from icprl.runtime import evaluate as evaluation
+from icprl.runtime.cluster import cluster_cpus
+from icprl.runtime.evaluate import Evaluator
+from icprl.runtime.fit import finished_checkpoint, fit_policy
+from icprl.runtime.progress import (
+    PlainDisplay,
+    TrialsFailed,
+    TrialView,
+    _Progress,
+    first_error_line,
+    study_label,
+    trial_label,
+)
+from icprl.store import storage
+from icprl.studies.base import Study
+
+TRIAL_RESULT = "trial.pkl"
+"""A finished trial's checkpoint path and evaluation, under ``<storage>/trials/<run name>/``."""
+
+
+TRIAL_MEMORY = 256 * 2**20
+"""Bytes of Ray's ``memory`` resource one trial's driver books (it holds one evaluation record)."""
+
+
+def trial_dir(store: str | Path, run_name: str) -> str:
+    return storage.join(storage.root(store), "trials", run_name)
+
+
+def read_trial(store: str | Path, run_name: str) -> dict[str, Any] | None:
+    """A finished trial's record, or None (missing, or cut short by a kill before its rename)."""
+    f = storage.join(trial_dir(store, run_name), TRIAL_RESULT)
+    try:
+        rec = pickle.loads(storage.read_bytes(f))
+    except Exception:  # noqa: BLE001 - missing or unreadable: the trial runs again
+        return None
+    # a record of an older icprl (its evaluation a plain dict) is run again
+    return rec if isinstance(rec, dict) and isinstance(rec.get("eval"), Evaluation) else None
+
+
+def _write_trial(store: str | Path, run_name: str, record: dict[str, Any]) -> None:
+    storage.write_bytes(storage.join(trial_dir(store, run_name), TRIAL_RESULT), pickle.dumps(record))
+
+
+class TrialBatch(NamedTuple):
+    """One study's (algorithm, seed) trials over its dataset, as the study hands them to the sweep."""
+
+    cfg_dict: dict[str, Any]
+    jobs: list[Job]
+    dataset: str
+    """The dataset's ref (:mod:`icprl.store.storage`): a path, or a URI every node reads its own copy of."""
+    device: str
+    study: Study
+    train: Any
+    """The study's TrainConfig: ``num_workers`` Train workers of ``cpus_per_worker`` CPUs per fit."""
+    names: Mapping[Job, str]
+    """Each job's run name (its checkpoint folder and trial record)."""
+    progress: Callable[[str], None]
+    resume: bool = False
+
+
+Outcome = tuple[dict[Job, str], dict[Job, Evaluation]]
+"""Checkpoints and evaluations per job."""
+
+
+class _TrialSpec(NamedTuple):
+    """What a trial needs of its batch (picklable: no progress callbacks)."""
+
+    cfg_dict: dict[str, Any]
+    dataset: str
+    device: str
+    study: Study
+    workers: int
+    worker_cpus: float
+    resume: bool
+
+
+def _trial(
+    config: dict[str, Any],
+    specs: list[_TrialSpec],
+    crash_after_fit: tuple[str, ...] = (),
+    fail_trial: tuple[str, ...] = (),
+) -> None:
+    """One Tune trial: fit one (algorithm, seed) of one study on a TorchTrainer, evaluate it on a
+    one-CPU task, record both under ``<storage>/trials/<run name>`` and report the evaluation's
+    scalars to Tune.
+
+    A retried trial (Tune's ``FailureConfig``) or a ``--resume``d one takes the checkpoint its fit
+    already left in storage instead of training again. ``crash_after_fit`` names runs whose first
+    attempt kills its own process after the fit (the fault-tolerance test); ``fail_trial`` names
+    runs every attempt of which raises before its fit (the failure-report test)."""
+    spec = specs[config["job"]["batch"]]
+    cfg = from_dict(ExperimentConfig, spec.cfg_dict)
+    job: Job = (config["job"]["algo"], int(config["job"]["seed"]))
+    name, study = config["job"]["run_name"], spec.study.name
+    if name in fail_trial:
+        raise RuntimeError(f"ICPRL_FAIL_TRIAL: {study} {job[0]} seed {job[1]} fails on purpose")
+    marker = storage.join(trial_dir(cfg.storage, name), "fit_done")
+    retried = storage.exists(marker)
+    ckpt = finished_checkpoint(cfg.storage, name) if (spec.resume or retried) else None
+    if ckpt is not None:
+        print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
+    else:
+        fitted = fit_policy(
+            cfg,
+            spec.study,
+            job[0],
+            job[1],
+            spec.dataset,
+            spec.device,
+            spec.workers,
+            name,
+            [TuneReportCallback()],
+            spec.worker_cpus,
+        )
+        ckpt = fitted
+        storage.write_bytes(marker, ckpt.encode())
+        if name in crash_after_fit and not retried:
+            print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
+            os._exit(1)
+    evaluation.use_actor(config["job"].get("evaluator"))
+    try:
+        ev = ray.get(evaluation.evaluate(spec.study.evaluate, cfg, ckpt, spec.dataset, job[1]))
+    finally:
+        evaluation.use_actor(None)
+    record = {"job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": evaluation.evaluated_on()}
+    _write_trial(cfg.storage, name, record)
+    tune.report({"evaluated": 1, **ev.scalars()})
+
+
+def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list[Outcome]:
+    """Run every job of every batch as a trial of **one** Ray Tune run (:func:`_trial`: a
+    TorchTrainer fit, then its evaluation on a one-CPU task); return each batch's checkpoints and
+    evaluations.
+
+    A trial's driver books no CPU; a fit books ``num_workers x cpus_per_worker`` CPUs and an
+    evaluation one, so at most ``cluster CPUs // that`` trials run at once: Train workers,
+    evaluation and Ray Data never wait on each other (no deadlock on 2 cores), and on a cluster the
+    trials of every study and variant of a sweep run side by side. Failed trials are retried twice.
+    With ``resume``, trials that finished before (their record is in storage) are not run again, and
+    a fit that finished before its evaluation is reused.
+
+    ``view`` says how to show the trials (default: plain lines through the first batch's progress
+    printer). A trial that fails after its retries ends the run with :class:`TrialsFailed`, naming
+    it, its error and the file with its traceback.
+
+    Fault injection for the tests, read in the driver's environment: ``ICPRL_CRASH_AFTER_FIT=
+    <study>/<algo>/<seed>`` makes that trial's first attempt kill its own process right after its
+    fit; ``ICPRL_FAIL_TRIAL=<study>/<algo>/<seed>`` makes every attempt of it raise before its fit."""
+    if not batches:
+        return []
+    for b in batches:
+        if b.train.num_workers < 1:
+            raise ValueError(
+                f"{b.study.name}: train.num_workers = {b.train.num_workers}; a sweep's fits need at least one Ray "
+                "Train worker (Train's local mode, 0, does not run inside a Tune trial)"
+            )
+    slots = cluster_cpus()
+    fit_cost = max(b.train.num_workers * b.train.cpus_per_worker for b in batches)
+    if fit_cost > slots:
+        raise ValueError(f"a fit's Train workers book {fit_cost} CPUs, more than the cluster's {slots}")
+    crash, fail = os.environ.get("ICPRL_CRASH_AFTER_FIT", ""), os.environ.get("ICPRL_FAIL_TRIAL", "")
+    view = view or TrialView(PlainDisplay(batches[0].progress), [""] * len(batches), {})
+    display, labels = view.display, view.labels
+    outcomes: list[Outcome] = []
+    grid, crash_after_fit, fail_trial = [], [], []
+    names: dict[str, str] = {}
+    steps: dict[str, tuple[int, tuple[str, ...]]] = {}
+    for i, b in enumerate(batches):
+        store = storage.root(b.cfg_dict["storage"])
+        checkpoints: dict[Job, str] = {}
+        evals: dict[Job, Any] = {}
+        reused = []
+        for job in b.jobs:
+            name = b.names[job]
+            rec = read_trial(store, name) if b.resume else None
+            if rec is not None:
+                checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
+                reused.append(f"{job[0]} seed {job[1]}")
+                continue
+            if not b.resume:
+                storage.delete(trial_dir(store, name))
+            grid.append({"batch": i, "algo": job[0], "seed": job[1], "run_name": name})
+            names[name] = trial_label(b.study.name, labels[i], job)
+            steps[name] = (b.train.max_steps, view.stages.get((i, job[0]), ()))
+            key = f"{b.study.name}/{job[0]}/{job[1]}"
+            if crash == key:
+                crash_after_fit.append(name)
+            if fail == key:
+                fail_trial.append(name)
+        if reused:
+            display.line(
+                f"{study_label(b.study.name, labels[i])}: {len(reused)} trial(s) finished before, not run again: "
+                + ", ".join(reused)
+            )
+        outcomes.append((checkpoints, evals))
+    if grid:
+        concurrent = max(1, int(slots // fit_cost))
+        actor_names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(concurrent)]
+        evaluators = [Evaluator.options(name=n).remote() for n in actor_names]
+        for k, g in enumerate(grid):  # trials launched one after another get different evaluators
+            g["evaluator"] = actor_names[k % concurrent]
+        specs = [
+            _TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.train.num_workers, b.train.cpus_per_worker,
+                       b.resume)
+            for b in batches
+        ]  # fmt: skip
+        store = storage.root(batches[0].cfg_dict["storage"])
+        trainable = tune.with_resources(
+            tune.with_parameters(
+                _trial, specs=specs, crash_after_fit=tuple(crash_after_fit), fail_trial=tuple(fail_trial)
+            ),
+            # no CPU (the fit's Train workers and the evaluation task hold those); Tune refuses an
+            # all-zero request, so the driver books the memory it needs for evaluation records
+            {"CPU": 0, "memory": TRIAL_MEMORY},
+        )
+        studies = "-".join(dict.fromkeys(b.study.name for b in batches))
+        tuner = tune.Tuner(
+            trainable,
+            param_space={"job": tune.grid_search(grid)},
+            tune_config=tune.TuneConfig(max_concurrent_trials=concurrent, reuse_actors=True),
+            run_config=tune.RunConfig(
+                name=f"{studies}-{time.strftime('%Y%m%d-%H%M%S')}",
+                storage_path=storage.join(store, "tune"),
+                failure_config=tune.FailureConfig(max_failures=2),
+                callbacks=[_Progress(display, names, steps)],
+                verbose=0,
+            ),
+        )
+        display.trials_planned(len(grid), view.estimate)
+        try:
+            results = tuner.fit()
+        finally:
+            for e in evaluators:
+                ray.kill(e)
+        missing = []
+        for g in grid:
+            b = batches[g["batch"]]
+            job = (g["algo"], g["seed"])
+            rec = read_trial(b.cfg_dict["storage"], g["run_name"])
+            if rec is None:
+                missing.append(g["run_name"])
+                continue
+            outcomes[g["batch"]][0][job], outcomes[g["batch"]][1][job] = rec["checkpoint"], rec["eval"]
+        if missing:
+            raise TrialsFailed(_failure(results, missing, names, store))
+    return outcomes
+
+
+def _failure(results: Any, missing: list[str], names: dict[str, str], store: str) -> str:
+    """One line: the first trial that failed, its error and its traceback file, and how many did not finish."""
+    failed = [r for r in results if r.error is not None]
+    others = f" ({len(missing)} of {len(names)} trials did not finish)" if len(missing) > 1 else ""
+    if failed:
+        r = failed[0]
+        run = (r.config or {}).get("job", {}).get("run_name", "")
+        where = storage.join(r.path, "error.txt") if r.path else "the Tune run folder"
+        return f"trial {names.get(run, run)} failed: {first_error_line(r.error)} (traceback: {where}){others}"
+    # every trial ended without an error but left no record: the records went elsewhere
+    first = missing[0]
+    return (
+        f"trial {names[first]} ended without writing its record {storage.join(trial_dir(store, first), TRIAL_RESULT)}"
+        f"{others}"
+    )

@@ -1,0 +1,136 @@
+"""DarkRoom I-PRL (section 6.1, Figure 2): calibrated behavior mixtures -> preference contexts ->
+DPT (reward oracle), DP²T and ICPO x seeds -> offline deployment on held-out goals -> returns by
+context quality against the optimum."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from icprl import estimate
+from icprl.config import QUALITIES, ExperimentConfig, ModelConfig, config_hash, from_dict
+from icprl.datasets import build, loader
+from icprl.deploy.darkroom import deploy_offline, reference_returns
+from icprl.models.policy import DiscretePolicy, PolicySpec
+from icprl.pretrain import checkpoint, losses
+from icprl.pretrain import fit as loop
+from icprl.pretrain.fit import Problem, Report
+from icprl.report import builders
+from icprl.report.records import Evaluation, StudyReport
+from icprl.report.stats import mean_ci95
+from icprl.store import io, schema
+from icprl.studies.base import Context, DataPlan, Say, StudyBase, Trials
+from icprl.tasks import registry
+
+CONTEXT_TABLE: dict[str, Literal["iprl", "dpt"]] = {"dpt": "dpt", "dp2t": "iprl", "icpo": "iprl"}
+"""Which dataset table each method pretrains on (DPT: rewards; DP²T and ICPO: preferences)."""
+
+
+def policy_spec(cfg: ExperimentConfig, algo: str) -> PolicySpec:
+    if algo not in CONTEXT_TABLE:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(CONTEXT_TABLE)}")
+    n_actions = registry.get(cfg.env.name).n_actions
+    return PolicySpec(
+        context_kind=CONTEXT_TABLE[algo], grid_size=cfg.env.size, n_actions=n_actions, horizon=cfg.env.horizon
+    )
+
+
+def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    table = CONTEXT_TABLE[algo]
+    spec = policy_spec(cfg, algo)
+    core = DiscretePolicy(spec, cfg.model).to(device)
+
+    def loss(policy: nn.Module, b: loader.ContextBatch, training: bool) -> torch.Tensor:
+        return losses.darkroom(policy, core, b, algo, cfg.train, cfg.train.icpo_queries if training else 0)
+
+    train_data = loader.load(dataset, table, "train")[0].to(device)
+    val_data = loader.load(dataset, table, "val")[0].to(device)
+    return Problem(STUDY.name, core, dataclasses.asdict(spec), train_data, val_data, loss, cfg.train)
+
+
+def load_policy(ckpt_dir: str | Path) -> tuple[DiscretePolicy, dict[str, Any]]:
+    ckpt = checkpoint.read(ckpt_dir, STUDY.name)
+    policy = DiscretePolicy(PolicySpec(**ckpt["spec"]), from_dict(ModelConfig, ckpt["config"]["model"]))
+    policy.load_state_dict(ckpt["state_dict"])
+    return policy.eval(), ckpt
+
+
+class DarkRoomIPRL(StudyBase):
+    name, title, env, setting = "darkroom_iprl", "DarkRoom I-PRL", "darkroom", "iprl"
+    algo_field, train_field = "algos", "train"
+
+    def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
+        h, d = cfg.env.horizon, cfg.data
+        tokens = {
+            "dpt": h + (d.queries_per_context or h + 1),
+            "dp2t": h + (d.queries_per_context or h + 1),
+            "icpo": h + (cfg.train.icpo_queries or h),
+        }
+        episodes = cfg.env.n_test_tasks * d.eval_contexts_per_task * len(QUALITIES) * cfg.eval.episodes_per_context
+        trials = tuple(
+            estimate.TrialCost(
+                a, s, (estimate.Stage.of(a, cfg.model, cfg.train, tokens.get(a, h)),), 3 + episodes / 400
+            )
+            for a in cfg.algos
+            for s in cfg.seeds
+        )
+        return estimate.StudyCost(5 + cfg.env.n_tasks * d.contexts_per_task / 5000, (), 0, trials)
+
+    def data(self, cfg: ExperimentConfig, experts: Mapping[int, str], say: Say) -> DataPlan:
+        plan = build.plan(cfg.env, cfg.data)
+        say(
+            "data: behavior policies calibrated: "
+            + ", ".join(
+                f"{q} p = {c.p:.3f} ({c.measured_fraction:.3f} of optimum, target {c.target})"
+                for q, c in zip(QUALITIES, plan.calibration, strict=True)
+            )
+        )
+        tables = {t: [s for s in plan.specs if s.table == t] for t in schema.TABLES}
+        return DataPlan(plan.digest, tables, functools.partial(build.run_spec, plan), plan.manifest, plan)
+
+    def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
+        tag = config_hash(cfg)
+        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in cfg.algos for s in cfg.seeds}
+        return Trials(cfg.train, names)
+
+    def fit(
+        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
+        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
+        return loop.train(lambda: problem(cfg, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
+
+    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+        """Deploy one checkpoint on every held-out context of its table; true returns per context."""
+        policy, ckpt = load_policy(ckpt_dir)
+        batch, meta = loader.load(Path(dataset), CONTEXT_TABLE[ckpt["algo"]], "test")
+        goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[meta.task_id]
+        t0 = time.perf_counter()
+        e = cfg.eval
+        returns = deploy_offline(
+            policy, batch, goals, e.episodes_per_context, cfg.env.start, e.action_selection, seed=10_000 + seed
+        )
+        return Evaluation(
+            returns, meta.task_id, meta.quality, time.perf_counter() - t0, returns.size,
+            context_return=meta.context_return,
+        )  # fmt: skip
+
+    def report(self, ctx: Context) -> StudyReport:
+        cfg = ctx.cfg
+        behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
+        c = builders.Common(
+            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
+            f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest, ctx.checkpoints, ctx.out,
+        )  # fmt: skip
+        behavior_s = {q: mean_ci95(v) for q, v in behavior.items()}
+        return builders.darkroom(c, ctx.evals, cfg.algos, cfg.seeds, behavior_s, mean_ci95(optimum))
+
+
+STUDY = DarkRoomIPRL()

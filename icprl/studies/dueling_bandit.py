@@ -1,0 +1,184 @@
+"""Dueling bandits (appendix K.1, Figure 7): ICPO (and a DPT oracle) pretrained on uniform comparison
+contexts, deployed offline on held-out problems from uniform, Dirichlet and DTS contexts, against
+Double Thompson Sampling fed the same comparisons. Metric: weak regret at every h = 1..H.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from icprl import estimate
+from icprl.config import ExperimentConfig, ModelConfig, config_hash, from_dict
+from icprl.datasets import bandit as bdata
+from icprl.datasets.loader import to_device
+from icprl.deploy.bandit import behavior_regret, dts_regret, policy_regret
+from icprl.models.bandit import BanditPolicy
+from icprl.pretrain import checkpoint, losses
+from icprl.pretrain import fit as loop
+from icprl.pretrain.fit import Problem, Report
+from icprl.report import plots, tables
+from icprl.report.records import Evaluation, RunRecord, StudyReport
+from icprl.report.summaries import regret_curves, regret_rows
+from icprl.store import storage
+from icprl.studies.base import Baseline, Context, DataPlan, Say, StudyBase, Trials
+
+REPORT_STEPS = (10, 50, 100, 200)
+"""The horizons whose weak regret each evaluation run logs as a metric."""
+
+
+def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    bc = cfg.bandit
+    if algo not in ("icpo", "dpt"):
+        raise ValueError(f"dueling bandits train icpo or dpt, not {algo!r}")
+    core = BanditPolicy(bc.n_arms, bc.horizon, bc.model).to(device)
+
+    def loss(policy: nn.Module, b: Any, training: bool) -> torch.Tensor:
+        n_queries = bc.train.icpo_queries if training else 0
+        return losses.bandit(policy, core, b, algo, bc.train, bc.dpt_queries, n_queries)
+
+    spec = {"n_arms": bc.n_arms, "horizon": bc.horizon}
+    train_data = to_device(bdata.load(dataset, "train")[0], device)
+    val_data = to_device(bdata.load(dataset, "val")[0], device)
+    return Problem(STUDY.name, core, spec, train_data, val_data, loss, bc.train)
+
+
+def evaluate_dts(dataset: str, alpha: float, seed: int) -> dict[str, np.ndarray]:
+    """DTS's weak-regret curves ``(B, H)`` on each held-out context kind."""
+    out = {}
+    for kind in bdata.KINDS:
+        b, thetas, phi = bdata.load(Path(dataset), "test", kind)
+        out[kind] = dts_regret(b, thetas, phi, alpha, seed)
+    return out
+
+
+class DuelingBandit(StudyBase):
+    name, title, env, setting = "dueling_bandit", "dueling bandits", "dueling_bandit", "iprl"
+    algo_field, train_field = "bandit.algos", "bandit.train"
+
+    def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
+        bc = cfg.bandit
+        tokens = {"dpt": bc.horizon + bc.dpt_queries, "icpo": bc.horizon + (bc.train.icpo_queries or bc.horizon)}
+        trials = tuple(
+            estimate.TrialCost(a, s, (estimate.Stage.of(a, bc.model, bc.train, tokens.get(a, bc.horizon)),), 5)
+            for a in bc.algos
+            for s in cfg.seeds
+        )
+        # DTS runs once per seed after the trials, on every held-out problem and context kind
+        dts = len(cfg.seeds) * bc.n_test * len(bdata.KINDS) * bc.horizon / 20_000
+        return estimate.StudyCost(5 + bc.n_train / 2000, (), 0, trials, 5 + dts)
+
+    def data(self, cfg: ExperimentConfig, experts: Mapping[int, str], say: Say) -> DataPlan:
+        bc = cfg.bandit
+        say(
+            f"data: {bc.n_train} uniform pretraining contexts, {bc.n_test} held-out problems "
+            f"x {len(bdata.KINDS)} kinds (H = {bc.horizon}, |A| = {bc.n_arms}, d = {bc.dim})"
+        )
+        p = bdata.plan(bc)
+        return DataPlan(p.digest, {"bandit": list(p.shards)}, p.table, p.manifest, p)
+
+    def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
+        bc = cfg.bandit
+        tag = config_hash(bc, list(cfg.seeds))
+        return Trials(bc.train, {(a, s): f"{self.env}-{a}-s{s}-{tag}" for a in bc.algos for s in cfg.seeds})
+
+    def fit(
+        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
+        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
+        return loop.train(lambda: problem(cfg, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
+
+    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+        """Weak-regret curves ``(B, H)`` of one pretrained policy on each held-out context kind, stacked
+        (``group`` is the kind, ``task_id`` the problem)."""
+        ckpt = checkpoint.read(ckpt_dir, self.name)
+        policy = BanditPolicy(**ckpt["spec"], cfg=from_dict(ModelConfig, ckpt["config"]["bandit"]["model"]))
+        policy.load_state_dict(ckpt["state_dict"])
+        policy.eval()
+        t0 = time.perf_counter()
+        curves, problems, kinds = [], [], []
+        for kind in bdata.KINDS:
+            b, thetas, phi = bdata.load(Path(dataset), "test", kind)
+            curves.append(policy_regret(policy, b, thetas, phi, seed=20_000 + seed))
+            problems.append(np.arange(len(b)))
+            kinds.append(np.full(len(b), kind))
+        values = np.concatenate(curves)
+        return Evaluation(
+            values, np.concatenate(problems), np.concatenate(kinds), time.perf_counter() - t0, len(values)
+        )
+
+    def baselines(self, cfg: ExperimentConfig, dataset: str) -> tuple[Baseline, ...]:
+        return tuple(Baseline(("dts", s), evaluate_dts, (dataset, cfg.bandit.dts_alpha, s)) for s in cfg.seeds)
+
+    def report(self, ctx: Context) -> StudyReport:
+        cfg = ctx.cfg
+        per_seed: dict[tuple[str, int], dict[str, np.ndarray]] = {
+            job: {kind: ev.values[ev.group == kind] for kind in bdata.KINDS} for job, ev in ctx.evals.items()
+        }
+        per_seed.update(ctx.baselines)
+        per_unit: dict[tuple[str, str], list[np.ndarray]] = {}
+        for (algo, _), res in per_seed.items():
+            for kind, reg in res.items():
+                per_unit.setdefault((algo, kind), []).append(reg)
+        for kind in bdata.KINDS:
+            b, thetas, phi = bdata.load(Path(ctx.dataset), "test", kind)
+            per_unit[("behavior", kind)] = [behavior_regret(b, thetas, phi)]
+        curves = regret_curves(per_unit)
+        rows = regret_rows(self.name, ctx.variant, self.env, self.setting, curves)
+        runs = []
+        for (algo, seed), res in per_seed.items():
+            for kind, reg in res.items():
+                curve = reg.mean(0)
+                runs.append(
+                    RunRecord(
+                        f"eval-{algo}-{kind}-s{seed}",
+                        {"kind": "eval", "algo": algo, "context": kind, "seed": str(seed)},
+                        {f"weak_regret_h{h}": float(curve[h - 1]) for h in REPORT_STEPS if h <= len(curve)},
+                        {"algo": algo, "seed": str(seed)},
+                        tuple({"step": h + 1, "weak_regret": float(v)} for h, v in enumerate(curve)),
+                        train_job=(algo, seed),
+                    )
+                )
+        for c in curves:
+            history = tuple(
+                {"step": h + 1, "weak_regret": float(m), "weak_regret_ci95": float(e)}
+                for h, (m, e) in enumerate(zip(c.mean, c.ci95, strict=True))
+            )
+            tags = {"kind": "summary", "algo": c.algo, "context": c.kind, "seed": "all"}
+            runs.append(
+                RunRecord(
+                    f"summary-{c.algo}-{c.kind}", tags, {"n_units": c.n}, {"algo": c.algo, "seed": "all"}, history
+                )
+            )
+        long = ["algo,context,h,weak_regret_mean,weak_regret_ci95,n"]
+        long += [
+            f"{c.algo},{c.kind},{h + 1},{c.mean[h]!r},{c.ci95[h]!r},{c.n}" for c in curves for h in range(len(c.mean))
+        ]
+        manifest = ctx.out / "manifest.json"
+        manifest.write_text(json.dumps(ctx.manifest, indent=2))
+        return StudyReport(
+            self.name, self.env, self.setting, f"{self.env}-{cfg.preset}", storage.name(ctx.dataset), tuple(rows),
+            ctx.checkpoints, tuple(runs),
+            {"results.md": tables.paper_tables(rows, {self.name: self.title}) + "\n",
+             "results.csv": tables.csv_text(rows), "weak_regret.csv": "\n".join(long) + "\n"},
+            (self.figure(ctx, curves),), {"dataset": (manifest,)},
+            curves={(c.algo, c.kind): (c.mean, c.ci95) for c in curves},
+        )  # fmt: skip
+
+    def figure(self, ctx: Context, curves: list[Any]) -> Path:
+        return plots.regret_curves(
+            ctx.out / "weak_regret.png",
+            f"Dueling bandits ({ctx.cfg.preset})",
+            bdata.KINDS,
+            {(c.algo, c.kind): (c.mean, c.ci95) for c in curves},
+        )
+
+
+STUDY = DuelingBandit()

@@ -1,0 +1,134 @@
+"""Meta-World reach I-PRL (section 7): SAC experts per task -> preference contexts of their
+checkpoints -> DPT, DP²T and ICPO (eq. 11) x seeds -> offline deployment in MuJoCo on held-out
+tasks -> return and success rate by context quality, against the converged expert and SAC from
+scratch on each held-out task (the baseline)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from icprl import estimate
+from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict
+from icprl.datasets import metaworld as mwdata
+from icprl.datasets.loader import to_device
+from icprl.deploy.metaworld import deploy_offline
+from icprl.models.gaussian import GaussianPolicy
+from icprl.pretrain import checkpoint, losses
+from icprl.pretrain import fit as loop
+from icprl.pretrain.fit import Problem, Report
+from icprl.report import builders
+from icprl.report.records import Evaluation, StudyReport
+from icprl.report.summaries import metaworld_rows
+from icprl.store import io
+from icprl.studies.base import Context, DataPlan, Experts, Say, StudyBase, Trials
+from icprl.tasks import metaworld_reach as mw
+
+CONTEXT_KIND: dict[str, Literal["iprl", "dpt"]] = {"dpt": "dpt", "dp2t": "iprl", "icpo": "iprl"}
+
+
+def build_policy(m: MetaWorldConfig, algo: str, obs_dim: int, act_dim: int) -> GaussianPolicy:
+    if algo not in CONTEXT_KIND:
+        raise ValueError(f"Meta-World trains one of {sorted(CONTEXT_KIND)}, not {algo!r}")
+    mask = torch.as_tensor(mw.policy_obs_mask(obs_dim, m.policy_obs))
+    return GaussianPolicy(CONTEXT_KIND[algo], obs_dim, act_dim, m.horizon, m.model, m.reward_scale, mask)
+
+
+def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+    m = cfg.metaworld
+    manifest = io.read_manifest(dataset)
+    core = build_policy(m, algo, manifest["obs_dim"], manifest["act_dim"])
+    train_data = mwdata.load(dataset, "train")[0]
+    core.set_normalisation(train_data.obs)
+    core = core.to(device)
+
+    def loss(policy: nn.Module, b: mwdata.MWBatch, training: bool) -> torch.Tensor:
+        n_queries = m.train.icpo_queries if training else 0
+        return losses.gaussian(policy, core, b, algo, m.train, m.gamma, n_queries)
+
+    spec = {"algo": algo, "obs_dim": manifest["obs_dim"], "act_dim": manifest["act_dim"]}
+    val_data = to_device(mwdata.load(dataset, "val")[0], device)
+    return Problem(STUDY.name, core, spec, to_device(train_data, device), val_data, loss, m.train)
+
+
+class MetaWorldIPRL(StudyBase):
+    name, title, env, setting = "metaworld_iprl", "Meta-World reach I-PRL", "metaworld_reach", "iprl"
+    algo_field, train_field = "metaworld.algos", "metaworld.train"
+
+    def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
+        m = cfg.metaworld
+        tokens = {"icpo": m.horizon + (m.train.icpo_queries or m.horizon)}
+        steps_eval = m.n_test_tasks * m.eval_contexts_per_task * len(QUALITIES) * m.horizon
+        trials = tuple(
+            estimate.TrialCost(
+                a, s, (estimate.Stage.of(a, m.model, m.train, tokens.get(a, m.horizon + m.queries_per_context)),),
+                5 + steps_eval / 300,
+            )
+            for a in m.algos
+            for s in cfg.seeds
+        )  # fmt: skip
+        data = 5 + m.n_tasks * m.contexts_per_task * m.horizon / estimate.MUJOCO_STEPS_PER_S
+        return estimate.StudyCost(data, mwdata.expert_digests(m), m.sac.max_steps, trials, 10)
+
+    def prerequisites(self, cfg: ExperimentConfig) -> Experts:
+        m = cfg.metaworld
+        if m.sac_scratch_episodes * m.horizon > m.sac.max_steps:
+            raise ValueError(
+                f"metaworld.sac_scratch_episodes={m.sac_scratch_episodes} needs {m.sac_scratch_episodes * m.horizon} "
+                f"SAC steps, more than metaworld.sac.max_steps={m.sac.max_steps}"
+            )
+        return Experts(m, mwdata.tasks_and_split(m)[0])
+
+    def data(self, cfg: ExperimentConfig, experts: Mapping[int, str], say: Say) -> DataPlan:
+        m = cfg.metaworld
+        tasks, splits = mwdata.tasks_and_split(m)
+        say(
+            f"data: {m.env_name}, {len(tasks)} tasks ({len(splits['train'])} pretraining, {len(splits['val'])} "
+            f"validation, {len(splits['test'])} held out), SAC up to {m.sac.max_steps} steps each"
+        )
+        p = mwdata.plan(m, dict(experts))
+        return DataPlan(p.digest, {mwdata.TABLE: list(p.shards)}, p.table, p.manifest, p)
+
+    def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
+        m = cfg.metaworld
+        tag = config_hash(m, list(cfg.seeds), plan.digest)
+        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in m.algos for s in cfg.seeds}
+        return Trials(m.train, names)
+
+    def fit(
+        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
+        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
+        return loop.train(lambda: problem(cfg, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
+
+    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+        ckpt = checkpoint.read(ckpt_dir, self.name)
+        m = from_dict(MetaWorldConfig, ckpt["config"]["metaworld"])
+        spec = ckpt["spec"]
+        policy = build_policy(m, spec["algo"], spec["obs_dim"], spec["act_dim"])
+        policy.load_state_dict(ckpt["state_dict"])
+        policy.eval()
+        batch, meta = mwdata.load(Path(dataset), "test")
+        t0 = time.perf_counter()
+        returns, success = deploy_offline(policy, batch, meta.task, m)
+        return Evaluation(returns, meta.task_id, meta.quality, time.perf_counter() - t0, len(returns), success=success)
+
+    def report(self, ctx: Context) -> StudyReport:
+        cfg, m = ctx.cfg, ctx.cfg.metaworld
+        infos = mwdata.expert_infos(ctx.experts)
+        splits = ctx.plan.info.splits
+        meta = mwdata.load(Path(ctx.dataset), "test")[1]
+        rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits)
+        c = builders.Common(
+            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
+            f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest, ctx.checkpoints, ctx.out,
+        )  # fmt: skip
+        return builders.metaworld(c, m, ctx.evals, rows, infos, splits, m.algos)
+
+
+STUDY = MetaWorldIPRL()

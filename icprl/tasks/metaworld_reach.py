@@ -1,0 +1,87 @@
+"""Meta-World ML1 reach (metaworld 3.x, ``reach-v3``) with the goal hidden from the observation.
+
+A task is ML1's ``rand_vec`` (object position, then goal position): the environment is rebuilt from
+it anywhere (a Ray worker, a test) without pickling environments. ML1 sets ``partially_observable``,
+which zeroes the goal's three observation entries, so a policy must infer the goal from its context.
+Episodes are cut at ``horizon`` steps (Meta-World's own limit is 500). Given its task, reach-v3 is
+deterministic: a deterministic policy's return is measured by one episode.
+"""
+
+from __future__ import annotations
+
+import pickle
+from functools import lru_cache
+
+import gymnasium as gym
+import metaworld
+import numpy as np
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+ML1_TASKS = 50
+"""ML1 draws 50 training goals per environment; our tasks are taken from them."""
+
+
+@lru_cache(maxsize=4)
+def task_vectors(env_name: str, n_tasks: int, split_seed: int) -> np.ndarray:
+    """``(n_tasks, 6)`` task parameters (object xyz, goal xyz), fixed by ``split_seed``."""
+    if not 0 < n_tasks <= ML1_TASKS:
+        raise ValueError(f"metaworld.n_tasks must be in 1..{ML1_TASKS} (ML1's goals), got {n_tasks}")
+    ml1 = metaworld.ML1(env_name, seed=split_seed)
+    vecs = np.array([pickle.loads(t.data)["rand_vec"] for t in ml1.train_tasks], dtype=np.float64)
+    order = np.random.default_rng(split_seed).permutation(len(vecs))
+    return vecs[order[:n_tasks]]
+
+
+def task_split(n_tasks: int, n_test: int, n_val: int) -> dict[str, list[int]]:
+    """Task ids of the fixed split: the last ``n_test`` are held out, the ``n_val`` before them
+    validate pretraining, the rest pretrain. (Task order is already a seeded permutation.)"""
+    if not 0 < n_test < n_tasks or n_val < 0 or n_test + n_val >= n_tasks:
+        raise ValueError(
+            f"metaworld: n_tasks={n_tasks} cannot hold n_test_tasks={n_test} and n_val_tasks={n_val} "
+            "and still leave a pretraining task"
+        )
+    ids = list(range(n_tasks))
+    n_train = n_tasks - n_test - n_val
+    return {"train": ids[:n_train], "val": ids[n_train : n_train + n_val], "test": ids[n_train + n_val :]}
+
+
+def make_env(env_name: str, task: np.ndarray, horizon: int) -> gym.Env:
+    """The goal-hidden environment of one task, cut at ``horizon`` steps."""
+
+    if env_name not in ALL_V3_ENVIRONMENTS:
+        raise ValueError(f"unknown Meta-World environment {env_name!r}")
+    cls = ALL_V3_ENVIRONMENTS[env_name]
+    env = cls()
+    data = {"rand_vec": np.asarray(task, dtype=np.float64), "env_cls": cls, "partially_observable": True}
+    env.set_task(metaworld.Task(env_name=env_name, data=pickle.dumps(data)))
+    return gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
+
+
+def spaces(env_name: str) -> tuple[int, int]:
+    """(observation size, action size), read from the environment."""
+    env = make_env(env_name, task_vectors(env_name, 1, 0)[0], 1)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
+    env.close()
+    return int(obs_dim), int(act_dim)
+
+
+def goal(task: np.ndarray) -> np.ndarray:
+    return np.asarray(task)[3:6]
+
+
+PROPRIO = (0, 1, 2, 3, 18, 19, 20, 21)
+"""Observation entries of the hand (xyz, gripper opening) in the current and the previous frame;
+the others are the (irrelevant to reach) object's pose, a second object's zeros, and the hidden goal."""
+
+
+def policy_obs_mask(obs_dim: int, which: str) -> np.ndarray:
+    """1 for the observation entries a policy sees: ``all`` or ``proprio`` (:data:`PROPRIO`)."""
+    if which == "all":
+        return np.ones(obs_dim)
+    if which == "proprio":
+        if obs_dim != 39:
+            raise ValueError(f"metaworld.policy_obs=proprio expects Meta-World's 39-d observation, got {obs_dim}")
+        mask = np.zeros(obs_dim)
+        mask[list(PROPRIO)] = 1
+        return mask
+    raise ValueError(f"metaworld.policy_obs must be 'all' or 'proprio', got {which!r}")

@@ -1,0 +1,149 @@
+"""The one place MLflow runs are made from results: a study's report (its run, a train run per fit,
+its evaluation, summary and expert runs, tables, figures) and the sweep's run around them.
+
+Everything is logged from the driver process (results come back from Ray first), so many workers
+never write one SQLite file at once. Nesting across processes uses the ``mlflow.parentRunId`` tag.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from icprl.config import TrackingConfig, flatten
+from icprl.pretrain import checkpoint
+from icprl.report import figures, tables
+from icprl.report.records import Job, ResultRow, StudyReport
+from icprl.store import storage
+from icprl.tracking.mlflow_store import Tracker
+
+
+def log_report(
+    report: StudyReport, cfg: Any, tags: Mapping[str, str], parent: str | None = None, seconds: float | None = None
+) -> str:
+    """Log ``report`` under a new study run (nested under ``parent``, the sweep's run) of the
+    experiment ``cfg.tracking`` names; every run gets the flattened config ``cfg`` as params and the
+    study's tags plus ``tags``. Returns the study run's id; a failure marks it FAILED."""
+    tr = Tracker(cfg.tracking, cfg.tracking.experiment)
+    params = flatten(cfg)
+    base = {
+        "study": report.study,
+        "env": report.env,
+        "setting": report.setting,
+        "preset": cfg.preset,
+        "dataset_hash": report.dataset_hash,
+        **tags,
+    }
+    run = tr.start(report.run_name, {**base, "kind": "study"}, params, parent)
+    try:
+        with tempfile.TemporaryDirectory(prefix="icprl-report-") as tmp:
+            out = Path(tmp)
+            for folder, files in report.artifacts.items():
+                for f in files:
+                    tr.artifact(run, f, folder)
+            train_ids = _train_runs(tr, run, base, params, report.checkpoints)
+            for r in report.runs:
+                run_tags = {**base, **r.tags}
+                if r.train_job is not None and r.train_job in train_ids:
+                    run_tags["train_run_id"] = train_ids[r.train_job]
+                rid = tr.start(r.name, run_tags, {**params, **r.params}, run)
+                if r.history:
+                    tr.history(rid, r.history)
+                tr.metrics(rid, r.metrics)
+                tr.finish(rid)
+            for name, text in report.tables.items():
+                (out / name).write_text(text)
+                tr.artifact(run, out / name)
+            for fig in report.figures:
+                tr.artifact(run, fig)
+            tr.metrics(run, report.metrics)
+            if seconds is not None:
+                tr.metrics(run, {"study_seconds": seconds})
+        tr.finish(run)
+    except BaseException:
+        tr.finish(run, "FAILED")
+        raise
+    return run
+
+
+def _train_runs(
+    tr: Tracker, parent: str, tags: Mapping[str, str], params: Mapping[str, str], checkpoints: Mapping[Job, str]
+) -> dict[Job, str]:
+    """One child run per (algo, seed) fit: loss curves, best-step metrics, the checkpoint folder."""
+    ids = {}
+    for (algo, seed), ck in checkpoints.items():
+        rid = tr.start(
+            f"train-{algo}-s{seed}",
+            {**tags, "kind": "train", "algo": algo, "seed": str(seed)},
+            {**params, "algo": algo, "seed": str(seed)},
+            parent=parent,
+        )
+        local_ck = storage.local(ck)  # an object-store checkpoint: this node's copy
+        ckpt = checkpoint.read(local_ck)
+        tr.history(rid, ckpt["history"])
+        tr.metrics(
+            rid,
+            {"best_val_loss": ckpt["best_val_loss"], "best_step": ckpt["best_step"], "train_seconds": ckpt["seconds"]},
+        )
+        tr.artifact(rid, local_ck, "checkpoint")
+        tr.finish(rid)
+        ids[(algo, seed)] = rid
+    return ids
+
+
+def sweep_key(spec: Mapping[str, Any]) -> str:
+    """Identifies "the same sweep" for ``--resume``: a hash of what the command asked for."""
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def open_sweep(cfg: TrackingConfig, experiment: str, name: str, key: str, tags: Mapping[str, str], resume: bool) -> str:
+    """Start the sweep's parent run. On ``--resume`` an earlier unfinished run of the same sweep (a
+    killed driver leaves it RUNNING) is marked KILLED and tagged with the run that takes over."""
+    tr = Tracker(cfg, experiment)
+    run_id = tr.start(name, {**tags, "kind": "sweep", "sweep_key": key})
+    if resume:
+        old = tr.client.search_runs(
+            [tr.experiment_id], f"tags.kind = 'sweep' AND tags.sweep_key = '{key}' AND attributes.status != 'FINISHED'"
+        )
+        for r in old:
+            if r.info.run_id != run_id:
+                tr.tags(r.info.run_id, {"resumed_by": run_id})
+                if r.info.status == "RUNNING":
+                    tr.finish(r.info.run_id, "KILLED")
+                tr.tags(run_id, {"resumes": r.info.run_id})
+    return run_id
+
+
+def close_sweep(
+    cfg: TrackingConfig,
+    experiment: str,
+    run_id: str,
+    rows: Sequence[ResultRow],
+    reports: Sequence[StudyReport],
+    titles: Mapping[str, str],
+    out: Path,
+    preset: str,
+    metrics: Mapping[str, float],
+    status: str = "FINISHED",
+    log_file: Path | None = None,
+) -> list[Path]:
+    """Log the combined table and the figures (written under ``out``) and the sweep's log file to the
+    sweep run, and end it with ``status``."""
+    tr = Tracker(cfg, experiment)
+    files: list[Path] = []
+    try:
+        if rows:
+            curves = [r.curves for r in reports if r.curves]
+            files = tables.write_tables(rows, out) + figures.figures(rows, titles, curves, out / "figures", preset)
+            for f in files:
+                tr.artifact(run_id, f, "figures" if f.parent.name == "figures" else None)
+        tr.metrics(run_id, metrics)
+        if log_file is not None and log_file.is_file():
+            tr.artifact(run_id, log_file, "logs")
+    finally:
+        tr.finish(run_id, status)
+    return files
