@@ -95,9 +95,7 @@ class Panel(NamedTuple):
 
 def quality_grid(path: Path, title: str, qualities: Sequence[str], panels: Sequence[Panel]) -> Path:
     """The paper's multi-row figures (Figures 2, 3 and 9): a row per panel, a column per quality."""
-    fig, axes = _subplots(
-        len(panels), len(qualities), figsize=(4 * len(qualities), 3.4 * len(panels)), squeeze=False
-    )
+    fig, axes = _subplots(len(panels), len(qualities), figsize=(4 * len(qualities), 3.4 * len(panels)), squeeze=False)
     for row, panel in zip(axes, panels, strict=True):
         for ax, q in zip(row, qualities, strict=True):
             _bars(ax, q, panel.algos, panel.results, panel.behavior[q], panel.optimum, None, panel.optimum_label)

@@ -26,7 +26,9 @@ from torch import nn
 
 from icprl.config import ExperimentConfig, MetaWorldConfig, TrainConfig
 from icprl.estimate import StudyCost
-from icprl.pretrain.fit import Report
+from icprl.pretrain import fit as loop
+from icprl.pretrain import icrg
+from icprl.pretrain.fit import Problem, Report
 from icprl.report.records import Evaluation, Job, StudyReport
 
 Say = Callable[[str], None]
@@ -125,10 +127,33 @@ class Study(Protocol):
 
 
 class StudyBase:
-    """Defaults for the optional hooks (no prerequisites, no baselines)."""
+    """Defaults: no prerequisites, no baselines, and ``fit`` as one model through the generic loop
+    (:func:`icprl.pretrain.fit.train`) on the study's ``problem(cfg, algo, dataset, device)``."""
+
+    def problem(self, cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
+        raise NotImplementedError(f"{type(self).__name__} defines neither problem() nor fit()")
+
+    def fit(
+        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
+        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
+        return loop.train(lambda: self.problem(cfg, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts | None:
         return None
 
     def baselines(self, cfg: ExperimentConfig, dataset: str) -> tuple[Baseline, ...]:
         return ()
+
+
+class TPRLStudyBase(StudyBase):
+    """A T-PRL study: ICRG's three stages or DP²T (:func:`icprl.pretrain.icrg.fit`) on its ``domain``."""
+
+    def domain_of(self, cfg: ExperimentConfig, dataset: Path) -> icrg.Domain:
+        raise NotImplementedError
+
+    def fit(
+        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
+        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
+        return icrg.fit(self.domain_of(cfg, dataset), cfg, algo, seed, dataset, device, report, rank, wrap)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -21,8 +21,7 @@ from icprl.datasets import build, loader
 from icprl.deploy.darkroom import deploy_offline, reference_returns
 from icprl.models.policy import DiscretePolicy, PolicySpec
 from icprl.pretrain import checkpoint, losses
-from icprl.pretrain import fit as loop
-from icprl.pretrain.fit import Problem, Report
+from icprl.pretrain.fit import Problem
 from icprl.report import builders
 from icprl.report.records import Evaluation, StudyReport
 from icprl.report.stats import mean_ci95
@@ -101,11 +100,7 @@ class DarkRoomIPRL(StudyBase):
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in cfg.algos for s in cfg.seeds}
         return Trials(cfg.train, names)
 
-    def fit(
-        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
-        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
-    ) -> dict[str, Any]:  # fmt: skip
-        return loop.train(lambda: problem(cfg, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
+    problem = staticmethod(problem)
 
     def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
         """Deploy one checkpoint on every held-out context of its table; true returns per context."""

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -33,13 +33,12 @@ from icprl.models.tprl import GridCodec
 from icprl.objectives import icrg as icrg_loss
 from icprl.objectives.dpt import dpt_loss
 from icprl.pretrain import checkpoint, icrg
-from icprl.pretrain.fit import Report
 from icprl.report import bayes_bound, builders, plots
 from icprl.report.records import Evaluation, StudyReport
 from icprl.report.stats import mean_ci95
 from icprl.report.summaries import reward_summaries
 from icprl.store import io
-from icprl.studies.base import Context, DataPlan, Say, StudyBase, Trials
+from icprl.studies.base import Context, DataPlan, Say, TPRLStudyBase, Trials
 from icprl.tasks import darkroom as dr
 
 
@@ -75,7 +74,7 @@ def bayes_reference(dataset: str, cfg: ExperimentConfig) -> tuple[float, int]:
     return bayes_bound.bayes_pref_accuracy(post, r1, r2, n(b.reward_1.sum(1)), n(b.reward_2.sum(1)), m.task_id)
 
 
-class DarkRoomTPRL(StudyBase):
+class DarkRoomTPRL(TPRLStudyBase):
     name, title, env, setting = "darkroom_tprl", "DarkRoom T-PRL", "darkroom", "tprl"
     algo_field, train_field = "tprl.algos", "tprl.train"
 
@@ -102,11 +101,8 @@ class DarkRoomTPRL(StudyBase):
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in t.algos for s in cfg.seeds}
         return Trials(t.train, names)
 
-    def fit(
-        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
-        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
-    ) -> dict[str, Any]:  # fmt: skip
-        return icrg.fit(domain(cfg), cfg, algo, seed, dataset, device, report, rank, wrap)
+    def domain_of(self, cfg: ExperimentConfig, dataset: Path) -> icrg.Domain:
+        return domain(cfg)
 
     def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
         ckpt = checkpoint.read(ckpt_dir, self.name)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +22,7 @@ from icprl.datasets.loader import to_device
 from icprl.deploy.bandit import behavior_regret, dts_regret, policy_regret
 from icprl.models.bandit import BanditPolicy
 from icprl.pretrain import checkpoint, losses
-from icprl.pretrain import fit as loop
-from icprl.pretrain.fit import Problem, Report
+from icprl.pretrain.fit import Problem
 from icprl.report import plots, tables
 from icprl.report.records import Evaluation, RunRecord, StudyReport
 from icprl.report.summaries import regret_curves, regret_rows
@@ -89,11 +88,7 @@ class DuelingBandit(StudyBase):
         tag = config_hash(bc, list(cfg.seeds))
         return Trials(bc.train, {(a, s): f"{self.env}-{a}-s{s}-{tag}" for a in bc.algos for s in cfg.seeds})
 
-    def fit(
-        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
-        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
-    ) -> dict[str, Any]:  # fmt: skip
-        return loop.train(lambda: problem(cfg, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
+    problem = staticmethod(problem)
 
     def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
         """Weak-regret curves ``(B, H)`` of one pretrained policy on each held-out context kind, stacked

@@ -6,9 +6,9 @@ scratch on each held-out task (the baseline)."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import torch
 from torch import nn
@@ -20,8 +20,7 @@ from icprl.datasets.loader import to_device
 from icprl.deploy.metaworld import deploy_offline
 from icprl.models.gaussian import GaussianPolicy
 from icprl.pretrain import checkpoint, losses
-from icprl.pretrain import fit as loop
-from icprl.pretrain.fit import Problem, Report
+from icprl.pretrain.fit import Problem
 from icprl.report import builders
 from icprl.report.records import Evaluation, StudyReport
 from icprl.report.summaries import metaworld_rows
@@ -100,11 +99,7 @@ class MetaWorldIPRL(StudyBase):
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in m.algos for s in cfg.seeds}
         return Trials(m.train, names)
 
-    def fit(
-        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
-        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
-    ) -> dict[str, Any]:  # fmt: skip
-        return loop.train(lambda: problem(cfg, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
+    problem = staticmethod(problem)
 
     def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
         ckpt = checkpoint.read(ckpt_dir, self.name)

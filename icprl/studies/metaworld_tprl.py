@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -32,12 +32,11 @@ from icprl.models.tprl import BoxCodec
 from icprl.objectives import icrg as icrg_loss
 from icprl.objectives.dpt import dpt_gaussian_loss
 from icprl.pretrain import checkpoint, icrg
-from icprl.pretrain.fit import Report
 from icprl.report import builders, plots
 from icprl.report.records import Evaluation, StudyReport
 from icprl.report.summaries import metaworld_rows, reward_summaries
 from icprl.store import io
-from icprl.studies.base import Context, DataPlan, Experts, Say, StudyBase, Trials
+from icprl.studies.base import Context, DataPlan, Experts, Say, TPRLStudyBase, Trials
 from icprl.tasks import metaworld_reach as mw
 
 
@@ -71,7 +70,7 @@ def domain(cfg: ExperimentConfig, obs_dim: int, act_dim: int) -> icrg.Domain:
     return icrg.Domain(STUDY.name, m.horizon, t, mtdata.load, codec, dit_policy, dit_loss, dp2t_loss, spec)
 
 
-class MetaWorldTPRL(StudyBase):
+class MetaWorldTPRL(TPRLStudyBase):
     name, title, env, setting = "metaworld_tprl", "Meta-World reach T-PRL", "metaworld_reach", "tprl"
     algo_field, train_field = "metaworld_tprl.algos", "metaworld_tprl.train"
 
@@ -105,13 +104,9 @@ class MetaWorldTPRL(StudyBase):
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in t.algos for s in cfg.seeds}
         return Trials(t.train, names)
 
-    def fit(
-        self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
-        rank: int = 0, wrap: Callable[[nn.Module], nn.Module] | None = None,
-    ) -> dict[str, Any]:  # fmt: skip
+    def domain_of(self, cfg: ExperimentConfig, dataset: Path) -> icrg.Domain:
         manifest = io.read_manifest(dataset)
-        dom = domain(cfg, manifest["obs_dim"], manifest["act_dim"])
-        return icrg.fit(dom, cfg, algo, seed, dataset, device, report, rank, wrap)
+        return domain(cfg, manifest["obs_dim"], manifest["act_dim"])
 
     def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
         """One MuJoCo episode per held-out pair (mean actions). DP²T conditions on the pair; ICRG labels
