@@ -241,7 +241,9 @@ def test_mlflow_server_holds_parent_child_runs_and_artifacts(submitted):
     with urllib.request.urlopen(
         f"{uri}/get-artifact?" + urllib.parse.urlencode({"path": "results.md", "run_uuid": parent_id}), timeout=10
     ) as r:
-        assert "| darkroom | iprl | icpo | low |" in r.read().decode()
+        text = r.read().decode()  # the paper-shaped table: methods x quality
+        assert text.startswith("DarkRoom I-PRL (darkroom_iprl") and "| method | low | medium | high |" in text
+        assert "| icpo | " in text
 
 
 def test_ablation_grid_variants_share_one_dataset_and_get_figure_9(submitted):

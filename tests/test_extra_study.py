@@ -20,7 +20,7 @@ from mlflow.tracking import MlflowClient
 from torch import nn
 
 from icprl import estimate, studies
-from icprl.config import ExperimentConfig, MetaWorldConfig, SACConfig, TrackingConfig, preset
+from icprl.config import ExperimentConfig, MetaWorldConfig, SACConfig, TrackingConfig, TrainConfig, preset
 from icprl.pretrain import checkpoint
 from icprl.pretrain import fit as loop
 from icprl.pretrain.fit import Problem, Report
@@ -46,16 +46,34 @@ class Means(NamedTuple):
         return self.x.shape[0]
 
 
+SCHEMA = pa.schema(
+    [
+        ("split", pa.string()),
+        ("task_id", pa.int64()),
+        ("context_idx", pa.int64()),
+        ("mean", pa.float64()),
+        ("x", pa.list_(pa.float64())),
+    ]
+)
+
+
 def make_table(shard: tuple[str, int, int]) -> pa.Table:
     split, first, n = shard
     rng = np.random.default_rng([first, n])
     mean = rng.normal(size=n)
     x = mean[:, None] + 0.3 * rng.normal(size=(n, H))
-    return pa.table({"split": [split] * n, "task_id": np.arange(first, first + n), "mean": mean, "x": list(x)})
+    columns = {
+        "split": [split] * n,
+        "task_id": np.arange(first, first + n),
+        "context_idx": np.zeros(n, np.int64),
+        "mean": mean,
+        "x": list(x),
+    }
+    return pa.table(columns, schema=SCHEMA)
 
 
 def load(dataset: str, split: str) -> tuple[Means, np.ndarray]:
-    tab = io.read_table(dataset, "means", split)
+    tab = io.read_table(dataset, "means", split, expected=SCHEMA)
     x = torch.tensor(np.stack(tab.column("x").to_pylist()), dtype=torch.float32)
     return Means(x, torch.tensor(tab.column("mean").to_numpy(), dtype=torch.float32)), tab.column("task_id").to_numpy()
 
@@ -64,6 +82,11 @@ def guess_mean(dataset: str, n: int) -> np.ndarray:
     """The baseline: the first sample of each held-out context, as a guess of its task's mean."""
     batch, _ = load(dataset, "test")
     return (batch.x[:n, 0] - batch.target[:n]).abs().numpy()
+
+
+def train_config(cfg: ExperimentConfig) -> TrainConfig:
+    """The smoke preset's workers, with enough steps for a linear model to average its context."""
+    return dataclasses.replace(cfg.train, lr=0.05, max_steps=300, eval_every=100, patience=3)
 
 
 class ToyMeans:
@@ -90,7 +113,7 @@ class ToyMeans:
         return DataPlan("toymeans0001", {"means": shards}, make_table, manifest)
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
-        return Trials(cfg.train, {("icpo", 0): f"toy-means-icpo-s0-{plan.digest}"})
+        return Trials(train_config(cfg), {("icpo", 0): f"toy-means-icpo-s0-{plan.digest}"})
 
     def fit(
         self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
@@ -103,7 +126,7 @@ class ToyMeans:
             def loss(m: nn.Module, b: Means, _: bool) -> torch.Tensor:
                 return ((m(b.x)[:, 0] - b.target) ** 2).mean()
 
-            return Problem(self.name, core, {"h": H}, tr, va, loss, cfg.train)
+            return Problem(self.name, core, {"h": H}, tr, va, loss, train_config(cfg))
 
         return loop.train(make, cfg, algo, seed, device, report, rank, wrap)
 

@@ -19,6 +19,7 @@ from icprl.behavior import sac_experts
 from icprl.config import MetaWorldConfig, SACConfig
 from icprl.runtime import cluster, experts
 from icprl.runtime import data as ray_data
+from icprl.runtime import trials as records
 from icprl.store import io, storage
 from icprl.studies import darkroom_iprl
 from icprl.tasks import metaworld_reach as mw
@@ -150,7 +151,7 @@ def test_smoke_study_runs_on_the_bucket(s3, tmp_path, smoke_cfg):
     n = len(smoke_cfg.algos) * len(smoke_cfg.seeds)
     assert len(trials) == n
     for t in trials:
-        rec = trials.read_trial(uri, t)
+        rec = records.read_trial(uri, t)
         assert rec["checkpoint"].startswith(f"{uri}/ray_results/{t}/checkpoint_")
-    assert trials.finished_checkpoint(uri, trials[0]) == trials.read_trial(uri, trials[0])["checkpoint"]
+    assert records.finished_checkpoint(uri, trials[0]) == records.read_trial(uri, trials[0])["checkpoint"]
     assert storage.subdirs(storage.join(uri, "tune"))

@@ -158,7 +158,7 @@ def plan(cfg: BanditConfig) -> BanditPlan:
     return BanditPlan(digest, cfg, phi, thetas, splits, tuple(shards))
 
 
-def load(path: Path, split: str, kind: str | None = None) -> tuple[BanditBatch, np.ndarray, np.ndarray]:
+def load(path: str | Path, split: str, kind: str | None = None) -> tuple[BanditBatch, np.ndarray, np.ndarray]:
     """Contexts of a split (and kind), the problems' thetas ``(B, d)`` and the features ``(K, d)``."""
     manifest = io.read_manifest(path)
     bc = manifest["bandit"]

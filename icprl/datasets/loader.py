@@ -65,7 +65,7 @@ _FIELDS = {
 }
 
 
-def load(path: Path, table: str, split: str) -> tuple[ContextBatch, ContextMeta]:
+def load(path: str | Path, table: str, split: str) -> tuple[ContextBatch, ContextMeta]:
     """Load every context of ``split`` from ``table`` of the dataset at ``path`` (CPU tensors)."""
     tab = io.read_table(path, table, split)
     if tab.num_rows == 0:

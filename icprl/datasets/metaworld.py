@@ -11,7 +11,7 @@ an episode of the plain checkpoint (the behavior policy the context quality name
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -223,32 +223,60 @@ class MWMeta(NamedTuple):
 
 
 @dataclass(frozen=True)
-class MWPlan:
+class ExpertPlan:
+    """A Meta-World dataset's plan: shards over tasks whose SAC experts are trained (``experts``:
+    task -> folder), the split, and the spaces' dimensions ``(obs_dim, act_dim)``."""
+
     digest: str
-    cfg: MetaWorldConfig
+    cfg: Any
     tasks: np.ndarray
     splits: dict[str, list[int]]
     experts: dict[int, str]
-    shards: tuple[MWShard, ...]
+    shards: tuple[Any, ...]
     dims: tuple[int, int]
+
+
+class MWPlan(ExpertPlan):
+    cfg: MetaWorldConfig
 
     def table(self, shard: MWShard) -> Any:
         return shard_table(shard, self.cfg, self.experts[shard.task_id], self.tasks[shard.task_id])
 
     def manifest(self, row_counts: dict[str, int], seconds: float) -> dict[str, Any]:
-        return {
-            "schema_version": schema.SCHEMA_VERSION,
-            "hash": self.digest,
-            "study": "metaworld_iprl",
-            "metaworld": to_dict(self.cfg),
-            "tasks": self.tasks.tolist(),
-            "splits": self.splits,
-            "experts": {str(k): storage.name(v) for k, v in self.experts.items()},
-            "obs_dim": self.dims[0],
-            "act_dim": self.dims[1],
-            "row_counts": row_counts,
-            "generation_seconds": round(seconds, 2),
-        }
+        configs = {"metaworld": to_dict(self.cfg)}
+        return manifest_of("metaworld_iprl", self, configs, row_counts, seconds)
+
+
+def manifest_of(
+    study: str, p: Any, configs: dict[str, Any], row_counts: dict[str, int], seconds: float
+) -> dict[str, Any]:
+    """A Meta-World dataset's manifest: its study, the configs it depends on, tasks, split, the
+    experts' hashes and the spaces' dimensions (``p``: a plan with ``digest``, ``tasks``, ``splits``,
+    ``experts`` and ``dims``)."""
+    return {
+        "schema_version": schema.SCHEMA_VERSION,
+        "hash": p.digest,
+        "study": study,
+        **configs,
+        "tasks": p.tasks.tolist(),
+        "splits": p.splits,
+        "experts": {str(k): storage.name(v) for k, v in p.experts.items()},
+        "obs_dim": p.dims[0],
+        "act_dim": p.dims[1],
+        "row_counts": row_counts,
+        "generation_seconds": round(seconds, 2),
+    }
+
+
+def pretrain_chunks(
+    splits: dict[str, list[int]], per_task: int, per_shard: int = 100
+) -> Iterator[tuple[int, str, int, int, int]]:
+    """``(split index, split, task, chunk, rows)`` of the pretraining splits' shards: each task's
+    ``per_task`` rows in chunks of at most ``per_shard``."""
+    for j, split in enumerate(("train", "val")):
+        for t in splits[split]:
+            for c, lo in enumerate(range(0, per_task, per_shard)):
+                yield j, split, t, c, min(per_shard, per_task - lo)
 
 
 def tasks_and_split(m: MetaWorldConfig) -> tuple[np.ndarray, dict[str, list[int]]]:
@@ -263,13 +291,10 @@ def plan(m: MetaWorldConfig, experts: dict[int, str]) -> MWPlan:
                 f"metaworld: fraction {f} is used but not in checkpoint_fractions {m.checkpoint_fractions}"
             )
     tasks, splits = tasks_and_split(m)
-    shards = []
-    per_shard = 100
-    for j, split in enumerate(("train", "val")):
-        for t in splits[split]:
-            for c, lo in enumerate(range(0, m.contexts_per_task, per_shard)):
-                n = min(per_shard, m.contexts_per_task - lo)
-                shards.append(MWShard(split, t, PRETRAIN, m.pair_fractions, n, (m.data_seed, j, t, c)))
+    shards = [
+        MWShard(split, t, PRETRAIN, m.pair_fractions, n, (m.data_seed, j, t, c))
+        for j, split, t, c, n in pretrain_chunks(splits, m.contexts_per_task)
+    ]
     for t in splits["test"]:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
             shards.append(MWShard("test", t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, 2, t, qi)))
@@ -279,7 +304,7 @@ def plan(m: MetaWorldConfig, experts: dict[int, str]) -> MWPlan:
     return MWPlan(digest, m, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name))
 
 
-def load(path: Path, split: str) -> tuple[MWBatch, MWMeta]:
+def load(path: str | Path, split: str) -> tuple[MWBatch, MWMeta]:
     """Contexts of one split as tensors, and their bookkeeping."""
     manifest = io.read_manifest(path)
     m = manifest["metaworld"]

@@ -22,7 +22,7 @@ import torch
 
 from icprl.behavior.sac_experts import Expert
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, MWTPRLConfig, config_hash, to_dict
-from icprl.datasets.metaworld import PRETRAIN, tasks_and_split, trajectories
+from icprl.datasets.metaworld import PRETRAIN, ExpertPlan, manifest_of, pretrain_chunks, tasks_and_split, trajectories
 from icprl.datasets.pairs import PairBatch, same_task_partners
 from icprl.store import io, schema, storage
 from icprl.tasks import metaworld_reach as mw
@@ -133,35 +133,16 @@ class Meta(NamedTuple):
     behavior_success: np.ndarray
 
 
-@dataclass(frozen=True)
-class Plan:
-    digest: str
+class Plan(ExpertPlan):
     cfg: ExperimentConfig
-    tasks: np.ndarray
-    splits: dict[str, list[int]]
-    experts: dict[int, str]
-    shards: tuple[MWTPRLShard, ...]
-    dims: tuple[int, int]
 
     def table(self, shard: MWTPRLShard) -> Any:
         m, t = self.cfg.metaworld, self.cfg.metaworld_tprl
         return shard_table(shard, m, t, self.experts[shard.task_id], self.tasks[shard.task_id])
 
     def manifest(self, row_counts: dict[str, int], seconds: float) -> dict[str, Any]:
-        return {
-            "schema_version": schema.SCHEMA_VERSION,
-            "hash": self.digest,
-            "study": "metaworld_tprl",
-            "metaworld": to_dict(self.cfg.metaworld),
-            "metaworld_tprl": to_dict(self.cfg.metaworld_tprl),
-            "tasks": self.tasks.tolist(),
-            "splits": self.splits,
-            "experts": {str(k): storage.name(v) for k, v in self.experts.items()},
-            "obs_dim": self.dims[0],
-            "act_dim": self.dims[1],
-            "row_counts": row_counts,
-            "generation_seconds": round(seconds, 2),
-        }
+        configs = {"metaworld": to_dict(self.cfg.metaworld), "metaworld_tprl": to_dict(self.cfg.metaworld_tprl)}
+        return manifest_of("metaworld_tprl", self, configs, row_counts, seconds)
 
 
 def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
@@ -174,13 +155,10 @@ def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
                 f"{m.checkpoint_fractions}"
             )
     tasks, splits = tasks_and_split(m)
-    shards = []
-    per_shard = 100
-    for j, split in enumerate(("train", "val")):
-        for task in splits[split]:
-            for c, lo in enumerate(range(0, t.pairs_per_task, per_shard)):
-                n = min(per_shard, t.pairs_per_task - lo)
-                shards.append(MWTPRLShard(split, task, PRETRAIN, t.pair_fraction, n, (m.data_seed, 11, j, task, c)))
+    shards = [
+        MWTPRLShard(split, task, PRETRAIN, t.pair_fraction, n, (m.data_seed, 11, j, task, c))
+        for j, split, task, c, n in pretrain_chunks(splits, t.pairs_per_task)
+    ]
     for task in splits["test"]:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
             shards.append(MWTPRLShard("test", task, q, f, t.eval_pairs_per_task, (m.data_seed, 12, task, qi)))
@@ -193,7 +171,7 @@ def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
     return Plan(digest, cfg, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name))
 
 
-def load(path: Path, split: str) -> tuple[PairBatch, Meta]:
+def load(path: str | Path, split: str) -> tuple[PairBatch, Meta]:
     """The pairs of one split as tensors (actions continuous), rows sorted by (task, index)."""
     manifest = io.read_manifest(path)
     m, t = manifest["metaworld"], manifest["metaworld_tprl"]

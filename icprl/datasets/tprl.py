@@ -156,7 +156,7 @@ class Meta(NamedTuple):
     context_return: np.ndarray
 
 
-def load(path: Path, split: str) -> tuple[PairBatch, Meta]:
+def load(path: str | Path, split: str) -> tuple[PairBatch, Meta]:
     manifest = io.read_manifest(path)
     expected = tprl_schema(manifest["env"]["horizon"], manifest["tprl"]["queries"])
     tab = io.read_table(path, TABLE, split, expected=expected)

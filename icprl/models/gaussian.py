@@ -25,6 +25,21 @@ def obs_statistics(obs: torch.Tensor, obs_dim: int) -> tuple[torch.Tensor, torch
     return flat.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
+def add_obs_buffers(module: nn.Module, obs_dim: int, obs_mask: torch.Tensor | None) -> None:
+    """The buffers ``obs_mean``, ``obs_std`` (identity until fitted) and ``obs_mask`` (which entries
+    the model sees) of a module over boxes: saved in its state dict, so they travel in checkpoints."""
+    module.register_buffer("obs_mean", torch.zeros(obs_dim))
+    module.register_buffer("obs_std", torch.ones(obs_dim))
+    module.register_buffer("obs_mask", torch.ones(obs_dim) if obs_mask is None else obs_mask.float())
+
+
+def fit_obs_buffers(module: nn.Module, obs: torch.Tensor, obs_dim: int) -> None:
+    """Set ``module``'s ``obs_mean`` / ``obs_std`` to the statistics of ``obs`` (:func:`obs_statistics`)."""
+    mean, std = obs_statistics(obs, obs_dim)
+    module.obs_mean.copy_(mean)  # type: ignore[operator]
+    module.obs_std.copy_(std)  # type: ignore[operator]
+
+
 class GaussianPolicy(nn.Module):
     def __init__(
         self,
@@ -45,15 +60,11 @@ class GaussianPolicy(nn.Module):
         self.obs_mean: torch.Tensor
         self.obs_std: torch.Tensor
         self.obs_mask: torch.Tensor
-        self.register_buffer("obs_mean", torch.zeros(obs_dim))
-        self.register_buffer("obs_std", torch.ones(obs_dim))
-        self.register_buffer("obs_mask", torch.ones(obs_dim) if obs_mask is None else obs_mask.float())
+        add_obs_buffers(self, obs_dim, obs_mask)
 
     def set_normalisation(self, obs: torch.Tensor) -> None:
         """Standardise with the mean and std of ``obs`` ``(..., obs_dim)`` (constant entries: std 1)."""
-        mean, std = obs_statistics(obs, self.obs_dim)
-        self.obs_mean.copy_(mean)
-        self.obs_std.copy_(std)
+        fit_obs_buffers(self, obs, self.obs_dim)
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """Standardised observations; entries outside ``obs_mask`` are zeroed (never seen)."""

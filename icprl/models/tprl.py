@@ -22,7 +22,7 @@ from torch import nn
 
 from icprl.config import ModelConfig
 from icprl.datasets.pairs import PairBatch
-from icprl.models.gaussian import obs_statistics
+from icprl.models.gaussian import add_obs_buffers, fit_obs_buffers
 from icprl.models.policy import PolicySpec
 from icprl.models.transformer import ContextQueryTransformer, full_visible
 
@@ -61,15 +61,11 @@ class BoxCodec(nn.Module):
         self.obs_mean: torch.Tensor
         self.obs_std: torch.Tensor
         self.obs_mask: torch.Tensor
-        self.register_buffer("obs_mean", torch.zeros(obs_dim))
-        self.register_buffer("obs_std", torch.ones(obs_dim))
-        self.register_buffer("obs_mask", torch.ones(obs_dim) if obs_mask is None else obs_mask.float())
+        add_obs_buffers(self, obs_dim, obs_mask)
 
     def set_normalisation(self, obs: torch.Tensor) -> BoxCodec:
         """Standardise with the mean and std of ``obs`` ``(..., obs_dim)`` (constant entries: std 1)."""
-        mean, std = obs_statistics(obs, self.state_dim)
-        self.obs_mean.copy_(mean)
-        self.obs_std.copy_(std)
+        fit_obs_buffers(self, obs, self.state_dim)
         return self
 
     def state(self, obs: torch.Tensor) -> torch.Tensor:

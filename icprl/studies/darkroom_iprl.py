@@ -105,7 +105,7 @@ class DarkRoomIPRL(StudyBase):
     def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
         """Deploy one checkpoint on every held-out context of its table; true returns per context."""
         policy, ckpt = load_policy(ckpt_dir)
-        batch, meta = loader.load(Path(dataset), CONTEXT_TABLE[ckpt["algo"]], "test")
+        batch, meta = loader.load(dataset, CONTEXT_TABLE[ckpt["algo"]], "test")
         goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[meta.task_id]
         t0 = time.perf_counter()
         e = cfg.eval

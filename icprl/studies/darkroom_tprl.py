@@ -63,7 +63,7 @@ def domain(cfg: ExperimentConfig) -> icrg.Domain:
 def bayes_reference(dataset: str, cfg: ExperimentConfig) -> tuple[float, int]:
     """``pref_accuracy`` of the Bayes-optimal in-context estimator on the held-out pairs and the
     number of pairs it scored: the ceiling for R_psi's."""
-    b, m = tdata.load(Path(dataset), "test")
+    b, m = tdata.load(dataset, "test")
     calibration = io.read_manifest(dataset)["calibration"]
     n = lambda x: x.numpy()  # noqa: E731
     post = bayes_bound.goal_posterior(
@@ -107,7 +107,7 @@ class DarkRoomTPRL(TPRLStudyBase):
     def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
         ckpt = checkpoint.read(ckpt_dir, self.name)
         models = icrg.load_models(domain(from_dict(ExperimentConfig, ckpt["config"])), ckpt)
-        b, m = tdata.load(Path(dataset), "test")
+        b, m = tdata.load(dataset, "test")
         goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[m.task_id]
         t0 = time.perf_counter()
         extra: dict[str, float] = {}

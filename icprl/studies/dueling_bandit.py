@@ -53,7 +53,7 @@ def evaluate_dts(dataset: str, alpha: float, seed: int) -> dict[str, np.ndarray]
     """DTS's weak-regret curves ``(B, H)`` on each held-out context kind."""
     out = {}
     for kind in bdata.KINDS:
-        b, thetas, phi = bdata.load(Path(dataset), "test", kind)
+        b, thetas, phi = bdata.load(dataset, "test", kind)
         out[kind] = dts_regret(b, thetas, phi, alpha, seed)
     return out
 
@@ -100,7 +100,7 @@ class DuelingBandit(StudyBase):
         t0 = time.perf_counter()
         curves, problems, kinds = [], [], []
         for kind in bdata.KINDS:
-            b, thetas, phi = bdata.load(Path(dataset), "test", kind)
+            b, thetas, phi = bdata.load(dataset, "test", kind)
             curves.append(policy_regret(policy, b, thetas, phi, seed=20_000 + seed))
             problems.append(np.arange(len(b)))
             kinds.append(np.full(len(b), kind))
@@ -123,7 +123,7 @@ class DuelingBandit(StudyBase):
             for kind, reg in res.items():
                 per_unit.setdefault((algo, kind), []).append(reg)
         for kind in bdata.KINDS:
-            b, thetas, phi = bdata.load(Path(ctx.dataset), "test", kind)
+            b, thetas, phi = bdata.load(ctx.dataset, "test", kind)
             per_unit[("behavior", kind)] = [behavior_regret(b, thetas, phi)]
         curves = regret_curves(per_unit)
         rows = regret_rows(self.name, ctx.variant, self.env, self.setting, curves)

@@ -108,7 +108,7 @@ class MetaWorldIPRL(StudyBase):
         policy = build_policy(m, spec["algo"], spec["obs_dim"], spec["act_dim"])
         policy.load_state_dict(ckpt["state_dict"])
         policy.eval()
-        batch, meta = mwdata.load(Path(dataset), "test")
+        batch, meta = mwdata.load(dataset, "test")
         t0 = time.perf_counter()
         returns, success = deploy_offline(policy, batch, meta.task, m)
         return Evaluation(returns, meta.task_id, meta.quality, time.perf_counter() - t0, len(returns), success=success)
@@ -117,7 +117,7 @@ class MetaWorldIPRL(StudyBase):
         cfg, m = ctx.cfg, ctx.cfg.metaworld
         infos = mwdata.expert_infos(ctx.experts)
         splits = ctx.plan.info.splits
-        meta = mwdata.load(Path(ctx.dataset), "test")[1]
+        meta = mwdata.load(ctx.dataset, "test")[1]
         rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits)
         c = builders.Common(
             self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,

@@ -116,7 +116,7 @@ class MetaWorldTPRL(TPRLStudyBase):
         ckpt = checkpoint.read(ckpt_dir, self.name)
         ck_cfg = from_dict(ExperimentConfig, ckpt["config"])
         models = icrg.load_models(domain(ck_cfg, ckpt["spec"]["obs_dim"], ckpt["spec"]["act_dim"]), ckpt)
-        b, meta = mtdata.load(Path(dataset), "test")
+        b, meta = mtdata.load(dataset, "test")
         m = from_dict(MetaWorldConfig, ckpt["config"]["metaworld"])
         t0 = time.perf_counter()
         extra: dict[str, float] = {}
@@ -149,7 +149,7 @@ class MetaWorldTPRL(TPRLStudyBase):
         cfg, m, t = ctx.cfg, ctx.cfg.metaworld, ctx.cfg.metaworld_tprl
         infos = mwdata.expert_infos(ctx.experts)
         splits = ctx.plan.info.splits
-        meta = mtdata.load(Path(ctx.dataset), "test")[1]
+        meta = mtdata.load(ctx.dataset, "test")[1]
         rows = metaworld_rows(m, ctx.evals, t.algos, cfg.seeds, meta, infos, splits)
         reward_metrics = reward_summaries(ctx.evals, cfg.seeds, t.algos)
         figures: tuple[Path, ...] = ()
