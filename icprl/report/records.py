@@ -46,10 +46,6 @@ class Evaluation:
             if x is not None and len(x) != n:
                 raise ValueError(f"Evaluation.{name} has {len(x)} rows, values has {n}")
 
-    def rows(self, group: str) -> np.ndarray:
-        """The boolean selector of ``group``'s rows."""
-        return self.group == group
-
     def scalars(self) -> dict[str, float]:
         """The plain numbers of the record (Tune's result table)."""
         out = {"seconds": float(self.seconds), "episodes": float(self.episodes)}

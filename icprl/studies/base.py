@@ -16,7 +16,7 @@ Studies import no Ray: every hook is plain Python that runs in one process in th
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -96,7 +96,6 @@ class Context:
     out: Path
     """A folder for the report's figures (removed once they are logged)."""
     say: Say = print
-    extra: Mapping[str, Any] = field(default_factory=dict)
 
 
 class Study(Protocol):
