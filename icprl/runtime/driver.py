@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import ray
 
@@ -54,6 +55,7 @@ class _Prepared:
     t0: float
     plan: DataPlan
     dataset: str
+    manifest: Mapping[str, Any]
     experts: Mapping[int, str]
     batch: TrialBatch
 
@@ -68,13 +70,14 @@ def _prepare(run: StudyRun) -> _Prepared:
         paths = experts.train_experts(need.metaworld, need.tasks, root, run.say)
     plan = study.data(cfg, paths, run.say)
     dataset = data.build(plan, cfg.storage)
-    run.say(f"data: {dataset} ({io.read_manifest(dataset)['row_counts']} rows)")
+    manifest = io.read_manifest(dataset)
+    run.say(f"data: {dataset} ({manifest['row_counts']} rows)")
     trials = study.trials(cfg, plan)
     device = resolve_device(trials.train.device)
     batch = TrialBatch(
         to_dict(cfg), trials.jobs, dataset, device, study, trials.train, trials.names, run.say, run.resume
     )
-    return _Prepared(t0, plan, dataset, paths, batch)
+    return _Prepared(t0, plan, dataset, manifest, paths, batch)
 
 
 def run_studies(
@@ -100,7 +103,7 @@ def run_studies(
             run.say(f"baselines: {len(done)} done")
         with tempfile.TemporaryDirectory(prefix="icprl-report-") as out:
             ctx = Context(
-                run.cfg, run.variant, p.plan, p.dataset, io.read_manifest(p.dataset), p.experts, checkpoints, evals,
+                run.cfg, run.variant, p.plan, p.dataset, p.manifest, p.experts, checkpoints, evals,
                 done, Path(out), run.say,
             )  # fmt: skip
             report = run.study.report(ctx)

@@ -29,6 +29,7 @@ from icprl.estimate import StudyCost
 from icprl.pretrain import fit as loop
 from icprl.pretrain import icrg
 from icprl.pretrain.fit import Problem, Report
+from icprl.report import builders
 from icprl.report.records import Evaluation, Job, StudyReport
 
 Say = Callable[[str], None]
@@ -129,6 +130,11 @@ class StudyBase:
     """Defaults: no prerequisites, no baselines, and ``fit`` as one model through the generic loop
     (:func:`icprl.pretrain.fit.train`) on the study's ``problem(cfg, algo, dataset, device)``."""
 
+    name: str
+    title: str
+    env: str
+    setting: str
+
     def problem(self, cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
         raise NotImplementedError(f"{type(self).__name__} defines neither problem() nor fit()")
 
@@ -140,6 +146,18 @@ class StudyBase:
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts | None:
         return None
+
+    def common(
+        self, ctx: Context, figures: tuple[Path, ...] = (), metrics: Mapping[str, float] | None = None
+    ) -> builders.Common:
+        """What the shared report builders need of this study and its run (the study run is named
+        ``<env>-<setting>-<preset>``), with the study's own figures and run metrics."""
+        cfg = ctx.cfg
+        return builders.Common(
+            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
+            f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest,
+            ctx.checkpoints, ctx.out, figures, metrics or {},
+        )  # fmt: skip
 
     def baselines(self, cfg: ExperimentConfig, dataset: str) -> tuple[Baseline, ...]:
         return ()

@@ -120,10 +120,7 @@ class DarkRoomIPRL(StudyBase):
     def report(self, ctx: Context) -> StudyReport:
         cfg = ctx.cfg
         behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
-        c = builders.Common(
-            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
-            f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest, ctx.checkpoints, ctx.out,
-        )  # fmt: skip
+        c = self.common(ctx)
         behavior_s = {q: mean_ci95(v) for q, v in behavior.items()}
         return builders.darkroom(c, ctx.evals, cfg.algos, cfg.seeds, behavior_s, mean_ci95(optimum))
 

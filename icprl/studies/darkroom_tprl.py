@@ -144,11 +144,7 @@ class DarkRoomTPRL(TPRLStudyBase):
                 )
             )
         metrics = {**{f"{k}_mean": v.mean for k, v in reward_metrics.items()}, "pref_accuracy_bayes": bound}
-        c = builders.Common(
-            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
-            f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest, ctx.checkpoints, ctx.out,
-            tuple(figures), metrics,
-        )  # fmt: skip
+        c = self.common(ctx, tuple(figures), metrics)
         c = dataclasses.replace(c, extra_rows=builders.reward_rows(c, reward_metrics))
         behavior_s = {q: mean_ci95(v) for q, v in behavior.items()}
         return builders.darkroom(c, ctx.evals, t.algos, cfg.seeds, behavior_s, mean_ci95(optimum))

@@ -119,10 +119,7 @@ class MetaWorldIPRL(StudyBase):
         splits = ctx.plan.info.splits
         meta = mwdata.load(ctx.dataset, "test")[1]
         rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits)
-        c = builders.Common(
-            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
-            f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest, ctx.checkpoints, ctx.out,
-        )  # fmt: skip
+        c = self.common(ctx)
         return builders.metaworld(c, m, ctx.evals, rows, infos, splits, m.algos)
 
 

@@ -162,11 +162,7 @@ class MetaWorldTPRL(TPRLStudyBase):
                     {s: dict(ctx.evals[("icrg", s)].metrics) for s in cfg.seeds},
                 ),
             )
-        c = builders.Common(
-            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
-            f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest, ctx.checkpoints, ctx.out,
-            figures, {f"{k}_mean": v.mean for k, v in reward_metrics.items()},
-        )  # fmt: skip
+        c = self.common(ctx, figures, {f"{k}_mean": v.mean for k, v in reward_metrics.items()})
         c = dataclasses.replace(c, extra_rows=builders.reward_rows(c, reward_metrics))
         return builders.metaworld(c, m, ctx.evals, rows, infos, splits, t.algos)
 
