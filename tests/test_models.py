@@ -70,7 +70,7 @@ def test_training_reduces_loss_and_checkpoint_embeds_config(tmp_path, smoke_cfg,
     assert ck["config"]["train"]["beta"] == smoke_cfg.train.beta
     problem = darkroom_iprl.problem(smoke_cfg, "icpo", smoke_dataset, torch.device("cpu"))
     problem.core.load_state_dict(policy.state_dict())
-    val = mean_loss(problem.core, problem.loss, problem.val_data)
+    val = mean_loss(problem.core, problem.loss, problem.val_data, torch.device("cpu"))
     assert abs(val - ck["best_val_loss"]) < 1e-5
 
 

@@ -17,7 +17,7 @@ import torch
 
 from icprl.behavior.dts import DoubleThompsonSampling
 from icprl.config import BanditConfig, config_hash, to_dict
-from icprl.store import io, schema
+from icprl.store import columns, io, schema
 from icprl.tasks import dueling_bandit as db
 
 KINDS = ("uniform", "dirichlet", "dts")
@@ -168,3 +168,11 @@ def load(path: str | Path, split: str, kind: str | None = None) -> tuple[BanditB
     col = lambda n: torch.from_numpy(np.array(schema.column_numpy(tab, n)))  # noqa: E731
     batch = BanditBatch(col("first").long(), col("second").long(), col("label").float(), col("optimal_arm").long())
     return batch, schema.column_numpy(tab, "task").astype(np.float64), np.asarray(manifest["phi"])
+
+
+def open_split(path: str | Path, split: str) -> BanditBatch:
+    """:func:`load`'s contexts of a pretraining split as on-disk columns (read a batch at a time)."""
+    bc = io.read_manifest(path)["bandit"]
+    dt = {"first": np.int64, "second": np.int64, "label": np.float32, "optimal_arm": np.int64}
+    cols = columns.open_split(path, "bandit", split, bandit_schema(bc["horizon"], bc["dim"]), dt)
+    return BanditBatch(**cols)  # type: ignore[arg-type]

@@ -65,6 +65,21 @@ class DatasetPlan:
         }
 
 
+def split_goals(env: EnvConfig, data: DataConfig) -> dict[str, int]:
+    """How many goals each split has (the split of :func:`plan`, without calibrating anything)."""
+    n_train = env.n_tasks - env.n_test_tasks
+    n_val = max(1, int(round(data.val_fraction * n_train)))
+    return {"train": n_train - n_val, "val": n_val, "test": env.n_test_tasks}
+
+
+def split_rows(env: EnvConfig, data: DataConfig, per_task: int, per_test_quality: int | None = None) -> dict[str, int]:
+    """Rows per split of a DarkRoom table with ``per_task`` rows per pretraining goal and
+    ``per_test_quality`` (default ``data.eval_contexts_per_task``) per held-out goal and quality."""
+    n = split_goals(env, data)
+    test = per_test_quality if per_test_quality is not None else data.eval_contexts_per_task
+    return {"train": n["train"] * per_task, "val": n["val"] * per_task, "test": n["test"] * len(QUALITIES) * test}
+
+
 def plan(env: EnvConfig, data: DataConfig) -> DatasetPlan:
     """Split tasks, calibrate the behavior mixtures on the *pretraining* goals, and cut shards."""
     family = registry.get(env.name)

@@ -9,7 +9,7 @@ from typing import Any, NamedTuple, TypeVar
 import numpy as np
 import torch
 
-from icprl.store import io, schema
+from icprl.store import columns, io, schema
 
 
 class ContextBatch(NamedTuple):
@@ -41,7 +41,11 @@ B = TypeVar("B", bound=tuple)
 
 
 def select_rows(batch: B, idx: torch.Tensor | slice) -> B:
-    """Rows ``idx`` of every tensor field of a NamedTuple batch (None fields stay None)."""
+    """Rows ``idx`` of every tensor field of a NamedTuple batch (None fields stay None); a dataset
+    that builds its rows on demand says how with a ``take(idx)`` method."""
+    take = getattr(batch, "take", None)
+    if take is not None:
+        return take(idx)
     fields: list[Any] = [None if t is None else t[idx] for t in batch]
     return type(batch)(*fields)
 
@@ -92,3 +96,16 @@ def load(path: str | Path, table: str, split: str) -> tuple[ContextBatch, Contex
         context_return=schema.column_numpy(tab, "context_return"),
     )
     return batch, meta
+
+
+def open_split(path: str | Path, table: str, split: str) -> ContextBatch:
+    """The contexts of ``split`` as on-disk :class:`~icprl.store.columns.Column` fields (indexed like
+    tensors, read a batch at a time): what a Train worker pretrains on, however large the table.
+    The rows and values are :func:`load`'s."""
+    dims = io.dims_of(io.read_manifest(path))
+    act = np.int64 if dims.act_dim == 0 else np.float32
+    fields: dict[str, Any] = {"obs": np.float32, "next_obs": np.float32, "query_obs": np.float32, "query_action": act}
+    for name in _FIELDS[table]:
+        fields[name] = np.float32 if name in ("reward", "label") else act
+    cols = columns.open_split(path, table, split, schema.schema(table, dims), fields)
+    return ContextBatch(**cols)  # type: ignore[arg-type]

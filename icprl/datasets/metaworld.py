@@ -23,7 +23,7 @@ import torch
 from icprl.behavior import sac_experts
 from icprl.behavior.sac_experts import Expert
 from icprl.config import QUALITIES, MetaWorldConfig, config_hash, to_dict
-from icprl.store import io, schema, storage
+from icprl.store import columns, io, schema, storage
 from icprl.tasks import metaworld_reach as mw
 from icprl.tasks.preferences import bt_probability
 
@@ -279,6 +279,14 @@ def pretrain_chunks(
                 yield j, split, t, c, min(per_shard, per_task - lo)
 
 
+def split_rows(m: MetaWorldConfig, per_task: int, per_test_quality: int) -> dict[str, int]:
+    """Rows per split of a table with ``per_task`` rows per pretraining task and ``per_test_quality``
+    per held-out task and quality."""
+    n = {k: len(v) for k, v in mw.task_split(m.n_tasks, m.n_test_tasks, m.n_val_tasks).items()}
+    test = n["test"] * len(QUALITIES) * per_test_quality
+    return {"train": n["train"] * per_task, "val": n["val"] * per_task, "test": test}
+
+
 def tasks_and_split(m: MetaWorldConfig) -> tuple[np.ndarray, dict[str, list[int]]]:
     return mw.task_vectors(m.env_name, m.n_tasks, m.split_seed), mw.task_split(m.n_tasks, m.n_test_tasks, m.n_val_tasks)
 
@@ -328,6 +336,16 @@ def load(path: str | Path, split: str) -> tuple[MWBatch, MWMeta]:
         col("behavior_success").astype(np.float64),
     )
     return batch, meta
+
+
+def open_split(path: str | Path, split: str) -> MWBatch:
+    """:func:`load`'s contexts as on-disk columns (indexed like tensors, read a batch at a time)."""
+    manifest = io.read_manifest(path)
+    m = manifest["metaworld"]
+    expected = mw_schema(m["horizon"], m["queries_per_context"], manifest["obs_dim"], manifest["act_dim"])
+    names = ("obs", "next_obs", "action_a", "action_b", "label", "action", "reward", "query_obs", "query_action")
+    cols = columns.open_split(path, TABLE, split, expected, dict.fromkeys(names, np.float32))
+    return MWBatch(*(cols[n] for n in names))  # type: ignore[arg-type]
 
 
 def expert_digests(m: MetaWorldConfig) -> tuple[str, ...]:

@@ -24,7 +24,7 @@ from icprl.behavior.sac_experts import Expert
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, MWTPRLConfig, config_hash, to_dict
 from icprl.datasets.metaworld import PRETRAIN, ExpertPlan, manifest_of, pretrain_chunks, tasks_and_split, trajectories
 from icprl.datasets.pairs import PairBatch, same_task_partners
-from icprl.store import io, schema, storage
+from icprl.store import columns, io, schema, storage
 from icprl.tasks import metaworld_reach as mw
 from icprl.tasks import preferences as labels
 
@@ -189,3 +189,21 @@ def load(path: str | Path, split: str) -> tuple[PairBatch, Meta]:
         (f64("success_1") + f64("success_2")) / 2, f64("return_3"), f64("success_3"),
     )  # fmt: skip
     return batch, meta
+
+
+def open_split(path: str | Path, split: str) -> tuple[PairBatch, Meta]:
+    """:func:`load`'s pairs as on-disk columns (read a batch at a time) and its bookkeeping in memory."""
+    manifest = io.read_manifest(path)
+    m, t = manifest["metaworld"], manifest["metaworld_tprl"]
+    expected = mw_tprl_schema(m["horizon"], t["queries_per_context"], manifest["obs_dim"], manifest["act_dim"])
+    cols = columns.open_split(path, TABLE, split, expected, dict.fromkeys(PairBatch._fields, np.float32))
+    names = ("task_id", "task", "quality", "return_1", "return_2", "success_1", "success_2", "return_3", "success_3")
+    small = columns.read_rows(path, TABLE, split, expected, names)
+    task_id = small["task_id"].astype(np.int64)
+    f64 = lambda n: small[n].astype(np.float64)  # noqa: E731
+    meta = Meta(
+        task_id, f64("task"), small["quality"].astype(str), same_task_partners(task_id),
+        (f64("return_1") + f64("return_2")) / 2, (f64("success_1") + f64("success_2")) / 2, f64("return_3"),
+        f64("success_3"),
+    )  # fmt: skip
+    return PairBatch(**cols), meta  # type: ignore[arg-type]

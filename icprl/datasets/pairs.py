@@ -54,10 +54,30 @@ class PairBatch(NamedTuple):
 
     def ordered(self) -> tuple[Traj, Traj]:
         """(preferred, non-preferred) trajectory of every pair."""
-        y = self.label.bool()
-        t1, t2 = self.traj(1), self.traj(2)
+        return self.ordered_rows(slice(None))
+
+    def ordered_rows(self, idx: Any) -> tuple[Traj, Traj]:
+        """(preferred, non-preferred) trajectory of the pairs at ``idx``, reading only their two
+        trajectories and label (the fields may be on-disk columns)."""
+        y = self.label[idx].bool()
+        t1 = Traj(self.obs_1[idx], self.action_1[idx], self.next_obs_1[idx])
+        t2 = Traj(self.obs_2[idx], self.action_2[idx], self.next_obs_2[idx])
         pick = lambda a, b: torch.where(y.view(-1, *([1] * (a.ndim - 1))), a, b)  # noqa: E731
         return Traj(*map(pick, t1, t2)), Traj(*map(pick, t2, t1))
+
+
+class PartnerRows(NamedTuple):
+    """The pairs ``rows`` of ``batch``, in that order, read only when a slice of them is asked for:
+    the conditioning pairs of a whole split without copying them."""
+
+    batch: PairBatch
+    rows: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def ordered_rows(self, idx: Any) -> tuple[Traj, Traj]:
+        return self.batch.ordered_rows(self.rows[idx])
 
 
 def same_task_partners(task_id: np.ndarray) -> np.ndarray:

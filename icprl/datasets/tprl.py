@@ -21,7 +21,7 @@ from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, ExperimentConfig, config_hash
 from icprl.datasets import build, collect
 from icprl.datasets.pairs import PairBatch, same_task_partners
-from icprl.store import io, schema
+from icprl.store import columns, io, schema
 from icprl.tasks import preferences as labels
 
 TABLE = "tprl"
@@ -171,3 +171,16 @@ def load(path: str | Path, split: str) -> tuple[PairBatch, Meta]:
     partner = same_task_partners(task_id)
     ret = (schema.column_numpy(tab, "return_1") + schema.column_numpy(tab, "return_2")) / 2
     return batch, Meta(task_id, schema.column_numpy(tab, "quality").astype(str), partner, ret.astype(np.float64))
+
+
+def open_split(path: str | Path, split: str) -> tuple[PairBatch, Meta]:
+    """:func:`load`'s pairs as on-disk columns (read a batch at a time) and its bookkeeping in memory."""
+    manifest = io.read_manifest(path)
+    expected = tprl_schema(manifest["env"]["horizon"], manifest["tprl"]["queries"])
+    dt = {n: np.int64 if n.startswith(("action", "query_action")) else np.float32 for n in PairBatch._fields}
+    cols = columns.open_split(path, TABLE, split, expected, dt)
+    small = columns.read_rows(path, TABLE, split, expected, ("task_id", "quality", "return_1", "return_2"))
+    task_id = small["task_id"].astype(np.int64)
+    ret = (small["return_1"] + small["return_2"]) / 2
+    meta = Meta(task_id, small["quality"].astype(str), same_task_partners(task_id), ret.astype(np.float64))
+    return PairBatch(**cols), meta  # type: ignore[arg-type]

@@ -18,11 +18,28 @@ from icprl.config import ModelConfig
 from icprl.models.transformer import ContextQueryTransformer
 
 
-def obs_statistics(obs: torch.Tensor, obs_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-entry mean and std of ``obs`` ``(..., obs_dim)``; constant entries get std 1."""
-    flat = obs.reshape(-1, obs_dim).float()
-    std = flat.std(0)
-    return flat.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
+def obs_statistics(obs: Any, obs_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-entry mean and (unbiased) std of ``obs`` ``(..., obs_dim)``; constant entries get std 1.
+
+    ``obs`` is a tensor, an on-disk column (:class:`~icprl.store.columns.Column`, read in chunks) or a
+    sequence of either; the sums run in float64 chunk by chunk, so a table larger than memory works."""
+    parts = obs if isinstance(obs, list | tuple) else [obs]
+    n, s1, s2 = 0, torch.zeros(obs_dim, dtype=torch.float64), torch.zeros(obs_dim, dtype=torch.float64)
+    shift = None
+    for part in parts:
+        for chunk in part.chunks() if hasattr(part, "chunks") else [part]:
+            flat = chunk.reshape(-1, obs_dim).to(torch.float64)
+            if shift is None and len(flat):
+                shift = flat[0].clone()  # sums of deviations from a sample: no cancellation
+            if shift is not None:
+                d = flat - shift
+                n, s1, s2 = n + len(flat), s1 + d.sum(0), s2 + (d * d).sum(0)
+    if n < 2 or shift is None:
+        raise ValueError(f"observation statistics need at least 2 observations, got {n}")
+    mean = s1 / n
+    std = ((s2 - n * mean * mean) / (n - 1)).clamp(min=0).sqrt()
+    mean, std = (mean + shift).float(), std.float()
+    return mean, torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
 def add_obs_buffers(module: nn.Module, obs_dim: int, obs_mask: torch.Tensor | None) -> None:

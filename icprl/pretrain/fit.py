@@ -9,6 +9,7 @@ state is kept.
 from __future__ import annotations
 
 import copy
+import resource
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -17,7 +18,7 @@ import torch
 from torch import nn
 
 from icprl.config import TrainConfig, to_dict
-from icprl.datasets.loader import select_rows
+from icprl.datasets.loader import select_rows, to_device
 
 Report = Callable[[dict[str, float], dict[str, Any] | None], None]
 """``report(metrics, checkpoint or None)``: every validation row, then the summary with the checkpoint."""
@@ -36,6 +37,11 @@ class Problem(NamedTuple):
     val_data: Any
     loss: Loss
     tc: TrainConfig
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, in MiB (Linux reports ``ru_maxrss`` in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def fit_module(
@@ -58,17 +64,21 @@ def fit_module(
     gen = torch.Generator().manual_seed(seed * 1000 + rank)
     best_val, best_step, best_state, bad = float("inf"), 0, copy.deepcopy(core.state_dict()), 0
     history: list[dict[str, float]] = []
-    running, n_run, step = 0.0, 0, 0
+    running, n_run, step, step_time, val_time, n_val = 0.0, 0, 0, 0.0, 0.0, 0
     for step in range(1, tc.max_steps + 1):
-        idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen).to(device)
-        loss = loss_fn(policy, select_rows(train_data, idx), True)
+        ts = time.perf_counter()
+        idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen)
+        loss = loss_fn(policy, to_device(select_rows(train_data, idx), device), True)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
         opt.step()
         running, n_run = running + loss.item(), n_run + 1
+        step_time += time.perf_counter() - ts
         if step % tc.eval_every == 0 or step == tc.max_steps:
-            val = mean_loss(policy, loss_fn, val_data)
+            tv = time.perf_counter()
+            val = mean_loss(policy, loss_fn, val_data, device)
+            val_time, n_val = val_time + time.perf_counter() - tv, n_val + 1
             row = {
                 "step": float(step),
                 "train_loss": running / n_run,
@@ -87,17 +97,24 @@ def fit_module(
             if bad >= tc.patience:
                 break
     core.load_state_dict(best_state)
-    summary = {"best_val_loss": best_val, "best_step": float(best_step), "steps": float(step)}
+    summary = {
+        "best_val_loss": best_val,
+        "best_step": float(best_step),
+        "steps": float(step),
+        "step_seconds": step_time / max(step, 1),
+        "val_seconds": val_time / max(n_val, 1),
+        "peak_rss_mb": peak_rss_mb(),
+    }
     return {k: v.cpu() for k, v in best_state.items()}, summary, history
 
 
 @torch.no_grad()
-def mean_loss(policy: nn.Module, loss_fn: Loss, data: Any, chunk: int = 256) -> float:
-    """Mean loss over ``data`` in chunks (every query scored), in eval mode."""
+def mean_loss(policy: nn.Module, loss_fn: Loss, data: Any, device: torch.device, chunk: int = 256) -> float:
+    """Mean loss over ``data`` in chunks moved to ``device`` (every query scored), in eval mode."""
     policy.eval()
     total, n = 0.0, 0
     for i in range(0, len(data), chunk):
-        b = select_rows(data, slice(i, i + chunk))
+        b = to_device(select_rows(data, slice(i, i + chunk)), device)
         total += float(loss_fn(policy, b, False)) * len(b)
         n += len(b)
     policy.train()
@@ -132,6 +149,9 @@ def train(
         **summary,
         "best_step": int(summary["best_step"]),
         "steps": int(summary["steps"]),
+        "step_seconds": summary["step_seconds"],
+        "val_seconds": summary["val_seconds"],
+        "peak_rss_mb": peak_rss_mb(),
         "history": history,
         "seconds": time.perf_counter() - t0,
     }

@@ -28,7 +28,7 @@ from torch import nn
 
 from icprl.config import ExperimentConfig, to_dict
 from icprl.datasets.loader import select_rows, to_device
-from icprl.datasets.pairs import PairBatch
+from icprl.datasets.pairs import PairBatch, PartnerRows
 from icprl.models.reward_labels import label_rewards
 from icprl.models.tprl import Codec, DeployablePair, PairPolicy, RewardEstimator, ValueNet
 from icprl.objectives import icrg
@@ -82,14 +82,12 @@ class RewardData(NamedTuple):
 
 def reward_data(b: PairBatch, partner: np.ndarray | torch.Tensor, rows: torch.Tensor | None = None) -> RewardData:
     """Eq. 10 examples scoring ``rows`` of ``b`` (all rows by default), row ``rows[i]`` conditioned on
-    ``partner[i]``."""
-    pos, neg = b.ordered()
-    idx = torch.as_tensor(partner, device=b.obs_1.device)
-    tgt = slice(None) if rows is None else rows.to(b.obs_1.device)
+    ``partner[i]``; only those rows are read (``b``'s fields may be on-disk columns)."""
+    cp, cn = b.ordered_rows(torch.as_tensor(partner).cpu())
+    tp, tn = b.ordered_rows(slice(None) if rows is None else rows.cpu())
     return RewardData(
-        pos.obs[idx], pos.action[idx], pos.next_obs[idx], neg.obs[idx], neg.action[idx], neg.next_obs[idx],
-        pos.obs[tgt], pos.action[tgt], neg.obs[tgt], neg.action[tgt],
-    )  # fmt: skip
+        cp.obs, cp.action, cp.next_obs, cn.obs, cn.action, cn.next_obs, tp.obs, tp.action, tn.obs, tn.action
+    )
 
 
 class Rows(NamedTuple):
@@ -128,19 +126,48 @@ class ValueData(NamedTuple):
         return self.c_obs.shape[0]
 
 
-def value_data(b: PairBatch, partner: np.ndarray, rhat: dict[int, torch.Tensor], discount: float) -> ValueData:
-    """For each row and trajectory k in (1, 2): context = the partner row's trajectory k."""
-    idx = torch.as_tensor(partner, device=b.obs_1.device)
-    parts = []
-    for k in (1, 2):
-        t = b.traj(k)
-        parts.append(
-            ValueData(
-                t.obs[idx], t.action[idx], t.next_obs[idx], rhat[k][idx], t.obs, t.action,
-                icrg.returns_to_go(rhat[k], discount), torch.zeros_like(rhat[k]),
-            )
-        )  # fmt: skip
-    return ValueData(*(torch.cat(x) for x in zip(*parts, strict=True)))
+class ValueRows:
+    """DIT's examples of a split, ``2 n`` of them (trajectory 1 of every pair, then trajectory 2),
+    read a batch at a time: example ``k n + i`` targets trajectory k+1 of row i, its context the
+    same trajectory of the partner row. Only the (n, H) reward labels, returns-to-go and advantages
+    are held in memory; observations and actions stay in ``b`` (tensors or on-disk columns)."""
+
+    def __init__(
+        self, b: PairBatch, partner: np.ndarray, rhat: dict[int, torch.Tensor], discount: float,
+        adv: torch.Tensor | None = None,
+    ):  # fmt: skip
+        self.b, self.partner, self.rhat, self.discount = b, torch.as_tensor(partner), rhat, discount
+        self.rtg = {k: icrg.returns_to_go(rhat[k], discount) for k in (1, 2)}
+        n = len(b)
+        self.t_adv = adv if adv is not None else torch.zeros(2 * n, *rhat[1].shape[1:], dtype=rhat[1].dtype)
+
+    def __len__(self) -> int:
+        return 2 * len(self.b)
+
+    def with_advantages(self, adv: torch.Tensor) -> ValueRows:
+        return ValueRows(self.b, self.partner.numpy(), self.rhat, self.discount, adv)
+
+    def take(self, idx: torch.Tensor | slice) -> ValueData:
+        """The examples ``idx`` as tensors (the fields of :class:`ValueData`, in ``idx``'s order)."""
+        n = len(self.b)
+        idx = torch.arange(len(self))[idx] if isinstance(idx, slice) else idx.cpu()
+        parts, where = [], []
+        for k in (1, 2):
+            sel = torch.nonzero((idx // n) == (k - 1)).view(-1)
+            if not len(sel):
+                continue
+            rows = idx[sel] - (k - 1) * n
+            ctx = self.partner[rows]
+            t = self.b.traj(k)
+            parts.append(
+                ValueData(
+                    t.obs[ctx], t.action[ctx], t.next_obs[ctx], self.rhat[k][ctx], t.obs[rows], t.action[rows],
+                    self.rtg[k][rows], self.t_adv[idx[sel]],
+                )
+            )  # fmt: skip
+            where.append(sel)
+        order = torch.argsort(torch.cat(where))
+        return ValueData(*(torch.cat(x)[order] if len(parts) > 1 else x[0] for x in zip(*parts, strict=True)))
 
 
 class QV(nn.Module):
@@ -155,12 +182,13 @@ class QV(nn.Module):
 
 
 @torch.no_grad()
-def advantages(qv: QV, d: ValueData, chunk: int = 256) -> torch.Tensor:
+def advantages(qv: QV, d: ValueRows, chunk: int = 256) -> torch.Tensor:
+    """A = Q - V at every example of ``d`` (on the CPU)."""
     qv.eval()
-    out = []
+    dev, out = next(qv.parameters()).device, []
     for lo in range(0, len(d), chunk):
-        q, v = qv(select_rows(d, slice(lo, lo + chunk)))
-        out.append(q - v)
+        q, v = qv(to_device(select_rows(d, slice(lo, lo + chunk)), dev))
+        out.append((q - v).cpu())
     return torch.cat(out)
 
 
@@ -174,6 +202,9 @@ class Domain:
     t: Any
     """The study's T-PRL settings (``model``, ``train``, ``discount``, ``eta``, ``weight_clip``)."""
     load: Callable[[Path, str], tuple[PairBatch, Any]]
+    """A split's pairs as tensors (deployment)."""
+    open: Callable[[Path, str], tuple[PairBatch, Any]]
+    """A split's pairs as on-disk columns (pretraining: read a batch at a time)."""
     codec: Callable[[PairBatch | None], Codec]
     """A step codec; given the training pairs it fits its normalisation (no-op for grids)."""
     dit_policy: Callable[[PairBatch | None], nn.Module]
@@ -192,10 +223,9 @@ def train_icrg(
     """The three ICRG stages; one checkpoint with the reward estimator, Q/V and the DIT policy."""
     t0 = time.perf_counter()
     t = dom.t
-    tr_b, tr_m = dom.load(dataset, "train")
-    va_b, va_m = dom.load(dataset, "val")
+    tr_b, tr_m = dom.open(dataset, "train")
+    va_b, va_m = dom.open(dataset, "val")
     codec = dom.codec(tr_b)
-    tr_b, va_b = to_device(tr_b, device), to_device(va_b, device)
     torch.manual_seed(seed)
 
     def staged(stage: str) -> Callable:
@@ -205,25 +235,29 @@ def train_icrg(
         return rep
 
     reward = RewardEstimator(codec, dom.horizon, t.model).to(device)
-    va_reward = reward_data(va_b, va_m.partner)  # validation: fixed partners, the same every time
-    if t.resample_contexts:
-        draw = PartnerSampler(tr_m.task_id, seed * 1000 + 7 + rank)
-        tr_reward: Any = Rows(torch.arange(len(tr_b)))
+    # eq. 10's examples are read a batch of rows at a time: the training pairs with a freshly drawn
+    # partner each (``resample_contexts``) or their fixed one, the validation pairs with their fixed one
+    draw = PartnerSampler(tr_m.task_id, seed * 1000 + 7 + rank) if t.resample_contexts else None
+    tr_partner, va_partner = torch.as_tensor(tr_m.partner), torch.as_tensor(va_m.partner)
 
-        def r_loss(m: nn.Module, d: Any, training: bool) -> torch.Tensor:
-            d = reward_data(tr_b, draw(d.row), d.row) if isinstance(d, Rows) else d
-            return reward_loss(m, reward, d)
-    else:
-        tr_reward = reward_data(tr_b, tr_m.partner)
-        r_loss = lambda m, d, _: reward_loss(m, reward, d)  # noqa: E731
+    def r_loss(m: nn.Module, d: Rows, training: bool) -> torch.Tensor:
+        rows = d.row.cpu()
+        if training:
+            partner = draw(rows) if draw is not None else tr_partner[rows]
+            ex = reward_data(tr_b, partner, rows)
+        else:
+            ex = reward_data(va_b, va_partner[rows], rows)
+        return reward_loss(m, reward, to_device(ex, device))
+
     r_state, r_sum, r_hist = fit_module(
-        reward, r_loss, tr_reward, va_reward, t.train, seed, device, staged("reward"), rank
-    )
+        reward, r_loss, Rows(torch.arange(len(tr_b))), Rows(torch.arange(len(va_b))), t.train, seed, device,
+        staged("reward"), rank,
+    )  # fmt: skip
     labelled = {}
     for name, b, m in (("train", tr_b, tr_m), ("val", va_b, va_m)):
-        ctx = select_rows(b, torch.as_tensor(m.partner))
+        ctx = PartnerRows(b, torch.as_tensor(m.partner))
         rhat = dict(zip((1, 2), label_rewards(reward, ctx, (b.traj(1), b.traj(2)), t.reward_gauge), strict=True))
-        labelled[name] = value_data(b, m.partner, rhat, t.discount)
+        labelled[name] = ValueRows(b, m.partner, rhat, t.discount)
     qv = QV(copy.deepcopy(codec), dom.horizon, t.model).to(device)
 
     def qv_loss(model: nn.Module, d: ValueData, _: bool) -> torch.Tensor:
@@ -233,8 +267,7 @@ def train_icrg(
         qv, qv_loss, labelled["train"], labelled["val"], t.train, seed + 1, device, staged("values"), rank
     )
     for name in labelled:
-        d = labelled[name]
-        labelled[name] = ValueData(*d[:-1], advantages(qv, d))  # (NamedTuple._replace trips on our __len__)
+        labelled[name] = labelled[name].with_advantages(advantages(qv, labelled[name]))
     policy = dom.dit_policy(tr_b).to(device)
 
     def pol_loss(m: nn.Module, d: ValueData, _: bool) -> torch.Tensor:
@@ -255,6 +288,10 @@ def train_icrg(
         "advantage_train": {"mean": float(adv.mean()), "std": float(adv.std()), "max": float(adv.max())},
         "best_val_loss": p_sum["best_val_loss"],
         "best_step": int(p_sum["best_step"]),
+        "step_seconds": sum(s["step_seconds"] * s["steps"] for s in (r_sum, v_sum, p_sum))
+        / max(1.0, r_sum["steps"] + v_sum["steps"] + p_sum["steps"]),
+        "val_seconds": r_sum["val_seconds"] + v_sum["val_seconds"] + p_sum["val_seconds"],
+        "peak_rss_mb": loop.peak_rss_mb(),
         "steps": int(r_sum["steps"] + v_sum["steps"] + p_sum["steps"]),
         "history": [{**h, "stage_index": float(i)} for i, hs in enumerate((r_hist, v_hist, p_hist)) for h in hs],
         "seconds": time.perf_counter() - t0,
@@ -264,13 +301,12 @@ def train_icrg(
 def dp2t_problem(dom: Domain, algo: str, dataset: Path, device: torch.device) -> Problem:
     if algo != "dp2t":
         raise ValueError(f"T-PRL trains dp2t or icrg, not {algo!r}")
-    data = {s: dom.load(dataset, s)[0] for s in ("train", "val")}
+    data = {s: dom.open(dataset, s)[0] for s in ("train", "val")}
     core = DeployablePair(PairPolicy(dom.codec(data["train"]), dom.horizon, dom.t.model)).to(device)
 
     def loss(policy: nn.Module, c: PairBatch, _: bool) -> torch.Tensor:
         return dom.dp2t_loss(policy(core.context_tokens(c), c.query_obs), c.query_action)
 
-    data = {s: to_device(b, device) for s, b in data.items()}
     return Problem(dom.study, core, {"algo": "dp2t", **dom.spec}, data["train"], data["val"], loss, dom.t.train)
 
 
@@ -296,6 +332,6 @@ def fit(
     if algo == "icrg":
         torch.manual_seed(seed)
         ckpt = train_icrg(dom, cfg, seed, dataset, device, report, rank)
-        report({k: ckpt[k] for k in ("best_val_loss", "best_step", "steps")}, ckpt)
+        report({k: ckpt[k] for k in ("best_val_loss", "best_step", "steps", "step_seconds", "peak_rss_mb")}, ckpt)
         return ckpt
     return loop.train(lambda: dp2t_problem(dom, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)

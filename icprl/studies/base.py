@@ -112,6 +112,13 @@ class Study(Protocol):
     """Dotted config path of its algorithm list (the search-space files' ``algo`` axis)."""
     train_field: str
     """Dotted config path of its ``TrainConfig`` (``--device`` sets its ``device``)."""
+    sections: tuple[str, ...]
+    """The config sections it reads (``--show-config --studies`` lists these and the top-level fields)."""
+
+    def rows(self, cfg: ExperimentConfig) -> Mapping[str, Mapping[str, int]]:
+        """The rows its dataset has at ``cfg``, per table and split (what the paper check asserts and
+        extrapolates from)."""
+        ...
 
     def cost(self, cfg: ExperimentConfig) -> StudyCost: ...
     def prerequisites(self, cfg: ExperimentConfig) -> Experts | None: ...

@@ -50,8 +50,7 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
     def loss(policy: nn.Module, b: loader.ContextBatch, training: bool) -> torch.Tensor:
         return losses.darkroom(policy, core, b, algo, cfg.train, cfg.train.icpo_queries if training else 0)
 
-    train_data = loader.load(dataset, table, "train")[0].to(device)
-    val_data = loader.load(dataset, table, "val")[0].to(device)
+    train_data, val_data = loader.open_split(dataset, table, "train"), loader.open_split(dataset, table, "val")
     return Problem(STUDY.name, core, dataclasses.asdict(spec), train_data, val_data, loss, cfg.train)
 
 
@@ -65,6 +64,10 @@ def load_policy(ckpt_dir: str | Path) -> tuple[DiscretePolicy, dict[str, Any]]:
 class DarkRoomIPRL(StudyBase):
     name, title, env, setting = "darkroom_iprl", "DarkRoom I-PRL", "darkroom", "iprl"
     algo_field, train_field = "algos", "train"
+    sections = ("env", "data", "model", "train", "eval", "algos")
+
+    def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
+        return dict.fromkeys(schema.TABLES, build.split_rows(cfg.env, cfg.data, cfg.data.contexts_per_task))
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         h, d = cfg.env.horizon, cfg.data

@@ -22,6 +22,7 @@ from torch import nn
 
 from icprl import estimate
 from icprl.config import QUALITIES, ExperimentConfig, config_hash, from_dict
+from icprl.datasets import build
 from icprl.datasets import tprl as tdata
 from icprl.datasets.loader import ContextBatch
 from icprl.deploy.darkroom import deploy_offline, reference_returns
@@ -57,7 +58,9 @@ def domain(cfg: ExperimentConfig) -> icrg.Domain:
         return icrg_loss.weighted_nll(logits, d.t_action, w)
 
     codec = lambda _: GridCodec(size, dr.N_ACTIONS)  # noqa: E731
-    return icrg.Domain(STUDY.name, horizon, t, tdata.load, codec, policy, loss, dpt_loss, {"size": size})
+    return icrg.Domain(
+        STUDY.name, horizon, t, tdata.load, tdata.open_split, codec, policy, loss, dpt_loss, {"size": size}
+    )
 
 
 def bayes_reference(dataset: str, cfg: ExperimentConfig) -> tuple[float, int]:
@@ -77,6 +80,11 @@ def bayes_reference(dataset: str, cfg: ExperimentConfig) -> tuple[float, int]:
 class DarkRoomTPRL(TPRLStudyBase):
     name, title, env, setting = "darkroom_tprl", "DarkRoom T-PRL", "darkroom", "tprl"
     algo_field, train_field = "tprl.algos", "tprl.train"
+    sections = ("env", "data", "eval", "tprl")
+
+    def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
+        t = cfg.tprl
+        return {tdata.TABLE: build.split_rows(cfg.env, cfg.data, t.pairs_per_task, t.eval_pairs_per_task)}
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         t = cfg.tprl

@@ -18,7 +18,6 @@ from torch import nn
 from icprl import estimate
 from icprl.config import ExperimentConfig, ModelConfig, config_hash, from_dict
 from icprl.datasets import bandit as bdata
-from icprl.datasets.loader import to_device
 from icprl.deploy.bandit import behavior_regret, dts_regret, policy_regret
 from icprl.models.bandit import BanditPolicy
 from icprl.pretrain import checkpoint, losses
@@ -44,8 +43,7 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
         return losses.bandit(policy, core, b, algo, bc.train, bc.dpt_queries, n_queries)
 
     spec = {"n_arms": bc.n_arms, "horizon": bc.horizon}
-    train_data = to_device(bdata.load(dataset, "train")[0], device)
-    val_data = to_device(bdata.load(dataset, "val")[0], device)
+    train_data, val_data = bdata.open_split(dataset, "train"), bdata.open_split(dataset, "val")
     return Problem(STUDY.name, core, spec, train_data, val_data, loss, bc.train)
 
 
@@ -61,6 +59,11 @@ def evaluate_dts(dataset: str, alpha: float, seed: int) -> dict[str, np.ndarray]
 class DuelingBandit(StudyBase):
     name, title, env, setting = "dueling_bandit", "dueling bandits", "dueling_bandit", "iprl"
     algo_field, train_field = "bandit.algos", "bandit.train"
+    sections = ("bandit",)
+
+    def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
+        bc = cfg.bandit
+        return {"bandit": {"train": bc.n_train, "val": bc.n_val, "test": bc.n_test * len(bdata.KINDS)}}
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         bc = cfg.bandit

@@ -16,7 +16,6 @@ from torch import nn
 from icprl import estimate
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict
 from icprl.datasets import metaworld as mwdata
-from icprl.datasets.loader import to_device
 from icprl.deploy.metaworld import deploy_offline
 from icprl.models.gaussian import GaussianPolicy
 from icprl.pretrain import checkpoint, losses
@@ -42,7 +41,7 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
     m = cfg.metaworld
     manifest = io.read_manifest(dataset)
     core = build_policy(m, algo, manifest["obs_dim"], manifest["act_dim"])
-    train_data = mwdata.load(dataset, "train")[0]
+    train_data = mwdata.open_split(dataset, "train")
     core.set_normalisation(train_data.obs)
     core = core.to(device)
 
@@ -51,13 +50,18 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
         return losses.gaussian(policy, core, b, algo, m.train, m.gamma, n_queries)
 
     spec = {"algo": algo, "obs_dim": manifest["obs_dim"], "act_dim": manifest["act_dim"]}
-    val_data = to_device(mwdata.load(dataset, "val")[0], device)
-    return Problem(STUDY.name, core, spec, to_device(train_data, device), val_data, loss, m.train)
+    val_data = mwdata.open_split(dataset, "val")
+    return Problem(STUDY.name, core, spec, train_data, val_data, loss, m.train)
 
 
 class MetaWorldIPRL(StudyBase):
     name, title, env, setting = "metaworld_iprl", "Meta-World reach I-PRL", "metaworld_reach", "iprl"
     algo_field, train_field = "metaworld.algos", "metaworld.train"
+    sections = ("metaworld",)
+
+    def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
+        m = cfg.metaworld
+        return {mwdata.TABLE: mwdata.split_rows(m, m.contexts_per_task, m.eval_contexts_per_task)}
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         m = cfg.metaworld

@@ -50,12 +50,12 @@ def domain(cfg: ExperimentConfig, obs_dim: int, act_dim: int) -> icrg.Domain:
 
     def codec(b: PairBatch | None) -> BoxCodec:
         c = BoxCodec(obs_dim, act_dim, mask)
-        return c if b is None else c.set_normalisation(torch.cat([b.obs_1, b.obs_2]))
+        return c if b is None else c.set_normalisation([b.obs_1, b.obs_2])
 
     def dit_policy(b: PairBatch | None) -> nn.Module:
         p = GaussianPolicy("dpt", obs_dim, act_dim, m.horizon, t.model, t.reward_scale, mask)
         if b is not None:
-            p.set_normalisation(torch.cat([b.obs_1, b.obs_2]).cpu())
+            p.set_normalisation([b.obs_1, b.obs_2])
         return p
 
     def dit_loss(policy: nn.Module, core: nn.Module, d: icrg.ValueData, w: torch.Tensor) -> torch.Tensor:
@@ -67,12 +67,19 @@ def domain(cfg: ExperimentConfig, obs_dim: int, act_dim: int) -> icrg.Domain:
         return dpt_gaussian_loss(mean, action, t.gamma)
 
     spec = {"obs_dim": obs_dim, "act_dim": act_dim}
-    return icrg.Domain(STUDY.name, m.horizon, t, mtdata.load, codec, dit_policy, dit_loss, dp2t_loss, spec)
+    return icrg.Domain(
+        STUDY.name, m.horizon, t, mtdata.load, mtdata.open_split, codec, dit_policy, dit_loss, dp2t_loss, spec
+    )
 
 
 class MetaWorldTPRL(TPRLStudyBase):
     name, title, env, setting = "metaworld_tprl", "Meta-World reach T-PRL", "metaworld_reach", "tprl"
     algo_field, train_field = "metaworld_tprl.algos", "metaworld_tprl.train"
+    sections = ("metaworld", "metaworld_tprl")
+
+    def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
+        m, t = cfg.metaworld, cfg.metaworld_tprl
+        return {mtdata.TABLE: mwdata.split_rows(m, t.pairs_per_task, t.eval_pairs_per_task)}
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         """The I-PRL study's experts (trained once per sweep), rollouts of pairs, DP²T and ICRG."""
