@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
         return cli.fail(str(e))
     name = f"sweep-{plan.cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     logs = cli.log_dir(plan.cfg, name)
+    if plan.args.show_config:
+        print(cli.show_config(plan))
+        return 0
     if plan.args.dry_run:
         print(cli.describe_plan(plan, cli.local_cpus(plan), logs))
         return 0
@@ -60,6 +63,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     rows: list[ResultRow] = []
     reports: list[StudyReport] = []
     run_ids: dict[tuple[str, str], str] = {}
+    checked: list = []
     status, code = "FAILED", 1
     with runtime_log.capture(logs / "ray.log", args.verbose):
         cluster.init_ray(args.address, args.num_cpus)
@@ -115,6 +119,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
             view = progress.TrialView(console, labels, stages, est["trials"])
             results = driver.run_studies(runs, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)))
             for v, result in zip(plan.variants, results, strict=True):
+                checked.append((v, result))
                 rows += result.report.rows
                 reports.append(result.report)
                 run_ids[(v.study, v.label)] = result.run_id
@@ -137,11 +142,28 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         )
         tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
         console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
+    if plan.full is not None and checked:
+        code = max(code, _paper_check(plan, checked, logs, console, cpus))
     console.text(
         f"Sweep {status.lower()} in {estimate.duration(time.perf_counter() - t0)}. See the runs: {_mlflow_ui(cfg)}  "
         f"(sweep run {sweep_id})"
     )
     return code
+
+
+def _paper_check(plan: cli.Plan, checked: list, logs: Path, console, cpus: int) -> int:
+    """``--check``: each study's sizes, times and memory, what they extrapolate to, and its assertions."""
+    from icprl.app import scale
+    from icprl.pretrain.fit import peak_rss_mb
+
+    figs = []
+    for v, result in checked:
+        f = scale.measure(v.study, v.cfg, plan.full, result)
+        f.projection = scale.project(f, plan.full, cpus)
+        figs.append(f)
+    md, js = scale.write(figs, peak_rss_mb(), cpus, logs)
+    console.text(f"\n{md.read_text()}\nPaper check figures: {md}, {js}")
+    return 1 if any(f.problems for f in figs) else 0
 
 
 def _mlflow_ui(cfg) -> str:

@@ -20,3 +20,18 @@ def test_benchmark_tiny(tmp_path):
     assert res["pretrain"][0]["size"] == "laptop" and res["pretrain"][0]["ours_step_ms"] > 0
     assert res["deploy"]["episodes"] > 0 and res["sac"]["one_actor_steps_per_s"] > 0
     assert "env" in bench.format_report(res)
+
+
+@pytest.mark.slow
+def test_device_check_runs_on_cpu_at_a_tiny_size(tmp_path):
+    """The device check's own code path (a GPU run uses the same function with ``cuda``)."""
+    res = bench.main(["--tiny", "--device-check", "cpu", "--out", str(tmp_path / "d.json")])["device_check"]
+    assert [r["precision"] for r in res] == ["fp32", "bf16"]
+    assert all(r["finite"] and r["step_ms"] > 0 and r["episodes"] == 6 for r in res)
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="no CUDA device on this machine")
+def test_paper_size_fit_and_deployment_on_cuda(tmp_path):
+    """50 steps of the paper-size DarkRoom model and a deployment on the GPU, fp32 and bf16 autocast."""
+    res = bench.main(["--device-check", "cuda", "--out", str(tmp_path / "gpu.json")])["device_check"]
+    assert all(r["device"].startswith("cuda") and r["finite"] for r in res)

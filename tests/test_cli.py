@@ -8,6 +8,7 @@ import importlib.util
 import io
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -115,6 +116,30 @@ def test_dry_run_prints_the_plan_and_starts_nothing(job, in_tmp, capsys):
     assert f"storage: {in_tmp / 'icprl_store'}" in out and f"sqlite:///{in_tmp / 'mlflow.db'}" in out
     assert "settings: train.max_steps=40" in out and "estimated time: about" in out
     assert not ray.is_initialized() and not list(in_tmp.iterdir())
+
+
+def test_show_config_lists_every_setting_in_the_form_set_takes(job, in_tmp, capsys):
+    argv = ["--preset", "smoke", "--studies", "dueling_bandit", "--set", "bandit.n_arms=7"]
+    assert job.main([*argv, "--show-config"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("# preset smoke, studies dueling_bandit")
+    entries = [line.split("  # ")[0].strip() for line in lines[1:]]
+    assert "bandit.n_arms=7" in entries and "seeds=0" in entries and not any(e.startswith("env.") for e in entries)
+    assert any(re.match(r"bandit\.dts_alpha=0\.51 +# float\. DTS exploration parameter alpha", x) for x in lines)
+    # every line is a --set that reproduces the config it was printed from
+    plan = cli.build(argv)
+    assert (
+        cli.build(["--preset", "smoke", "--studies", "dueling_bandit", *sum((["--set", e] for e in entries), [])]).cfg
+        == plan.cfg
+    )
+    assert not ray.is_initialized()
+
+
+def test_check_cuts_the_preset_and_refuses_a_space(in_tmp):
+    plan = cli.build(["--preset", "paper", "--check", "--studies", "darkroom_iprl"])
+    assert plan.cfg.preset == "paper-check" and plan.full.preset == "paper" and plan.cfg.env.n_tasks == 6
+    with pytest.raises(cli.UsageError, match="--check measures one preset"):
+        cli.build(["--check", "--space", _space(in_tmp), "--studies", "darkroom_iprl"])
 
 
 def test_estimate_grows_with_the_plan(in_tmp):

@@ -18,7 +18,7 @@ from typing import Any
 
 from icprl import estimate, studies
 from icprl.app import spaces
-from icprl.config import ExperimentConfig, TrainConfig, locations, override, preset, settings
+from icprl.config import ExperimentConfig, TrainConfig, locations, override, preset, presets, settings
 from icprl.store import storage
 
 PRESETS = ("smoke", "laptop", "paper")
@@ -70,8 +70,19 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override one config field, e.g. --set train.lr=3e-4 (repeatable; see icprl/config.py)",
     )
+    ap.add_argument(
+        "--check",
+        action="store_true",
+        help="the preset's per-task data and full-size models on a few tasks, 2 steps per fit: sizes, times and "
+        "memory measured, the full preset extrapolated (docs/scale.md)",
+    )
     ap.add_argument("--resume", action="store_true", help="reuse the trials and fits a killed run finished")
     ap.add_argument("--dry-run", action="store_true", help="print the plan and the estimated time, start nothing")
+    ap.add_argument(
+        "--show-config",
+        action="store_true",
+        help="print every setting of the preset (and --set's) for the chosen studies, in --set's form, and exit",
+    )
     ap.add_argument("--verbose", action="store_true", help="print Ray's own output too (default: to the log file)")
     return ap
 
@@ -91,6 +102,8 @@ class Plan:
     cfg: ExperimentConfig
     studies: tuple[str, ...]
     variants: tuple[Variant, ...]
+    full: ExperimentConfig | None = None
+    """With ``--check``: the preset the check was cut from (what its figures are extrapolated to)."""
 
     @property
     def n_trials(self) -> int:
@@ -132,6 +145,11 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
         cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
     if args.device:  # every study's TrainConfig
         cfg = override(cfg, {f"{s.train_field}.device": args.device for s in studies.REGISTRY.values()})
+    full = None
+    if args.check:
+        if args.space:
+            raise UsageError("--check measures one preset; it cannot be combined with --space")
+        full, cfg = cfg, presets.check(cfg)
     cfg = locations.resolve(cfg)
     try:  # a URI whose scheme pyarrow cannot open is refused before any Ray or MLflow work
         storage.filesystem(storage.root(cfg.storage))
@@ -163,7 +181,7 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
         problem = check(v.cfg, v.study)
         if problem:
             raise UsageError(problem)
-    return Plan(args, cfg, chosen, tuple(variants))
+    return Plan(args, cfg, chosen, tuple(variants), full)
 
 
 def _check_tracking(uri: str, given: str | None) -> None:
@@ -242,6 +260,21 @@ def describe_plan(plan: Plan, cpus: int, logs: Path) -> str:
         f"  estimated time: {describe_estimate(estimate_seconds(plan, cpus), cpus)}",
     ]
     return "\n".join(lines)
+
+
+TOP_LEVEL = ("preset", "seeds", "storage", "tracking")
+
+
+def show_config(plan: Plan) -> str:
+    """``--show-config``: every setting the chosen studies read, ``key=value`` as ``--set`` takes it,
+    with its type and doc."""
+    sections = set(TOP_LEVEL)
+    for name in plan.studies:
+        sections.update(studies.get(name).sections)
+    rows = settings.describe(plan.cfg, tuple(sections))
+    width = max(len(r[0]) for r in rows)
+    head = f"# preset {plan.cfg.preset}, studies {', '.join(plan.studies)}; change any with --set key=value"
+    return "\n".join([head] + [f"{k:<{width}}  # {t}. {d}".rstrip(". ").rstrip() for k, t, d in rows])
 
 
 def log_dir(cfg: ExperimentConfig, sweep_name: str) -> Path:

@@ -1,6 +1,9 @@
-"""The three presets: ``smoke`` (every stage, tiny), ``laptop`` (2 CPU cores), ``paper`` (appendix G)."""
+"""The three presets: ``smoke`` (every stage, tiny), ``laptop`` (2 CPU cores), ``paper`` (appendix G),
+and :func:`check`, which cuts any of them down to a few tasks and steps at full per-task size."""
 
 from __future__ import annotations
+
+import dataclasses
 
 from icprl.config.schema import (
     BanditConfig,
@@ -135,3 +138,49 @@ def preset(name: str) -> ExperimentConfig:
             seeds=(0, 1, 2, 3, 4),
         )
     raise ValueError(f"unknown preset {name!r}; choose smoke, laptop or paper")
+
+
+CHECK_PAIR_FRACTION = 0.1
+"""Meta-World T-PRL's pretraining pairs per task in :func:`check`, as a fraction of the preset's: its
+generation runs about 6 pairs/s on 2 cores (laptop sweep), so the paper's 5000 pairs of the two
+pretraining tasks alone would take half an hour. Its rows, bytes and time are extrapolated by 1/0.1."""
+
+
+def check(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` as a check of its own size: every study's data at ``cfg``'s size *per task* (contexts
+    or pairs per task, horizons, queries; Meta-World T-PRL at :data:`CHECK_PAIR_FRACTION` of its pairs)
+    and its models at full size, but on a few tasks (DarkRoom 4 pretraining + 1 validation + 1
+    held-out goal; 1000 + 100 bandit problems and 4 held-out ones; Meta-World 1 + 1 + 1 tasks whose
+    SAC experts train for 300 steps), each fit for 2 optimizer steps and one validation pass, and
+    deployed on one context per held-out task and quality for one episode, one seed. What it
+    measures (rows, bytes, times, memory) is what the full preset needs per task and per step."""
+    r = dataclasses.replace
+    steps = {"max_steps": 2, "eval_every": 2, "patience": 1}
+    m, t, mt = cfg.metaworld, cfg.tprl, cfg.metaworld_tprl
+    return r(
+        cfg,
+        preset=f"{cfg.preset}-check",
+        env=r(cfg.env, n_tasks=6, n_test_tasks=1),
+        data=r(cfg.data, eval_contexts_per_task=1),
+        train=r(cfg.train, **steps),
+        eval=r(cfg.eval, episodes_per_context=1),
+        bandit=r(cfg.bandit, n_train=1000, n_val=100, n_test=4, train=r(cfg.bandit.train, **steps)),
+        metaworld=r(
+            m,
+            n_tasks=3,
+            n_test_tasks=1,
+            n_val_tasks=1,
+            sac=r(m.sac, max_steps=300, eval_every=100, converge_patience=0),
+            eval_contexts_per_task=1,
+            sac_scratch_episodes=2,
+            train=r(m.train, **steps),
+        ),
+        tprl=r(t, eval_pairs_per_task=1, train=r(t.train, **steps)),
+        metaworld_tprl=r(
+            mt,
+            pairs_per_task=max(1, round(mt.pairs_per_task * CHECK_PAIR_FRACTION)),
+            eval_pairs_per_task=1,
+            train=r(mt.train, **steps),
+        ),
+        seeds=cfg.seeds[:1],
+    )

@@ -8,8 +8,10 @@ unknown key, the nearest valid ones).
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import difflib
+import inspect
 import json
 import typing
 from typing import Any
@@ -113,3 +115,55 @@ def apply(cfg: ExperimentConfig, items: list[str]) -> ExperimentConfig:
         return override(cfg, changes)
     except ValueError as e:  # a type the parser let through but the tree refuses
         raise SettingError(f"--set: {e}") from e
+
+
+def _class_docs() -> dict[str, dict[str, str]]:
+    """``{class name: {field: first line of the string literal under it}}`` from the schema's source."""
+    tree = ast.parse(inspect.getsource(schema))
+    out: dict[str, dict[str, str]] = {}
+    for node in tree.body:
+        if not isinstance(node, ast.ClassDef):
+            continue
+        docs = out.setdefault(node.name, {})
+        body = node.body
+        for a, b in zip(body, body[1:], strict=False):
+            if (
+                isinstance(a, ast.AnnAssign)
+                and isinstance(a.target, ast.Name)
+                and isinstance(b, ast.Expr)
+                and isinstance(b.value, ast.Constant)
+                and isinstance(b.value.value, str)
+            ):
+                docs[a.target.id] = " ".join(b.value.value.split())
+    return out
+
+
+def _show_value(value: Any) -> str:
+    if isinstance(value, tuple | list):
+        return ",".join(_show_value(v) for v in value)
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
+
+
+def describe(cfg: ExperimentConfig, sections: tuple[str, ...] | None = None) -> list[tuple[str, str, str]]:
+    """Every settable field of ``cfg`` as ``(key=value in --set's form, type, one-line doc)``, in the
+    tree's order; ``sections`` keeps only the top-level fields and sections named (None: all)."""
+    docs = _class_docs()
+    rows = []
+
+    def walk(node: Any, cls: type, prefix: str) -> None:
+        for name, hint in _hints(cls).items():
+            key = f"{prefix}{name}"
+            if not prefix and sections is not None and name not in sections:
+                continue
+            value = getattr(node, name)
+            if dataclasses.is_dataclass(hint):
+                walk(value, hint, f"{key}.")
+            else:
+                rows.append(
+                    (f"{key}={_show_value(value)}", describe_type(hint), docs.get(cls.__name__, {}).get(name, ""))
+                )
+
+    walk(cfg, ExperimentConfig, "")
+    return rows

@@ -38,6 +38,8 @@ class Evaluation:
     """Scalar figures of the whole fit (ICRG's reward estimator on held-out pairs)."""
     points: Mapping[str, np.ndarray] = field(default_factory=dict)
     """Samples for a figure (ICRG's true vs estimated rewards)."""
+    peak_rss_mb: float = 0.0
+    """Peak resident memory (MiB) of the process that deployed it, when the runtime measured it."""
 
     def __post_init__(self) -> None:
         n = len(self.values)

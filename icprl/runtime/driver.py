@@ -17,7 +17,7 @@ from typing import Any
 import ray
 
 from icprl.config import ExperimentConfig, to_dict
-from icprl.report.records import StudyReport
+from icprl.report.records import Evaluation, Job, StudyReport
 from icprl.runtime import data, experts
 from icprl.runtime.cluster import resolve_device
 from icprl.runtime.evaluate import call_remote
@@ -48,6 +48,11 @@ class StudyResult:
     """The study's MLflow run."""
     dataset: str
     seconds: float
+    checkpoints: Mapping[Job, str] = field(default_factory=dict)
+    evals: Mapping[Job, Evaluation] = field(default_factory=dict)
+    data_seconds: float = 0.0
+    """Prerequisites and dataset, from the study's start."""
+    experts: Mapping[int, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,7 @@ class _Prepared:
     manifest: Mapping[str, Any]
     experts: Mapping[int, str]
     batch: TrialBatch
+    seconds: float
 
 
 def _prepare(run: StudyRun) -> _Prepared:
@@ -77,7 +83,7 @@ def _prepare(run: StudyRun) -> _Prepared:
     batch = TrialBatch(
         to_dict(cfg), trials.jobs, dataset, device, study, trials.train, trials.names, run.say, run.resume
     )
-    return _Prepared(t0, plan, dataset, manifest, paths, batch)
+    return _Prepared(t0, plan, dataset, manifest, paths, batch, time.perf_counter() - t0)
 
 
 def run_studies(
@@ -109,7 +115,7 @@ def run_studies(
             report = run.study.report(ctx)
             seconds = time.perf_counter() - p.t0
             run_id = log_report(report, run.cfg, run.tags, run.tags.get("sweep_run_id"), seconds)
-        results.append(StudyResult(report, run_id, p.dataset, seconds))
+        results.append(StudyResult(report, run_id, p.dataset, seconds, checkpoints, evals, p.seconds, p.experts))
         stage(i, "done")
     return results
 

@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
 import ray
 import torch
+
+from icprl.pretrain.fit import peak_rss_mb
+from icprl.report.records import Evaluation
+
+
+def _measured(out: Any) -> Any:
+    """An :class:`Evaluation` gets the deploying process's peak memory; anything else is returned as is."""
+    return dataclasses.replace(out, peak_rss_mb=peak_rss_mb()) if isinstance(out, Evaluation) else out
 
 
 @ray.remote(num_cpus=1, scheduling_strategy="DEFAULT")
@@ -14,7 +23,7 @@ def call_remote(fn: Callable[..., Any], *args: Any) -> Any:
     """Evaluation work on one CPU (one torch thread): deployment, baselines. Launched from a Tune
     trial it must not join the trial's placement group (which books no CPU): hence ``DEFAULT``."""
     torch.set_num_threads(1)
-    return fn(*args)
+    return _measured(fn(*args))
 
 
 _eval_actor: str | None = None
@@ -34,7 +43,7 @@ class Evaluator:
 
     def run(self, fn: Callable[..., Any], *args: Any) -> Any:
         torch.set_num_threads(1)
-        return fn(*args)
+        return _measured(fn(*args))
 
 
 def evaluate(fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:

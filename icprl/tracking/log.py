@@ -85,10 +85,14 @@ def _train_runs(
         local_ck = storage.local(ck)  # an object-store checkpoint: this node's copy
         ckpt = checkpoint.read(local_ck)
         tr.history(rid, ckpt["history"])
-        tr.metrics(
-            rid,
-            {"best_val_loss": ckpt["best_val_loss"], "best_step": ckpt["best_step"], "train_seconds": ckpt["seconds"]},
-        )
+        figures = {
+            "best_val_loss": ckpt["best_val_loss"],
+            "best_step": ckpt["best_step"],
+            "train_seconds": ckpt["seconds"],
+        }
+        # a fit's mean optimizer-step time and its Train worker's peak memory (checkpoints of older icprl lack them)
+        figures |= {k: ckpt[k] for k in ("step_seconds", "peak_rss_mb") if k in ckpt}
+        tr.metrics(rid, figures)
         tr.artifact(rid, local_ck, "checkpoint")
         tr.finish(rid)
         ids[(algo, seed)] = rid
