@@ -44,6 +44,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     """The sweep: a local Ray (or the cluster), every study's data, one Tune run of all trials, MLflow."""
     # Ray, torch and MLflow load here, not at the top: --help and --dry-run answer without them
     from icprl import estimate, studies
+    from icprl.app import provenance
     from icprl.app.console import Console
     from icprl.report import tables
     from icprl.report.records import ResultRow, StudyReport
@@ -52,6 +53,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     from icprl.tracking import log as tracking
 
     args, cfg = plan.args, plan.cfg
+    prov = provenance.collect()
     console = Console(sys.stdout)
     titles = {name: s.title for name, s in studies.REGISTRY.items()}
     log = runtime_log.icprl_logger(console.warn)
@@ -87,10 +89,15 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
             "studies": ",".join(plan.studies),
             "ablation": args.ablation or "none",
             "overrides": " ".join(args.sets) or "none",
+            **prov,
         }
         sweep_id = tracking.open_sweep(
             cfg.tracking, cfg.tracking.experiment, name, tracking.sweep_key(spec), tags, args.resume
         )
+        if prov["git_dirty"] == "true":  # the uncommitted changes the results came from
+            logs.mkdir(parents=True, exist_ok=True)
+            (logs / "git.diff").write_text(provenance.diff())
+            tracking.log_file(cfg.tracking, cfg.tracking.experiment, sweep_id, logs / "git.diff", "provenance")
         where = "" if args.verbose else f"; Ray's own output: {logs / 'ray.log'} (--verbose prints it here)"
         console.line(f"MLflow sweep run {sweep_id} (experiment {cfg.tracking.experiment!r}){where}")
         labels = [v.label for v in plan.variants]
@@ -104,9 +111,10 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
                 studies.get(v.study),
                 v.cfg,
                 v.label,
-                {"variant": v.label, "ablation": args.ablation or "none", "sweep_run_id": sweep_id},
+                {"variant": v.label, "ablation": args.ablation or "none", "sweep_run_id": sweep_id, **prov},
                 say(h),
                 args.resume,
+                prov,
             )
             for v, h in zip(plan.variants, heads, strict=True)
         ]

@@ -9,11 +9,13 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import fresh_copy, job_env, short_tmp, written_files
 from mlflow.tracking import MlflowClient
 
 from icprl import studies as registry
 from icprl.config import preset
+from icprl.pretrain import checkpoint
 from icprl.report import tables as sweep
 
 FORBIDDEN = ("trial.pkl", "policy.pt", "mlflow.db", "fit_done")
@@ -205,3 +207,82 @@ def test_full_sweep_smoke(tmp_path):
     assert sum(reused) == 12 and "trial started: " not in again.stdout
     assert {f: f.stat().st_mtime_ns for f in store.glob("trials/*/trial.pkl")} == stamps
     assert "| method | low | medium | high |  (return, n = 20)" in again.stdout
+
+    # provenance on every run and checkpoint (a fresh copy is no git checkout: its commit is unknown)
+    for r in every:
+        tags = r.data.tags
+        assert tags["git_commit"] == "unknown" and tags["git_dirty"] == "unknown", (r.info.run_name, tags)
+        assert "jobs/full_sweep.py --preset smoke" in tags["command"] and tags["version.torch"] == torch.__version__
+    ckpt = checkpoint.read(next(iter(records))["checkpoint"])
+    assert ckpt["provenance"]["git_commit"] == "unknown" and ckpt["provenance"]["version.ray"]
+
+    # --from-run: refused while the code cannot be told to be the run's, then the same config as the
+    # study's own command line; with --resume every one of its trials is reused
+    study_id = studies["darkroom_iprl"].info.run_id
+
+    def job(*flags: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "jobs/full_sweep.py", *flags], cwd=repo, env=env, capture_output=True, text=True,
+            timeout=600,
+        )  # fmt: skip
+
+    refused = job("--from-run", study_id)
+    assert (
+        refused.returncode == 2
+        and "records no git commit" in refused.stderr
+        and "--allow-code-change" in refused.stderr
+    )
+    shown = job("--from-run", study_id, "--allow-code-change", "--show-config").stdout.splitlines()
+    own = job("--preset", "smoke", "--studies", "darkroom_iprl", "--show-config").stdout.splitlines()
+    assert shown == own and len(own) > 40
+    rerun = job("--from-run", study_id, "--allow-code-change", "--resume")
+    assert rerun.returncode == 0, rerun.stdout[-3000:] + rerun.stderr[-3000:]
+    assert "darkroom_iprl: 3 trial(s) finished before, not run again" in rerun.stdout
+    assert "trial started: " not in rerun.stdout
+
+    # jobs/evaluate.py: the study's three fits again, on the validation goals' high-quality contexts
+    ev = subprocess.run(
+        [sys.executable, "jobs/evaluate.py", "--run", study_id, "--split", "validation", "--quality", "high",
+         "--episodes", "2"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert ev.returncode == 0, ev.stdout[-3000:] + ev.stderr[-3000:]
+    assert "| method | low | medium | high |  (return, n = 16)" in ev.stdout and "| icpo | - | - | " in ev.stdout
+    (nested,) = [
+        r for r in client.search_runs([exp.experiment_id], "tags.reevaluation = 'true'")
+        if r.data.tags["mlflow.parentRunId"] == study_id
+    ]  # fmt: skip
+    assert nested.data.params["split"] == "validation" and nested.data.params["eval.episodes_per_context"] == "2"
+    assert "icpo.high.return" in nested.data.metrics and "medium" not in str(nested.data.metrics)
+    bad = subprocess.run(
+        [sys.executable, "jobs/evaluate.py", "--run", study_id, "--quality", "best"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "--quality 'best': unknown ['best']" in bad.stderr
+
+    # the store: what is there and which runs use it; gc keeps what the last top-level run (the rerun) uses
+    def store_cmd(*flags: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "icprl.app.store", *flags], cwd=repo, env=env, capture_output=True, text=True,
+            timeout=300,
+        )  # fmt: skip
+
+    listed = store_cmd("ls").stdout
+    dr_hash = studies["darkroom_iprl"].data.tags["dataset_hash"]
+    assert f"datasets/{dr_hash}" in listed and "darkroom-iprl-smoke" in listed and "expert-task0" in listed
+    assert "unused" not in listed.split("tune/")[0]  # every dataset, expert, checkpoint and record has its run
+    dry = store_cmd("gc", "--keep-last", "1", "--dry-run").stdout
+    assert f"datasets/{dr_hash}" not in dry and "experts/" in dry and "would be removed" in dry
+    assert all(len(list((store / k).iterdir())) for k in ("experts", "datasets"))  # a dry run removes nothing
+    store_cmd("gc", "--keep-last", "1")
+    assert [d.name for d in (store / "datasets").iterdir()] == [dr_hash]
+    assert not list((store / "experts").iterdir())
+    assert (
+        sorted(d.name for d in (store / "trials").iterdir())
+        == sorted(d.name for d in (store / "trials").iterdir() if d.name.startswith("darkroom-iprl-"))
+        and len(list((store / "trials").iterdir())) == 3
+    )
+    refused_rm = store_cmd("rm", dr_hash)
+    assert refused_rm.returncode == 2 and "pass --force" in refused_rm.stderr
+    again = job("--from-run", study_id, "--allow-code-change", "--resume")  # what gc kept is still enough
+    assert again.returncode == 0 and "trial started: " not in again.stdout

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from icprl import estimate, studies
-from icprl.app import spaces
+from icprl.app import provenance, rerun, spaces
 from icprl.config import ExperimentConfig, TrainConfig, locations, override, preset, presets, settings
 from icprl.store import storage
 
@@ -76,6 +76,17 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
         help="the preset's per-task data and full-size models on a few tasks, 2 steps per fit: sizes, times and "
         "memory measured, the full preset extrapolated (docs/scale.md)",
     )
+    ap.add_argument(
+        "--from-run",
+        default=None,
+        metavar="RUN_ID",
+        help="rerun the study of this MLflow run (a study, train or eval run) with the config it logged",
+    )
+    ap.add_argument(
+        "--allow-code-change",
+        action="store_true",
+        help="with --from-run: rerun even when this checkout's commit is not the run's (or the run's tree was dirty)",
+    )
     ap.add_argument("--resume", action="store_true", help="reuse the trials and fits a killed run finished")
     ap.add_argument("--dry-run", action="store_true", help="print the plan and the estimated time, start nothing")
     ap.add_argument(
@@ -132,7 +143,10 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
     unknown = [s for s in chosen if s not in studies.REGISTRY]
     if unknown or not chosen:
         raise UsageError(f"--studies {args.studies!r}: unknown {unknown or 'empty'}; choose from {list(studies.NAMES)}")
-    cfg = preset(args.preset)
+    if args.from_run:
+        chosen, cfg = _from_run(args)
+    else:
+        cfg = preset(args.preset)
     try:
         cfg = settings.apply(cfg, args.sets)
     except settings.SettingError as e:
@@ -182,6 +196,23 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
         if problem:
             raise UsageError(problem)
     return Plan(args, cfg, chosen, tuple(variants), full)
+
+
+def _from_run(args: argparse.Namespace) -> tuple[tuple[str, ...], ExperimentConfig]:
+    """The study and config of ``--from-run``'s run, if this checkout may rerun it."""
+    if args.space or args.check:
+        raise UsageError("--from-run reruns one study run's config; it cannot be combined with --space or --check")
+    uri = args.tracking_uri or locations.resolve(preset(args.preset)).tracking.tracking_uri
+    try:
+        src = rerun.read(args.from_run, uri)
+        problem = rerun.code_problem(src, provenance.commit(), args.allow_code_change)
+        if problem:
+            raise UsageError(problem)
+        if src.study not in studies.REGISTRY:
+            raise UsageError(f"--from-run {args.from_run!r}: its study {src.study!r} is not in this code's registry")
+        return (src.study,), rerun.config(src)
+    except rerun.RerunError as e:
+        raise UsageError(str(e)) from None
 
 
 def _check_tracking(uri: str, given: str | None) -> None:

@@ -218,8 +218,9 @@ class Domain:
 
 
 def train_icrg(
-    dom: Domain, cfg: ExperimentConfig, seed: int, dataset: Path, device: torch.device, report: Callable, rank: int = 0
-) -> dict[str, Any]:
+    dom: Domain, cfg: ExperimentConfig, seed: int, dataset: Path, device: torch.device, report: Callable, rank: int = 0,
+    wrap: Callable[[nn.Module], nn.Module] | None = None,
+) -> dict[str, Any]:  # fmt: skip
     """The three ICRG stages; one checkpoint with the reward estimator, Q/V and the DIT policy."""
     t0 = time.perf_counter()
     t = dom.t
@@ -251,7 +252,7 @@ def train_icrg(
 
     r_state, r_sum, r_hist = fit_module(
         reward, r_loss, Rows(torch.arange(len(tr_b))), Rows(torch.arange(len(va_b))), t.train, seed, device,
-        staged("reward"), rank,
+        staged("reward"), rank, wrap,
     )  # fmt: skip
     labelled = {}
     for name, b, m in (("train", tr_b, tr_m), ("val", va_b, va_m)):
@@ -264,7 +265,7 @@ def train_icrg(
         return icrg.value_loss(*model(d), d.t_return)
 
     v_state, v_sum, v_hist = fit_module(
-        qv, qv_loss, labelled["train"], labelled["val"], t.train, seed + 1, device, staged("values"), rank
+        qv, qv_loss, labelled["train"], labelled["val"], t.train, seed + 1, device, staged("values"), rank, wrap
     )
     for name in labelled:
         labelled[name] = labelled[name].with_advantages(advantages(qv, labelled[name]))
@@ -274,7 +275,7 @@ def train_icrg(
         return dom.dit_loss(m, policy, d, icrg.dit_weights(d.t_adv, t.eta, t.weight_clip))
 
     p_state, p_sum, p_hist = fit_module(
-        policy, pol_loss, labelled["train"], labelled["val"], t.train, seed + 2, device, staged("policy"), rank
+        policy, pol_loss, labelled["train"], labelled["val"], t.train, seed + 2, device, staged("policy"), rank, wrap
     )
     adv = labelled["train"].t_adv
     return {
@@ -331,7 +332,7 @@ def fit(
     """One T-PRL fit: ICRG's three models in sequence, or DP²T through the generic loop."""
     if algo == "icrg":
         torch.manual_seed(seed)
-        ckpt = train_icrg(dom, cfg, seed, dataset, device, report, rank)
+        ckpt = train_icrg(dom, cfg, seed, dataset, device, report, rank, wrap)
         report({k: ckpt[k] for k in ("best_val_loss", "best_step", "steps", "step_seconds", "peak_rss_mb")}, ckpt)
         return ckpt
     return loop.train(lambda: dp2t_problem(dom, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)

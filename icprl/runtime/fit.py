@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +43,7 @@ def _train_loop(config: dict[str, Any]) -> None:
             return
         with tempfile.TemporaryDirectory() as d:
             if rank == 0:
-                checkpoint.save(ckpt, Path(d))
+                checkpoint.save({**ckpt, "provenance": config.get("provenance", {})}, Path(d))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d) if rank == 0 else None)
 
     wrap = ray.train.torch.prepare_model if world > 1 else None
@@ -61,6 +62,7 @@ def fit_policy(
     run_name: str,
     callbacks: list[Any] | None = None,
     worker_cpus: float = 1.0,
+    provenance: Mapping[str, str] | None = None,
 ) -> str:
     """One TorchTrainer fit; returns the ref of its best (last reported) checkpoint folder.
 
@@ -72,6 +74,7 @@ def fit_policy(
         "seed": seed,
         "dataset": str(dataset),
         "device": device,
+        "provenance": dict(provenance or {}),
     }
     trainer = TorchTrainer(
         _train_loop,

@@ -74,6 +74,8 @@ class TrialBatch(NamedTuple):
     """Each job's run name (its checkpoint folder and trial record)."""
     progress: Callable[[str], None]
     resume: bool = False
+    provenance: Mapping[str, str] = {}
+    """Tags written into each fit's checkpoint."""
 
 
 Outcome = tuple[dict[Job, str], dict[Job, Evaluation]]
@@ -90,6 +92,7 @@ class _TrialSpec(NamedTuple):
     workers: int
     worker_cpus: float
     resume: bool
+    provenance: Mapping[str, str]
 
 
 def _trial(
@@ -129,6 +132,7 @@ def _trial(
             name,
             [TuneReportCallback()],
             spec.worker_cpus,
+            spec.provenance,
         )
         ckpt = fitted
         storage.write_bytes(marker, ckpt.encode())
@@ -219,7 +223,7 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
             g["evaluator"] = actor_names[k % concurrent]
         specs = [
             _TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.train.num_workers, b.train.cpus_per_worker,
-                       b.resume)
+                       b.resume, dict(b.provenance))
             for b in batches
         ]  # fmt: skip
         store = storage.root(batches[0].cfg_dict["storage"])

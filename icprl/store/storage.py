@@ -133,6 +133,14 @@ def subdirs(ref: str | Path) -> list[str]:
     return sorted(i.base_name for i in infos if i.type == pafs.FileType.Directory)
 
 
+def usage(ref: str | Path) -> tuple[int, float]:
+    """``(bytes, newest modification time as a Unix time)`` of every file under ``ref`` (0, 0 if missing)."""
+    fs, path = filesystem(ref)
+    infos = fs.get_file_info(pafs.FileSelector(path, recursive=True, allow_not_found=True))
+    sizes = [(i.size or 0, i.mtime.timestamp() if i.mtime else 0.0) for i in infos if i.type == pafs.FileType.File]
+    return sum(b for b, _ in sizes), max((t for _, t in sizes), default=0.0)
+
+
 def files(ref: str | Path, suffix: str = "") -> list[str]:
     """Refs of the files directly under ``ref`` whose names end with ``suffix``, sorted."""
     fs, path = filesystem(ref)

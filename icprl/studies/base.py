@@ -128,7 +128,13 @@ class Study(Protocol):
         self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
         rank: int, wrap: Callable[[nn.Module], nn.Module] | None,
     ) -> dict[str, Any]: ...  # fmt: skip
-    def evaluate(self, cfg: ExperimentConfig, checkpoint: str, dataset: str, seed: int) -> Evaluation: ...
+    def evaluate(
+        self, cfg: ExperimentConfig, checkpoint: str, dataset: str, seed: int, split: str = "test"
+    ) -> Evaluation:
+        """Deploy one checkpoint on every context of ``split`` (``test``: the held-out tasks; ``val``: the
+        validation tasks, for choosing settings without touching the held-out ones)."""
+        ...
+
     def baselines(self, cfg: ExperimentConfig, dataset: str) -> tuple[Baseline, ...]: ...
     def report(self, ctx: Context) -> StudyReport: ...
 

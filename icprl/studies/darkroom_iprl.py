@@ -105,10 +105,12 @@ class DarkRoomIPRL(StudyBase):
 
     problem = staticmethod(problem)
 
-    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+    def evaluate(
+        self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
+    ) -> Evaluation:
         """Deploy one checkpoint on every held-out context of its table; true returns per context."""
         policy, ckpt = load_policy(ckpt_dir)
-        batch, meta = loader.load(dataset, CONTEXT_TABLE[ckpt["algo"]], "test")
+        batch, meta = loader.load(dataset, CONTEXT_TABLE[ckpt["algo"]], split)
         goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[meta.task_id]
         t0 = time.perf_counter()
         e = cfg.eval

@@ -112,10 +112,12 @@ class DarkRoomTPRL(TPRLStudyBase):
     def domain_of(self, cfg: ExperimentConfig, dataset: Path) -> icrg.Domain:
         return domain(cfg)
 
-    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+    def evaluate(
+        self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
+    ) -> Evaluation:
         ckpt = checkpoint.read(ckpt_dir, self.name)
         models = icrg.load_models(domain(from_dict(ExperimentConfig, ckpt["config"])), ckpt)
-        b, m = tdata.load(dataset, "test")
+        b, m = tdata.load(dataset, split)
         goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[m.task_id]
         t0 = time.perf_counter()
         extra: dict[str, float] = {}

@@ -93,7 +93,9 @@ class DuelingBandit(StudyBase):
 
     problem = staticmethod(problem)
 
-    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+    def evaluate(
+        self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
+    ) -> Evaluation:
         """Weak-regret curves ``(B, H)`` of one pretrained policy on each held-out context kind, stacked
         (``group`` is the kind, ``task_id`` the problem)."""
         ckpt = checkpoint.read(ckpt_dir, self.name)
@@ -102,8 +104,8 @@ class DuelingBandit(StudyBase):
         policy.eval()
         t0 = time.perf_counter()
         curves, problems, kinds = [], [], []
-        for kind in bdata.KINDS:
-            b, thetas, phi = bdata.load(dataset, "test", kind)
+        for kind in bdata.KINDS if split == "test" else ("uniform",):  # pretraining splits: uniform contexts
+            b, thetas, phi = bdata.load(dataset, split, kind)
             curves.append(policy_regret(policy, b, thetas, phi, seed=20_000 + seed))
             problems.append(np.arange(len(b)))
             kinds.append(np.full(len(b), kind))

@@ -105,14 +105,16 @@ class MetaWorldIPRL(StudyBase):
 
     problem = staticmethod(problem)
 
-    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+    def evaluate(
+        self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
+    ) -> Evaluation:
         ckpt = checkpoint.read(ckpt_dir, self.name)
         m = from_dict(MetaWorldConfig, ckpt["config"]["metaworld"])
         spec = ckpt["spec"]
         policy = build_policy(m, spec["algo"], spec["obs_dim"], spec["act_dim"])
         policy.load_state_dict(ckpt["state_dict"])
         policy.eval()
-        batch, meta = mwdata.load(dataset, "test")
+        batch, meta = mwdata.load(dataset, split)
         t0 = time.perf_counter()
         returns, success = deploy_offline(policy, batch, meta.task, m)
         return Evaluation(returns, meta.task_id, meta.quality, time.perf_counter() - t0, len(returns), success=success)

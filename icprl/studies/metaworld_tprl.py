@@ -115,7 +115,9 @@ class MetaWorldTPRL(TPRLStudyBase):
         manifest = io.read_manifest(dataset)
         return domain(cfg, manifest["obs_dim"], manifest["act_dim"])
 
-    def evaluate(self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int) -> Evaluation:
+    def evaluate(
+        self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
+    ) -> Evaluation:
         """One MuJoCo episode per held-out pair (mean actions). DP²T conditions on the pair; ICRG labels
         the pair's behavior trajectory with R_psi conditioned on the pair and acts on that
         reward-augmented trajectory (Algorithm 2), and reports R_psi's ``pref_accuracy`` /
@@ -123,7 +125,7 @@ class MetaWorldTPRL(TPRLStudyBase):
         ckpt = checkpoint.read(ckpt_dir, self.name)
         ck_cfg = from_dict(ExperimentConfig, ckpt["config"])
         models = icrg.load_models(domain(ck_cfg, ckpt["spec"]["obs_dim"], ckpt["spec"]["act_dim"]), ckpt)
-        b, meta = mtdata.load(dataset, "test")
+        b, meta = mtdata.load(dataset, split)
         m = from_dict(MetaWorldConfig, ckpt["config"]["metaworld"])
         t0 = time.perf_counter()
         extra: dict[str, float] = {}

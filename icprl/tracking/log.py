@@ -78,7 +78,7 @@ def _train_runs(
     for (algo, seed), ck in checkpoints.items():
         rid = tr.start(
             f"train-{algo}-s{seed}",
-            {**tags, "kind": "train", "algo": algo, "seed": str(seed)},
+            {**tags, "kind": "train", "algo": algo, "seed": str(seed), "checkpoint": str(ck)},
             {**params, "algo": algo, "seed": str(seed)},
             parent=parent,
         )
@@ -120,6 +120,38 @@ def open_sweep(cfg: TrackingConfig, experiment: str, name: str, key: str, tags: 
                     tr.finish(r.info.run_id, "KILLED")
                 tr.tags(run_id, {"resumes": r.info.run_id})
     return run_id
+
+
+def log_reevaluation(
+    cfg: Any,
+    parent: str | None,
+    tags: Mapping[str, str],
+    rows: Sequence[ResultRow],
+    params: Mapping[str, str],
+    seconds: float,
+) -> str:
+    """``jobs/evaluate.py``'s result: one ``eval`` run (nested under ``parent`` when given) with the
+    fits' config and the evaluation's own params, a metric per (method, quality) and the tables."""
+    tr = Tracker(cfg.tracking, cfg.tracking.experiment)
+    run = tr.start(
+        f"eval-{params['split']}", {**tags, "kind": "eval", "reevaluation": "true"}, {**flatten(cfg), **params}, parent
+    )
+    try:
+        metrics = {f"{r.algo}.{r.quality}.{r.metric}".replace("@", "_"): r.mean for r in rows}
+        tr.metrics(run, {**metrics, "seconds": seconds})
+        with tempfile.TemporaryDirectory(prefix="icprl-eval-") as tmp:
+            for f in tables.write_tables(rows, Path(tmp)):
+                tr.artifact(run, f)
+        tr.finish(run)
+    except BaseException:
+        tr.finish(run, "FAILED")
+        raise
+    return run
+
+
+def log_file(cfg: TrackingConfig, experiment: str, run_id: str, path: Path, folder: str) -> None:
+    """One file as an artifact of a run (the sweep's ``git.diff`` under ``provenance``)."""
+    Tracker(cfg, experiment).artifact(run_id, path, folder)
 
 
 def close_sweep(
