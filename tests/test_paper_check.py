@@ -50,8 +50,9 @@ def test_projection_formulas_by_hand():
         "test": 6}}, 1, 20.0, 5.0, None, [fit], 1.0, 100.0, 6, 100, 10,
     )  # fmt: skip
     p = scale.project(f, preset("paper"), cpus=2)
-    # data: 20 s x (1056 / 113) x 2 CPUs; fit: 100 steps x 1.5 s + 10 validations x 10 s x 5 + (40 - 3 - 10) x 10
-    assert p["data_core_seconds"] == pytest.approx(20 * 1056 / 113 * 2)
+    # data: the 5 s the dataset took to generate x (1056 / 113) rows x 2 CPUs (not the 20 s the study's data step
+    # took this time); fit: 100 steps x 1.5 s + 10 validations x 10 s x 5 + (40 - 3 - 10) x 10
+    assert p["data_core_seconds"] == pytest.approx(5 * 1056 / 113 * 2)
     assert p["fit_seconds_max"] == pytest.approx(150 + 500 + 270)
     assert scale.study_seconds(p, 4) == pytest.approx(p["data_core_seconds"] / 4 + 2 * 920)
 

@@ -10,7 +10,7 @@ have the preset's depth and width, every best validation loss and deployed value
 Extrapolated (to the preset before the cut, upper bounds: every fit to ``max_steps``, every expert to
 ``sac.max_steps``), with ``r`` = full rows / check rows of the same split:
 
-  data  = data seconds x r(all splits) x cluster CPUs / N CPUs
+  data  = generation seconds (the manifest's) x r(all splits) x cluster CPUs / N CPUs
   fit   = stages x max_steps x t_step + stages x (max_steps / eval_every) x t_val x r(val)
           + (fit seconds - steps x t_step - validations x t_val) x r(train)   [opening, labelling]
   study = experts + data + ceil(fits / N) x fit, for N workers of the measured kind (CPU here)
@@ -180,7 +180,8 @@ def project(f: StudyFigures, full: ExperimentConfig, cpus: int) -> dict[str, flo
             + overhead * ratio("train")
         )
     out = {
-        "data_core_seconds": f.data_seconds * ratio(None) * cpus,
+        # the dataset's own generation time (its manifest's; a dataset found in storage costs nothing now)
+        "data_core_seconds": (f.generation_seconds or f.data_seconds) * ratio(None) * cpus,
         "fit_seconds_max": max(fit_s, default=0.0),
         "fits": float(f.fits_full),
     }
@@ -200,11 +201,10 @@ def study_seconds(p: Mapping[str, float], n: int) -> float:
 
 def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
     """The markdown tables of the check."""
-    mib = 2**20
     lines = [
         f"Paper check on {cpus} CPUs (no GPU): driver peak RSS {driver_rss_mb:.0f} MiB.",
         "",
-        "| study | rows (train/val/test) | on disk | data time | fits | step s (paper model, CPU) | val pass s "
+        "| study | rows (train/val/test) | on disk | generation | fits | step s (paper model, CPU) | val pass s "
         "| Train worker peak RSS | evaluator peak RSS |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -214,7 +214,7 @@ def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
         vals = ", ".join(f"{x.algo} {x.val_seconds:.1f}" for x in f.fits)
         rss = max((x.peak_rss_mb for x in f.fits), default=float("nan"))
         lines.append(
-            f"| {f.study} | {rows} | {f.bytes / mib:.1f} MiB | {estimate.duration(f.data_seconds)} | {len(f.fits)} "
+            f"| {f.study} | {rows} | {_size(f.bytes)} | {estimate.duration(f.generation_seconds)} | {len(f.fits)} "
             f"| {steps} | {vals} | {rss:.0f} MiB | {f.eval_peak_rss_mb:.0f} MiB |"
         )
     lines += [
@@ -231,7 +231,7 @@ def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
         got = sum(sum(v.values()) for v in f.rows.values())
         on = [estimate.duration(study_seconds(p, n)) for n in (1, 8, 64)]
         lines.append(
-            f"| {f.study} | {full_rows:,} | {f.bytes * full_rows / max(got, 1) / 2**30:.1f} GiB "
+            f"| {f.study} | {full_rows:,} | {_size(f.bytes * full_rows / max(got, 1))} "
             f"| {estimate.duration(p.get('expert_core_seconds', 0.0))} | {estimate.duration(p['data_core_seconds'])} "
             f"| {estimate.duration(p['fit_seconds_max'])} | {int(p['fits'])} | {on[0]} | {on[1]} | {on[2]} |"
         )
@@ -239,6 +239,14 @@ def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
     lines += ["", "Checks: " + ("all passed" if not problems else f"{len(problems)} FAILED")]
     lines += [f"- {x}" for x in problems]
     return "\n".join(lines)
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
 
 
 def write(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int, out: Path) -> tuple[Path, Path]:

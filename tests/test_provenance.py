@@ -1,0 +1,45 @@
+"""Provenance of runs and the config a run logged, read back (``--from-run``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+from pathlib import Path
+
+import torch
+
+from icprl.app import provenance, rerun
+from icprl.config import flatten, preset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_provenance_names_the_commit_the_tree_state_and_the_versions():
+    tags = provenance.collect(["jobs/full_sweep.py", "--preset", "smoke"])
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    if head.returncode == 0:  # a git checkout (CI's clean clone, a developer's tree)
+        assert tags["git_commit"] == head.stdout.strip() and tags["git_dirty"] in ("true", "false")
+    else:  # a copy without .git (what ``ray job submit`` uploads)
+        assert tags["git_commit"] == "unknown" and tags["git_dirty"] == "unknown"
+    assert tags["version.torch"] == torch.__version__ and tags["version.ray"] and tags["version.metaworld"]
+    assert tags["command"].endswith("jobs/full_sweep.py --preset smoke")
+
+
+def test_a_runs_params_give_back_its_config():
+    cfg = dataclasses.replace(preset("smoke"), seeds=(3, 4))
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=7e-4, icpo_query_mask="leave_one_out"))
+    params = {**flatten(cfg), "algo": "icpo", "seed": "3", "split": "test"}  # a train / eval run's extra params
+    src = rerun.Source("r1", "darkroom_iprl", "train", params, {"git_commit": "a" * 40})
+    assert rerun.config(src) == cfg
+
+
+def test_rerun_is_refused_across_code_versions_unless_allowed():
+    def src(**tags):
+        return rerun.Source("r1", "darkroom_iprl", "study", {}, tags)
+
+    assert rerun.code_problem(src(git_commit="a" * 40, git_dirty="false"), "a" * 40, False) is None
+    moved = rerun.code_problem(src(git_commit="a" * 40), "b" * 40, False)
+    assert "made at commit aaaaaaaaaaaa, this checkout is at bbbbbbbbbbbb" in moved and "git checkout" in moved
+    assert "uncommitted changes" in rerun.code_problem(src(git_commit="a" * 40, git_dirty="true"), "a" * 40, False)
+    assert "records no git commit" in rerun.code_problem(src(), "a" * 40, False)
+    assert rerun.code_problem(src(git_commit="a" * 40), "b" * 40, True) is None
