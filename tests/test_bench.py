@@ -20,6 +20,8 @@ def test_benchmark_tiny(tmp_path):
     assert res["pretrain"][0]["size"] == "laptop" and res["pretrain"][0]["ours_step_ms"] > 0
     assert res["deploy"]["episodes"] > 0 and res["sac"]["one_actor_steps_per_s"] > 0
     assert "env" in bench.format_report(res)
+    (mem,) = res["memory"]  # a real TorchTrainer fit on columns read from disk
+    assert mem["train_worker_peak_rss_mb"] > 100 and mem["in_memory_loader_peak_rss_mb"] > 100
 
 
 @pytest.mark.slow

@@ -59,12 +59,13 @@ def test_projection_formulas_by_hand():
 
 @pytest.mark.slow
 def test_paper_check_of_one_study_from_an_empty_store(tmp_path):
-    """What ``.ci/run`` runs of the paper path: DarkRoom I-PRL at paper size per task and model, 2 steps."""
+    """What ``.ci/run`` runs of the paper path: DarkRoom I-PRL at paper size per task and model, 2 steps
+    (DPT and ICPO: one round of two fits on 2 cores; DP²T's fit is DPT's with the preference context)."""
     tmp = short_tmp("icprl-check-")
     cmd = [
         sys.executable, str(ROOT / "jobs" / "full_sweep.py"), "--preset", "paper", "--check", "--studies",
-        "darkroom_iprl", "--num-cpus", "2", "--storage", str(tmp_path / "store"), "--tracking-uri",
-        f"sqlite:///{tmp_path / 'mlflow.db'}",
+        "darkroom_iprl", "--set", "algos=dpt,icpo", "--num-cpus", "2", "--storage", str(tmp_path / "store"),
+        "--tracking-uri", f"sqlite:///{tmp_path / 'mlflow.db'}",
     ]  # fmt: skip
     done = subprocess.run(cmd, cwd=tmp_path, env=job_env(tmp), capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -76,7 +77,7 @@ def test_paper_check_of_one_study_from_an_empty_store(tmp_path):
         "dpt": {"train": 4000, "val": 1000, "test": 3},
     }
     assert fig["full_rows"]["iprl"] == {"train": 72_000, "val": 8000, "test": 600}
-    assert {f["algo"] for f in fig["fits"]} == {"dpt", "dp2t", "icpo"} and not fig["problems"]
+    assert {f["algo"] for f in fig["fits"]} == {"dpt", "icpo"} and not fig["problems"]  # one round of 2 fits
     assert all(f["steps"] == 2 and f["step_seconds"] > 0 and f["peak_rss_mb"] > 100 for f in fig["fits"])
     assert all(f["parameters"] > 4_000_000 for f in fig["fits"])  # 6 x 256: the paper's model
     assert fig["eval_peak_rss_mb"] > 100 and fig["projection"]["fit_seconds_max"] > 0

@@ -478,7 +478,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if "sac" not in skip:
         res["sac"] = bench_sac(150 if tiny else 1500)
     if "memory" not in skip:
-        res["memory"] = bench_memory((2, 20) if tiny else (100, 1000), 2 if tiny else 50)
+        res["memory"] = bench_memory((2,) if tiny else (100, 1000), 2 if tiny else 50)
     if args.mlflow_uri:
         res["e2e"] = e2e_from_mlflow(args.mlflow_uri)
     Path(args.out).write_text(json.dumps(res, indent=2))
