@@ -14,6 +14,7 @@ from conftest import fresh_copy, job_env, short_tmp, written_files
 from mlflow.tracking import MlflowClient
 
 from icprl import studies as registry
+from icprl.app import provenance
 from icprl.config import preset
 from icprl.pretrain import checkpoint
 from icprl.report import tables as sweep
@@ -208,15 +209,17 @@ def test_full_sweep_smoke(tmp_path):
     assert {f: f.stat().st_mtime_ns for f in store.glob("trials/*/trial.pkl")} == stamps
     assert "| method | low | medium | high |  (return, n = 20)" in again.stdout
 
-    # provenance on every run and checkpoint (a fresh copy is no git checkout: its commit is unknown)
+    # provenance on every run and checkpoint: the commit of the icprl that ran (the installed package's
+    # checkout, not the folder the command ran in)
+    commit = provenance.commit()
     for r in every:
         tags = r.data.tags
-        assert tags["git_commit"] == "unknown" and tags["git_dirty"] == "unknown", (r.info.run_name, tags)
+        assert tags["git_commit"] == commit and tags["git_dirty"] in ("true", "false", "unknown"), tags
         assert "jobs/full_sweep.py --preset smoke" in tags["command"] and tags["version.torch"] == torch.__version__
     ckpt = checkpoint.read(next(iter(records))["checkpoint"])
-    assert ckpt["provenance"]["git_commit"] == "unknown" and ckpt["provenance"]["version.ray"]
+    assert ckpt["provenance"]["git_commit"] == commit and ckpt["provenance"]["version.ray"]
 
-    # --from-run: refused while the code cannot be told to be the run's, then the same config as the
+    # --from-run (its refusals across commits are tests/test_provenance.py's): the same config as the
     # study's own command line; with --resume every one of its trials is reused
     study_id = studies["darkroom_iprl"].info.run_id
 
@@ -226,12 +229,6 @@ def test_full_sweep_smoke(tmp_path):
             timeout=600,
         )  # fmt: skip
 
-    refused = job("--from-run", study_id)
-    assert (
-        refused.returncode == 2
-        and "records no git commit" in refused.stderr
-        and "--allow-code-change" in refused.stderr
-    )
     shown = job("--from-run", study_id, "--allow-code-change", "--show-config").stdout.splitlines()
     own = job("--preset", "smoke", "--studies", "darkroom_iprl", "--show-config").stdout.splitlines()
     assert shown == own and len(own) > 40
