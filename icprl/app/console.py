@@ -206,3 +206,12 @@ class Console:
         if self.progress is not None:
             self.progress.stop()
             self.progress = None
+
+
+def bytes_text(n: float) -> str:
+    """``512 B``, ``3.2 MiB``, ``19.8 GiB``."""
+    for unit in ("B", "KiB", "MiB"):
+        if n < 1024:
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"

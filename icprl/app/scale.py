@@ -30,6 +30,7 @@ import numpy as np
 import pyarrow.dataset as pads
 
 from icprl import estimate, studies
+from icprl.app.console import bytes_text
 from icprl.config import ExperimentConfig
 from icprl.pretrain import checkpoint
 from icprl.store import io, storage
@@ -214,7 +215,7 @@ def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
         vals = ", ".join(f"{x.algo} {x.val_seconds:.1f}" for x in f.fits)
         rss = max((x.peak_rss_mb for x in f.fits), default=float("nan"))
         lines.append(
-            f"| {f.study} | {rows} | {_size(f.bytes)} | {estimate.duration(f.generation_seconds)} | {len(f.fits)} "
+            f"| {f.study} | {rows} | {bytes_text(f.bytes)} | {estimate.duration(f.generation_seconds)} | {len(f.fits)} "
             f"| {steps} | {vals} | {rss:.0f} MiB | {f.eval_peak_rss_mb:.0f} MiB |"
         )
     lines += [
@@ -231,7 +232,7 @@ def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
         got = sum(sum(v.values()) for v in f.rows.values())
         on = [estimate.duration(study_seconds(p, n)) for n in (1, 8, 64)]
         lines.append(
-            f"| {f.study} | {full_rows:,} | {_size(f.bytes * full_rows / max(got, 1))} "
+            f"| {f.study} | {full_rows:,} | {bytes_text(f.bytes * full_rows / max(got, 1))} "
             f"| {estimate.duration(p.get('expert_core_seconds', 0.0))} | {estimate.duration(p['data_core_seconds'])} "
             f"| {estimate.duration(p['fit_seconds_max'])} | {int(p['fits'])} | {on[0]} | {on[1]} | {on[2]} |"
         )
@@ -239,14 +240,6 @@ def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
     lines += ["", "Checks: " + ("all passed" if not problems else f"{len(problems)} FAILED")]
     lines += [f"- {x}" for x in problems]
     return "\n".join(lines)
-
-
-def _size(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} GiB"
 
 
 def write(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int, out: Path) -> tuple[Path, Path]:

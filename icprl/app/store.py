@@ -24,6 +24,7 @@ from pathlib import Path
 from mlflow.entities import Run
 from mlflow.tracking import MlflowClient
 
+from icprl.app.console import bytes_text
 from icprl.config import ExperimentConfig, locations
 from icprl.store import storage
 
@@ -103,14 +104,6 @@ def kept_runs(runs: list[Run], keep_last: int) -> tuple[list[Run], float]:
     return [r for r in runs if root(r).info.run_id in keep], oldest
 
 
-def _size(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} GiB"
-
-
 def describe(found: list[Entry]) -> str:
     if not found:
         return "(empty)"
@@ -118,8 +111,8 @@ def describe(found: list[Entry]) -> str:
     for e in found:
         users = ", ".join(sorted(e.users)[:3]) + (f" (+{len(e.users) - 3})" if len(e.users) > 3 else "")
         when = time.strftime("%Y-%m-%d %H:%M", time.localtime(e.mtime)) if e.mtime else "-"
-        lines.append(f"{e.kind + '/' + e.name:<58} {_size(e.bytes):>10}  {when:<16}  {users or 'unused'}")
-    lines.append(f"{len(found)} entries, {_size(sum(e.bytes for e in found))}")
+        lines.append(f"{e.kind + '/' + e.name:<58} {bytes_text(e.bytes):>10}  {when:<16}  {users or 'unused'}")
+    lines.append(f"{len(found)} entries, {bytes_text(sum(e.bytes for e in found))}")
     return "\n".join(lines)
 
 
@@ -137,7 +130,7 @@ def remove(doomed: list[Entry], say=print) -> None:
     cache = storage.cache_dir() / "columns"
     for e in doomed:
         storage.delete(e.ref)
-        say(f"removed {e.kind}/{e.name} ({_size(e.bytes)})")
+        say(f"removed {e.kind}/{e.name} ({bytes_text(e.bytes)})")
         if e.kind == "datasets" and cache.is_dir():
             for c in cache.glob(f"{e.name}-*"):
                 shutil.rmtree(c, ignore_errors=True)
@@ -170,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"store: error: --keep-last {args.keep_last}: must be at least 1", file=sys.stderr)
             return 2
         doomed = collect(found, runs, args.keep_last)
-        freed = _size(sum(e.bytes for e in doomed))
+        freed = bytes_text(sum(e.bytes for e in doomed))
         if args.dry_run:
             print(describe(doomed) if doomed else "nothing to remove")
             print(f"--dry-run: {len(doomed)} entries ({freed}) would be removed")
