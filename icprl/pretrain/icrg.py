@@ -132,20 +132,20 @@ class ValueRows:
     same trajectory of the partner row. Only the (n, H) reward labels, returns-to-go and advantages
     are held in memory; observations and actions stay in ``b`` (tensors or on-disk columns)."""
 
-    def __init__(
-        self, b: PairBatch, partner: np.ndarray, rhat: dict[int, torch.Tensor], discount: float,
-        adv: torch.Tensor | None = None,
-    ):  # fmt: skip
-        self.b, self.partner, self.rhat, self.discount = b, torch.as_tensor(partner), rhat, discount
+    def __init__(self, b: PairBatch, partner: np.ndarray, rhat: dict[int, torch.Tensor], discount: float):
+        self.b, self.partner, self.rhat = b, torch.as_tensor(partner), rhat
         self.rtg = {k: icrg.returns_to_go(rhat[k], discount) for k in (1, 2)}
-        n = len(b)
-        self.t_adv = adv if adv is not None else torch.zeros(2 * n, *rhat[1].shape[1:], dtype=rhat[1].dtype)
+        self.t_adv = torch.zeros(2 * len(b), *rhat[1].shape[1:], dtype=rhat[1].dtype)
+        """A = Q - V of every example, zeros until :meth:`with_advantages` (after stage 2)."""
 
     def __len__(self) -> int:
         return 2 * len(self.b)
 
     def with_advantages(self, adv: torch.Tensor) -> ValueRows:
-        return ValueRows(self.b, self.partner.numpy(), self.rhat, self.discount, adv)
+        """The same examples with ``t_adv`` set (the labels and returns-to-go are shared, not recomputed)."""
+        out = copy.copy(self)
+        out.t_adv = adv
+        return out
 
     def take(self, idx: torch.Tensor | slice) -> ValueData:
         """The examples ``idx`` as tensors (the fields of :class:`ValueData`, in ``idx``'s order)."""

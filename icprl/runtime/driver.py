@@ -61,12 +61,10 @@ class StudyResult:
 @dataclass(frozen=True)
 class _Prepared:
     t0: float
-    plan: DataPlan
-    dataset: str
-    manifest: Mapping[str, Any]
-    experts: Mapping[int, str]
+    data: StudyData
     batch: TrialBatch
     seconds: float
+    """Prerequisites and dataset, from the study's start."""
 
 
 @dataclass(frozen=True)
@@ -98,13 +96,12 @@ def _prepare(run: StudyRun) -> _Prepared:
     t0 = time.perf_counter()
     study, cfg = run.study, run.cfg
     d = prepare_data(run)
-    plan, dataset, manifest, paths = d.plan, d.dataset, d.manifest, d.experts
-    trials = study.trials(cfg, plan)
+    trials = study.trials(cfg, d.plan)
     device = resolve_device(trials.train.device)
     batch = TrialBatch(
         to_dict(cfg),
         trials.jobs,
-        dataset,
+        d.dataset,
         device,
         study,
         trials.train,
@@ -113,7 +110,7 @@ def _prepare(run: StudyRun) -> _Prepared:
         run.resume,
         dict(run.provenance),
     )
-    return _Prepared(t0, plan, dataset, manifest, paths, batch, time.perf_counter() - t0)
+    return _Prepared(t0, d, batch, time.perf_counter() - t0)
 
 
 def run_studies(
@@ -132,16 +129,17 @@ def run_studies(
     results = []
     for i, (run, p, (checkpoints, evals)) in enumerate(zip(runs, prepared, outcomes, strict=True)):
         stage(i, "logging")
-        done = run_baselines(run, p.dataset)
+        d = p.data
+        done = run_baselines(run, d.dataset)
         with tempfile.TemporaryDirectory(prefix="icprl-report-") as out:
             ctx = Context(
-                run.cfg, run.variant, p.plan, p.dataset, p.manifest, p.experts, checkpoints, evals,
+                run.cfg, run.variant, d.plan, d.dataset, d.manifest, d.experts, checkpoints, evals,
                 done, Path(out), run.say,
             )  # fmt: skip
             report = run.study.report(ctx)
             seconds = time.perf_counter() - p.t0
             run_id = log_report(report, run.cfg, run.tags, run.tags.get("sweep_run_id"), seconds)
-        results.append(StudyResult(report, run_id, p.dataset, seconds, checkpoints, evals, p.seconds, p.experts))
+        results.append(StudyResult(report, run_id, d.dataset, seconds, checkpoints, evals, p.seconds, d.experts))
         stage(i, "done")
     return results
 
