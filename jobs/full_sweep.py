@@ -37,7 +37,51 @@ def main(argv: list[str] | None = None) -> int:
     if plan.args.dry_run:
         print(cli.describe_plan(plan, cli.local_cpus(plan), logs))
         return 0
+    if plan.search is not None:
+        return search(plan, logs)
     return run(plan, name, logs)
+
+
+def search(plan: cli.Plan, logs: Path) -> int:
+    """``--tune``: the study's data, then the search on its validation tasks; the best config to a file."""
+    import ray
+
+    from icprl import estimate, studies
+    from icprl.app import provenance
+    from icprl.runtime import cluster, driver
+    from icprl.runtime import output as runtime_log
+    from icprl.runtime import search as tune_search
+    from icprl.tracking import log as tracking
+
+    args, cfg, spec = plan.args, plan.cfg, plan.search
+    study = studies.get(spec.study)
+    t0 = time.perf_counter()
+    print(
+        f"icprl search: {spec.study} {spec.algo} seed {spec.seed}, {args.num_samples} configs of "
+        f"{', '.join(spec.space)} (Optuna TPE, ASHA on val_loss), ranked by {spec.metric} on the validation tasks"
+    )
+    with runtime_log.capture(logs / "ray.log", args.verbose) as out:
+        cluster.init_ray(args.address, args.num_cpus)
+        print(f"Ray's own output: {logs / 'ray.log'}", file=out, flush=True)
+        say = lambda m: print(f"{spec.study}: {m}", file=out, flush=True)  # noqa: E731
+        data = driver.prepare_data(driver.StudyRun(study, cfg, say=say, dataset=args.dataset))
+        device = cluster.resolve_device(cli._train(cli.Variant(spec.study, "", cfg)).device)
+        concurrent = max(1, int(cluster.cluster_cpus() // 1))
+        result = tune_search.run_search(cfg, study, spec, data.dataset, device, args.num_samples, concurrent, logs)
+        tags = {"kind": "search", "study": spec.study, "algo": spec.algo, "data_source": args.dataset or "generated",
+                **provenance.collect()}  # fmt: skip
+        run_id = tracking.log_search(cfg, tags, spec, result, logs, time.perf_counter() - t0)
+        best = logs / "best_config.json"
+        brought = f" --dataset {args.dataset}" if args.dataset else ""
+        print(
+            f"\n{tune_search.table(result, spec)}\n\nbest {spec.metric} {result['score']:.4g} with {result['best']} "
+            f"-> {best}\nThe held-out evaluation is a separate step: python jobs/full_sweep.py --preset {args.preset} "
+            f"--studies {spec.study}{brought} --config {best}\nMLflow search run {run_id}; search took "
+            f"{estimate.duration(time.perf_counter() - t0)}",
+            file=out,
+        )
+        ray.shutdown()  # inside the capture: the workers' last lines go to the log, not after the table
+    return 0
 
 
 def run(plan: cli.Plan, name: str, logs: Path) -> int:
@@ -111,10 +155,17 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
                 studies.get(v.study),
                 v.cfg,
                 v.label,
-                {"variant": v.label, "ablation": args.ablation or "none", "sweep_run_id": sweep_id, **prov},
+                {
+                    "variant": v.label,
+                    "ablation": args.ablation or "none",
+                    "sweep_run_id": sweep_id,
+                    "data_source": args.dataset or "generated",
+                    **prov,
+                },  # fmt: skip
                 say(h),
                 args.resume,
                 prov,
+                args.dataset,
             )
             for v, h in zip(plan.variants, heads, strict=True)
         ]

@@ -28,7 +28,7 @@ def test_override_by_dotted_path():
 
 def test_every_shipped_space_expands_against_the_config():
     cfg = preset("smoke")
-    files = sorted((ROOT / "tune_spaces").glob("*.json"))
+    files = sorted(f for f in (ROOT / "tune_spaces").glob("*.json") if not f.name.startswith("search_"))
     assert {spaces.load(f)["study"] for f in files} == {
         "darkroom_iprl",
         "darkroom_tprl",
@@ -78,3 +78,21 @@ def test_registry_fields_name_real_config_paths():
         assert s.setting in ("iprl", "tprl")
     with pytest.raises(ValueError, match="unknown study 'nope'"):
         studies.get("nope")
+
+
+def test_search_spaces_are_checked(tmp_path):
+    spec = spaces.load_search(ROOT / "tune_spaces" / "search_darkroom_iprl_icpo.json")
+    assert (spec.study, spec.algo, spec.metric, spec.mode) == ("darkroom_iprl", "icpo", "val_return", "max")
+    assert set(spec.space) == {"train.lr", "train.lam"} and spec.grace_period == 300
+
+    def bad(space, **extra):
+        f = tmp_path / "s.json"
+        f.write_text(json.dumps({"study": "darkroom_iprl", "algo": "icpo", "space": space, **extra}))
+        with pytest.raises(ValueError) as e:
+            spaces.load_search(f)
+        return str(e.value)
+
+    assert "changes the dataset" in bad({"data.contexts_per_task": {"randint": [10, 20]}})
+    assert "not a config field" in bad({"train.lrr": {"uniform": [0, 1]}})
+    assert "must be one of" in bad({"train.lr": {"gaussian": [0, 1]}})
+    assert "searches report 'val_return'" in bad({"train.lr": {"uniform": [0, 1]}}, metric="test_return")

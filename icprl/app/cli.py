@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 from dataclasses import dataclass
@@ -87,6 +88,31 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
         action="store_true",
         help="with --from-run: rerun even when this checkout's commit is not the run's (or the run's tree was dirty)",
     )
+    ap.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help='a JSON file of settings ({"train.lr": 0.001, ...}, e.g. a search\'s best_config.json), applied as --set '
+        "before the --set flags",
+    )
+    ap.add_argument(
+        "--tune",
+        default=None,
+        metavar="SPACE.json",
+        help="search the file's settings on the validation tasks (Optuna TPE + ASHA), write the best config",
+    )
+    ap.add_argument(
+        "--metric", default=None, help="with --tune: the validation metric (val_return; bandits val_weak_regret)"
+    )
+    ap.add_argument("--num-samples", type=positive, default=8, help="with --tune: configs to try (default 8)")
+    ap.add_argument(
+        "--dataset",
+        default=None,
+        metavar="FOLDER",
+        help="pretrain and deploy on your own preference data: a folder of Parquet files in the study's schema "
+        "(docs/datasets.md; darkroom_iprl, darkroom_tprl, dueling_bandit), with one --studies",
+    )
     ap.add_argument("--resume", action="store_true", help="reuse the trials and fits a killed run finished")
     ap.add_argument("--dry-run", action="store_true", help="print the plan and the estimated time, start nothing")
     ap.add_argument(
@@ -115,6 +141,8 @@ class Plan:
     variants: tuple[Variant, ...]
     full: ExperimentConfig | None = None
     """With ``--check``: the preset the check was cut from (what its figures are extrapolated to)."""
+    search: Any = None
+    """With ``--tune``: the checked search space (:class:`icprl.runtime.search.SearchSpec`)."""
 
     @property
     def n_trials(self) -> int:
@@ -148,9 +176,26 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
     else:
         cfg = preset(args.preset)
     try:
-        cfg = settings.apply(cfg, args.sets)
+        cfg = settings.apply(cfg, [*_config_files(args.config), *args.sets])
     except settings.SettingError as e:
         raise UsageError(str(e)) from None
+    spec = None
+    if args.tune:
+        if args.space or args.check or args.from_run:
+            raise UsageError("--tune runs one search; it cannot be combined with --space, --check or --from-run")
+        try:
+            spec = spaces.load_search(args.tune, args.metric)
+        except ValueError as e:
+            raise UsageError(f"--tune {args.tune!r}: {e}") from None
+        chosen = (spec.study,)
+    if args.dataset:
+        if len(chosen) != 1 or args.space or args.check:
+            raise UsageError(
+                "--dataset brings one study's data: name that study alone (--studies darkroom_iprl, "
+                "darkroom_tprl or dueling_bandit), without --space or --check"
+            )
+        if not Path(args.dataset).expanduser().is_dir():
+            raise UsageError(f"--dataset {args.dataset!r}: not a folder (its <table>.parquet files: docs/datasets.md)")
     if args.tracking_uri:
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=args.tracking_uri))
     if args.storage:
@@ -195,7 +240,23 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
         problem = check(v.cfg, v.study)
         if problem:
             raise UsageError(problem)
-    return Plan(args, cfg, chosen, tuple(variants), full)
+    return Plan(args, cfg, chosen, tuple(variants), full, spec)
+
+
+def _config_files(files: list[str]) -> list[str]:
+    """``--config`` files as ``--set`` items (``key=value``), in order."""
+    items = []
+    for f in files:
+        try:
+            data = json.loads(Path(f).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise UsageError(f"--config {f!r}: cannot read it ({e})") from None
+        if not isinstance(data, dict):
+            raise UsageError(f'--config {f!r}: expected a JSON object of settings, e.g. {{"train.lr": 0.001}}')
+        for key, value in data.items():
+            text = ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
+            items.append(f"{key}={text}")
+    return items
 
 
 def _from_run(args: argparse.Namespace) -> tuple[tuple[str, ...], ExperimentConfig]:

@@ -20,13 +20,14 @@ from mlflow.tracking import MlflowClient
 
 from icprl import studies
 from icprl.config import QUALITIES, ExperimentConfig, from_dict, locations, preset
+from icprl.datasets import imported
 from icprl.pretrain import checkpoint
 from icprl.report import tables
 from icprl.report.records import Evaluation, Job, ResultRow
 from icprl.report.stats import mean_ci95
 from icprl.runtime import cluster, driver
 from icprl.runtime import output as runtime_log
-from icprl.store import storage
+from icprl.store import io, storage
 from icprl.tracking.log import log_reevaluation
 
 SPLITS = {"test": "test", "validation": "val"}
@@ -43,6 +44,8 @@ class Source:
     checkpoints: Mapping[Job, str]
     parent_run: str | None
     """The MLflow run the fits came from (the new eval run is nested under it), if known."""
+    brought: str | None = None
+    """The store's copy of the brought dataset (``--dataset``) the fits trained on, if they did."""
 
 
 def parser(doc: str | None = None) -> argparse.ArgumentParser:
@@ -68,7 +71,7 @@ def _job_of(ckpt: Mapping[str, Any]) -> Job:
 
 
 def from_checkpoints(paths: Sequence[str], tracking_uri: str) -> Source:
-    cks, study, cfg = {}, None, None
+    cks, study, cfg, brought = {}, None, None, None
     for p in paths:
         try:
             c = checkpoint.read(storage.local(p))
@@ -78,6 +81,9 @@ def from_checkpoints(paths: Sequence[str], tracking_uri: str) -> Source:
             raise EvaluateError(f"--checkpoint {p!r}: a {c['study']} fit; the others are {study} fits")
         study, cfg = c["study"], from_dict(ExperimentConfig, c["config"])
         cks[_job_of(c)] = p
+        data = c.get("dataset")
+        if data and storage.exists(storage.join(data, io.MANIFEST)) and imported.is_imported(io.read_manifest(data)):
+            brought = data  # a generated dataset is made again from the config (or found by its hash)
     client = MlflowClient(tracking_uri)
     parent = None
     for exp in client.search_experiments():
@@ -86,7 +92,7 @@ def from_checkpoints(paths: Sequence[str], tracking_uri: str) -> Source:
             parent = hits[0].info.run_id
             break
     assert study is not None and cfg is not None
-    return Source(study, cfg, cks, parent)
+    return Source(study, cfg, cks, parent, brought)
 
 
 def from_run(run_id: str, tracking_uri: str) -> Source:
@@ -195,7 +201,7 @@ def run(args: argparse.Namespace, say: Any = print) -> int:
         cluster.init_ray(args.address, args.num_cpus)
         what = f"{len(src.checkpoints)} {study.name} fit(s) on the {args.split} tasks"
         line(f"evaluating {what}; Ray's output: {logs / 'ray.log'}")
-        run = driver.StudyRun(study, src.cfg, say=line)
+        run = driver.StudyRun(study, src.cfg, say=line, dataset=src.brought)
         data, evals = driver.evaluate_checkpoints(run, src.checkpoints, split)
     evals = {job: select(ev, tasks, qualities) for job, ev in evals.items()}
     empty = [job for job, ev in evals.items() if len(ev.values) == 0]

@@ -8,7 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from icprl import studies
-from icprl.config import ExperimentConfig, override
+from icprl.config import ExperimentConfig, override, settings
+from icprl.runtime import search
 
 
 def load(path: str | Path) -> dict[str, Any]:
@@ -56,3 +57,50 @@ def variants(
         label = ",".join(f"{k}={v}" for k, v in zip(keys, combo, strict=True)) or "default"
         out.append((label, variant))
     return out
+
+
+METHOD_SETTINGS = {
+    "tprl.eta", "tprl.discount", "tprl.weight_clip", "tprl.reward_gauge", "metaworld.gamma", "metaworld.reward_scale",
+    "metaworld_tprl.eta", "metaworld_tprl.discount", "metaworld_tprl.weight_clip", "metaworld_tprl.gamma",
+    "metaworld_tprl.reward_scale", "bandit.dts_alpha",
+}  # fmt: skip
+"""Settings outside ``train`` / ``model`` / ``eval`` sections that leave the dataset as it is."""
+
+
+def searchable(key: str) -> bool:
+    """A setting a search may vary: one the dataset does not depend on (every trial shares one)."""
+    parts = key.split(".")
+    return key in METHOD_SETTINGS or any(p in ("train", "model", "eval") for p in parts[:-1])
+
+
+def load_search(path: str | Path, metric: str | None = None) -> search.SearchSpec:
+    """A ``--tune`` file: ``{"study", "algo", "seed"?, "metric"?, "mode"?, "space": {key: {dist: args}},
+    "asha"?: {"grace_period", "reduction_factor"}}``, every key a settable, searchable field."""
+    file = Path(path)
+    try:
+        raw = json.loads(file.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{file}: cannot read the search space ({e})") from e
+    for key in ("study", "algo", "space"):
+        if key not in raw:
+            raise ValueError(f"{file}: missing field {key!r}")
+    if raw["study"] not in studies.REGISTRY:
+        raise ValueError(f"{file}: field 'study' is {raw['study']!r}, expected one of {sorted(studies.NAMES)}")
+    types = settings.leaf_types()
+    for key, dist in raw["space"].items():
+        if key not in types:
+            raise ValueError(f"{file}: space key {key!r} is not a config field (see --show-config)")
+        if not searchable(key):
+            raise ValueError(f"{file}: space key {key!r} changes the dataset; a search varies training settings only")
+        if not isinstance(dist, dict) or len(dist) != 1 or next(iter(dist)) not in search.DISTRIBUTIONS:
+            raise ValueError(f"{file}: space[{key!r}] must be one of {sorted(search.DISTRIBUTIONS)} with its arguments")
+    default_metric = "val_weak_regret" if raw["study"] == "dueling_bandit" else "val_return"
+    chosen = metric or raw.get("metric", default_metric)
+    if chosen != default_metric:
+        raise ValueError(f"{file}: metric {chosen!r}: {raw['study']} searches report {default_metric!r}")
+    asha = raw.get("asha", {})
+    return search.SearchSpec(
+        raw["study"], raw["algo"], int(raw.get("seed", 0)), chosen,
+        raw.get("mode", "min" if chosen == "val_weak_regret" else "max"), raw["space"],
+        int(asha.get("grace_period", 100)), int(asha.get("reduction_factor", 2)),
+    )  # fmt: skip

@@ -170,6 +170,12 @@ def load(path: str | Path, split: str, kind: str | None = None) -> tuple[BanditB
     return batch, schema.column_numpy(tab, "task").astype(np.float64), np.asarray(manifest["phi"])
 
 
+def kinds_of(path: str | Path) -> tuple[str, ...]:
+    """The context kinds of the held-out split: :data:`KINDS` for a generated dataset, the ``kind``
+    values of its test rows for a brought one (``manifest["kinds"]``)."""
+    return tuple(io.read_manifest(path).get("kinds", KINDS))
+
+
 def open_split(path: str | Path, split: str) -> BanditBatch:
     """:func:`load`'s contexts of a pretraining split as on-disk columns (read a batch at a time)."""
     bc = io.read_manifest(path)["bandit"]

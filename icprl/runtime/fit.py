@@ -10,6 +10,7 @@ from typing import Any
 
 import ray.train
 import ray.train.torch
+import ray.util
 import torch
 from ray.train import FailureConfig, RunConfig, ScalingConfig
 from ray.train.torch import TorchTrainer
@@ -18,6 +19,9 @@ from icprl.config import ExperimentConfig, from_dict, to_dict
 from icprl.pretrain import checkpoint
 from icprl.store import io, storage
 from icprl.studies.base import Study
+
+PLACEMENT_GROUP = "placement_group"
+"""The key of every report that names the fit's placement group (hex id)."""
 
 
 def _train_loop(config: dict[str, Any]) -> None:
@@ -31,7 +35,14 @@ def _train_loop(config: dict[str, Any]) -> None:
     study: Study = config["study"]
     tag = f"[{study.name} {config['algo']} seed {config['seed']}]"
 
+    group = ray.util.get_current_placement_group()
+    # which placement group holds this fit's workers: a Tune trial stopped early (ASHA) dies without the
+    # Train controller removing it, and on a local Ray (no dashboard, so no State API for Train's own
+    # cleaner) the search's callback removes it by this id (``icprl.runtime.search``)
+    extra = {PLACEMENT_GROUP: group.id.hex()} if group is not None else {}
+
     def report(metrics: dict[str, float], ckpt: dict[str, Any] | None) -> None:
+        metrics = {**metrics, **extra}
         if rank == 0 and "val_loss" in metrics:
             print(
                 f"{tag} step {int(metrics['step'])} train {metrics['train_loss']:.4f} "
@@ -43,7 +54,8 @@ def _train_loop(config: dict[str, Any]) -> None:
             return
         with tempfile.TemporaryDirectory() as d:
             if rank == 0:
-                checkpoint.save({**ckpt, "provenance": config.get("provenance", {})}, Path(d))
+                kept = {"provenance": config.get("provenance", {}), "dataset": config["dataset"]}
+                checkpoint.save({**ckpt, **kept}, Path(d))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d) if rank == 0 else None)
 
     wrap = ray.train.torch.prepare_model if world > 1 else None

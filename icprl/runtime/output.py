@@ -23,7 +23,7 @@ import ray.data  # noqa: F401
 import ray.train  # noqa: F401
 import ray.tune  # noqa: F401
 
-CAPTURED = ("ray", "ray.data", "ray.tune", "ray.train", "ray.serve", "mlflow", "alembic", "py.warnings")
+CAPTURED = ("ray", "ray.data", "ray.tune", "ray.train", "ray.serve", "mlflow", "alembic", "optuna", "py.warnings")
 """Loggers whose console handlers are replaced by the log file while a sweep runs."""
 
 

@@ -25,12 +25,14 @@ import torch
 from torch import nn
 
 from icprl.config import ExperimentConfig, MetaWorldConfig, TrainConfig
+from icprl.datasets import imported
 from icprl.estimate import StudyCost
 from icprl.pretrain import fit as loop
 from icprl.pretrain import icrg
 from icprl.pretrain.fit import Problem, Report
 from icprl.report import builders
 from icprl.report.records import Evaluation, Job, StudyReport
+from icprl.store.io import MANIFEST, DatasetError, read_manifest
 
 Say = Callable[[str], None]
 
@@ -99,6 +101,12 @@ class Context:
     say: Say = print
 
 
+IMPORTING = (
+    "studies that do: darkroom_iprl (I-PRL steps), darkroom_tprl (trajectory pairs), dueling_bandit "
+    "(comparisons); docs/datasets.md"
+)
+
+
 class Study(Protocol):
     """One study: its name as the registry and the search-space files call it, and its hooks."""
 
@@ -123,6 +131,11 @@ class Study(Protocol):
     def cost(self, cfg: ExperimentConfig) -> StudyCost: ...
     def prerequisites(self, cfg: ExperimentConfig) -> Experts | None: ...
     def data(self, cfg: ExperimentConfig, experts: Mapping[int, str], say: Say) -> DataPlan: ...
+    def import_data(self, cfg: ExperimentConfig, folder: str, say: Say) -> DataPlan:
+        """A dataset brought as a folder of Parquet files (``--dataset``), checked against the study's
+        documented schema (:mod:`icprl.datasets.imported`), instead of the one it would generate."""
+        ...
+
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials: ...
     def fit(
         self, cfg: ExperimentConfig, algo: str, seed: int, dataset: Path, device: torch.device, report: Report,
@@ -159,6 +172,39 @@ class StudyBase:
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts | None:
         return None
+
+    def layout(self, cfg: ExperimentConfig, folder: Path) -> imported.Layout | None:
+        """The schema a brought dataset must have (None: the study takes no ``--dataset``)."""
+        return None
+
+    def check_imported(self, cfg: ExperimentConfig, brought: imported.Brought) -> dict[str, Any]:
+        """Checks across a brought dataset's tables and the config; the manifest fields the study
+        reads (``env``, ``dims``, ...) beside :func:`~icprl.datasets.imported.base_manifest`'s."""
+        return {}
+
+    def import_data(self, cfg: ExperimentConfig, folder: str, say: Say) -> DataPlan:
+        if (Path(folder) / MANIFEST).is_file():  # the store's copy of a brought dataset (a fit's, re-evaluated)
+            manifest = read_manifest(folder)
+            if not imported.is_imported(manifest):
+                raise DatasetError(f"--dataset {folder}: a generated dataset; bring a folder of Parquet files")
+            say(f"data: {folder} (brought from {manifest['source']['folder']})")
+            return DataPlan(manifest["hash"], {}, imported.shard_table, lambda counts, seconds: manifest)
+        layout = self.layout(cfg, Path(folder).expanduser())
+        if layout is None:
+            raise DatasetError(f"--dataset: {self.name} does not take a brought dataset; {IMPORTING}")
+        b = imported.read_folder(folder, layout)
+        extra = self.check_imported(cfg, b)
+        rows = {t: tab.num_rows for t, tab in b.tables.items()}
+        say(
+            f"data: {b.folder} checked ({rows} rows; tasks train/val/test "
+            f"{'/'.join(str(len(b.splits[s])) for s in imported.SPLITS)}) -> dataset {b.digest}"
+        )
+        shards = {t: [(t, f, layout.tables[t]) for f in fs] for t, fs in b.files.items()}
+
+        def manifest(counts: dict[str, int], seconds: float) -> dict[str, Any]:
+            return {**imported.base_manifest(b, counts, seconds), **extra}
+
+        return DataPlan(b.digest, shards, imported.shard_table, manifest, b)
 
     def common(
         self, ctx: Context, figures: tuple[Path, ...] = (), metrics: Mapping[str, float] | None = None

@@ -16,8 +16,8 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import QUALITIES, ExperimentConfig, ModelConfig, config_hash, from_dict
-from icprl.datasets import build, loader
+from icprl.config import QUALITIES, ExperimentConfig, ModelConfig, config_hash, from_dict, to_dict
+from icprl.datasets import build, imported, loader
 from icprl.deploy.darkroom import deploy_offline, reference_returns
 from icprl.models.policy import DiscretePolicy, PolicySpec
 from icprl.pretrain import checkpoint, losses
@@ -105,6 +105,40 @@ class DarkRoomIPRL(StudyBase):
 
     problem = staticmethod(problem)
 
+    def layout(self, cfg: ExperimentConfig, folder: Path) -> imported.Layout:
+        """I-PRL steps (``iprl``) and, for DPT, reward contexts (``dpt``) on DarkRoom goals."""
+        n_q = imported.list_size(folder, "iprl", "query_obs") or cfg.data.queries_per_context or cfg.env.horizon + 1
+        dims = schema.Dims(cfg.env.horizon, n_q, 2, 2, 0)
+        size, n_actions = cfg.env.size, registry.get(cfg.env.name).n_actions
+        cells = f"DarkRoom cells are 0..{size - 1} (env.size = {size})"
+        acts = f"DarkRoom has {n_actions} actions"
+        common = [imported.Check(c, "range", 0, size, why=cells) for c in ("task", "obs", "next_obs", "query_obs")]
+        common += [imported.Check("query_action", "range", 0, n_actions, why=acts)]
+        common += [imported.Check(c, "finite") for c in ("p", "context_return")]
+        checks = {
+            "iprl": (*common, *(imported.Check(c, "range", 0, n_actions, why=acts) for c in ("action_a", "action_b")),
+                     imported.Check("label", "binary", why="1: action_a preferred")),
+            "dpt": (*common, imported.Check("action", "range", 0, n_actions, why=acts),
+                    imported.Check("reward", "finite")),
+        }  # fmt: skip
+        horizon = f"contexts are env.horizon = {cfg.env.horizon} steps (--set env.horizon=N for yours)"
+        hints = dict.fromkeys(("obs", "next_obs", "action_a", "action_b", "label", "action", "reward"), horizon)
+        hints["query_obs"] = hints["query_action"] = "every row has the first row's number of query states"
+        return imported.Layout(
+            self.name, {t: schema.schema(t, dims) for t in schema.TABLES}, checks, frozenset({"dpt"}), hints=hints
+        )
+
+    def check_imported(self, cfg: ExperimentConfig, brought: imported.Brought) -> dict[str, Any]:
+        if "dpt" not in brought.tables and "dpt" in cfg.algos:
+            rest = ",".join(a for a in cfg.algos if a != "dpt") or "dp2t,icpo"
+            raise io.DatasetError(
+                f"{brought.folder}: no dpt.parquet (reward contexts), so DPT cannot be trained: "
+                f"--set algos={rest}, or add the table (docs/datasets.md)"
+            )
+        q = brought.tables["iprl"].schema.field("query_obs").type.list_size
+        dims = schema.Dims(cfg.env.horizon, q, 2, 2, 0)
+        return {"env": to_dict(cfg.env), "data": to_dict(cfg.data), "dims": dataclasses.asdict(dims)}
+
     def evaluate(
         self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
     ) -> Evaluation:
@@ -124,7 +158,14 @@ class DarkRoomIPRL(StudyBase):
 
     def report(self, ctx: Context) -> StudyReport:
         cfg = ctx.cfg
-        behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
+        if imported.is_imported(ctx.manifest):  # no calibrated mixture to roll out: the contexts' own returns
+            _, meta = loader.load(ctx.dataset, "iprl", "test")
+            test = ctx.manifest["splits"]["test"]
+            behavior = imported.context_behavior(meta.task_id, meta.quality, meta.context_return, test)
+            goals = np.asarray(ctx.manifest["goals"], dtype=np.int64)[test]
+            optimum = np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
+        else:
+            behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
         c = self.common(ctx)
         behavior_s = {q: mean_ci95(v) for q, v in behavior.items()}
         return builders.darkroom(c, ctx.evals, cfg.algos, cfg.seeds, behavior_s, mean_ci95(optimum))

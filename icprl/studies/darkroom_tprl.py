@@ -21,8 +21,8 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import QUALITIES, ExperimentConfig, config_hash, from_dict
-from icprl.datasets import build
+from icprl.config import QUALITIES, ExperimentConfig, config_hash, from_dict, to_dict
+from icprl.datasets import build, imported
 from icprl.datasets import tprl as tdata
 from icprl.datasets.loader import ContextBatch
 from icprl.deploy.darkroom import deploy_offline, reference_returns
@@ -38,9 +38,10 @@ from icprl.report import bayes_bound, builders, plots
 from icprl.report.records import Evaluation, StudyReport
 from icprl.report.stats import mean_ci95
 from icprl.report.summaries import reward_summaries
-from icprl.store import io
+from icprl.store import io, schema
 from icprl.studies.base import Context, DataPlan, Say, TPRLStudyBase, Trials
 from icprl.tasks import darkroom as dr
+from icprl.tasks import registry
 
 
 def domain(cfg: ExperimentConfig) -> icrg.Domain:
@@ -109,6 +110,31 @@ class DarkRoomTPRL(TPRLStudyBase):
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in t.algos for s in cfg.seeds}
         return Trials(t.train, names)
 
+    def layout(self, cfg: ExperimentConfig, folder: Path) -> imported.Layout:
+        """Labelled trajectory pairs (``tprl``), each with a third behavior trajectory, on DarkRoom goals."""
+        n_q = imported.list_size(folder, tdata.TABLE, "query_obs") or cfg.tprl.queries_per_context
+        size, n_actions = cfg.env.size, dr.N_ACTIONS
+        cells = f"DarkRoom cells are 0..{size - 1} (env.size = {size})"
+        acts = f"DarkRoom has {n_actions} actions"
+        grid = ["task", "query_obs", *(f"{c}_{k}" for k in tdata.TRAJS for c in ("obs", "next_obs"))]
+        checks = (
+            *(imported.Check(c, "range", 0, size, why=cells) for c in grid),
+            *(imported.Check(c, "range", 0, n_actions, why=acts) for c in ["query_action",
+              *(f"action_{k}" for k in tdata.TRAJS)]),
+            imported.Check("label", "binary", why="1: trajectory 1 preferred"),
+            imported.Check("p", "finite"),
+        )  # fmt: skip
+        horizon = f"trajectories are env.horizon = {cfg.env.horizon} steps (--set env.horizon=N for yours)"
+        hints = {f"{c}_{k}": horizon for k in tdata.TRAJS for c in ("obs", "next_obs", "action", "reward")}
+        hints["query_obs"] = hints["query_action"] = "every row has the first row's number of query states"
+        table = {tdata.TABLE: tdata.tprl_schema(cfg.env.horizon, n_q)}
+        return imported.Layout(self.name, table, {tdata.TABLE: checks}, hints=hints)
+
+    def check_imported(self, cfg: ExperimentConfig, brought: imported.Brought) -> dict[str, Any]:
+        q = brought.tables[tdata.TABLE].schema.field("query_obs").type.list_size
+        tprl = {"queries": q, "table": tdata.TABLE, "schema_version": schema.SCHEMA_VERSION}
+        return {"study": self.name, "env": to_dict(cfg.env), "data": to_dict(cfg.data), "tprl": tprl}
+
     def domain_of(self, cfg: ExperimentConfig, dataset: Path) -> icrg.Domain:
         return domain(cfg)
 
@@ -139,11 +165,21 @@ class DarkRoomTPRL(TPRLStudyBase):
 
     def report(self, ctx: Context) -> StudyReport:
         cfg, t = ctx.cfg, ctx.cfg.tprl
-        behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
         reward_metrics = reward_summaries(ctx.evals, cfg.seeds, t.algos)
-        # after the trials, not before: the driver computes it while nothing waits on it
-        bound, bound_pairs = bayes_reference(ctx.dataset, cfg)
-        ctx.say(f"Bayes-optimal in-context pref_accuracy {bound:.3f} on {bound_pairs} held-out pairs")
+        if imported.is_imported(ctx.manifest):
+            # no calibrated mixtures: the behavior line is the pairs' own returns, and the Bayes bound
+            # (a posterior over goals under those mixtures) does not exist
+            _, m = tdata.load(ctx.dataset, "test")
+            test = ctx.manifest["splits"]["test"]
+            behavior = imported.context_behavior(m.task_id, m.quality, m.context_return, test)
+            goals = np.asarray(ctx.manifest["goals"], dtype=np.int64)[test]
+            optimum = np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
+            bound = float("nan")
+        else:
+            behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
+            # after the trials, not before: the driver computes it while nothing waits on it
+            bound, bound_pairs = bayes_reference(ctx.dataset, cfg)
+            ctx.say(f"Bayes-optimal in-context pref_accuracy {bound:.3f} on {bound_pairs} held-out pairs")
         figures = []
         if reward_metrics:
             figures.append(

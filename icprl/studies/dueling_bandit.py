@@ -16,8 +16,9 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import ExperimentConfig, ModelConfig, config_hash, from_dict
+from icprl.config import ExperimentConfig, ModelConfig, config_hash, from_dict, to_dict
 from icprl.datasets import bandit as bdata
+from icprl.datasets import imported
 from icprl.deploy.bandit import behavior_regret, dts_regret, policy_regret
 from icprl.models.bandit import BanditPolicy
 from icprl.pretrain import checkpoint, losses
@@ -25,7 +26,7 @@ from icprl.pretrain.fit import Problem
 from icprl.report import plots, tables
 from icprl.report.records import Evaluation, RunRecord, StudyReport
 from icprl.report.summaries import regret_curves, regret_rows
-from icprl.store import storage
+from icprl.store import io, storage
 from icprl.studies.base import Baseline, Context, DataPlan, Say, StudyBase, Trials
 
 REPORT_STEPS = (10, 50, 100, 200)
@@ -50,7 +51,7 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
 def evaluate_dts(dataset: str, alpha: float, seed: int) -> dict[str, np.ndarray]:
     """DTS's weak-regret curves ``(B, H)`` on each held-out context kind."""
     out = {}
-    for kind in bdata.KINDS:
+    for kind in bdata.kinds_of(dataset):
         b, thetas, phi = bdata.load(dataset, "test", kind)
         out[kind] = dts_regret(b, thetas, phi, alpha, seed)
     return out
@@ -93,6 +94,40 @@ class DuelingBandit(StudyBase):
 
     problem = staticmethod(problem)
 
+    def layout(self, cfg: ExperimentConfig, folder: Path) -> imported.Layout:
+        """Comparisons (``bandit``) on linear problems whose arms' features are ``arms.json``."""
+        bc = cfg.bandit
+        arms = f"arms are 0..{bc.n_arms - 1} (bandit.n_arms = {bc.n_arms})"
+        checks = (
+            *(imported.Check(c, "range", 0, bc.n_arms, why=arms) for c in ("first", "second", "optimal_arm")),
+            imported.Check("label", "binary", why="1: first preferred"),
+            imported.Check("task", "finite"),
+        )
+        horizon = f"contexts are bandit.horizon = {bc.horizon} comparisons (--set bandit.horizon=N for yours)"
+        hints = {"first": horizon, "second": horizon, "label": horizon,
+                 "task": f"theta has bandit.dim = {bc.dim} entries (--set bandit.dim=N)"}  # fmt: skip
+        tables = {"bandit": bdata.bandit_schema(bc.horizon, bc.dim)}
+        return imported.Layout(self.name, tables, {"bandit": checks}, extra_files=("arms.json",), hints=hints)
+
+    def check_imported(self, cfg: ExperimentConfig, brought: imported.Brought) -> dict[str, Any]:
+        bc = cfg.bandit
+        file = brought.folder / "arms.json"
+        raw = imported.read_json(brought, "arms.json")
+        try:
+            phi = np.asarray(raw["phi"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise io.DatasetError(
+                f'{file}: expected {{"phi": [[...], ...]}}, one row of bandit.dim features per arm'
+            ) from None
+        if phi.shape != (bc.n_arms, bc.dim) or not np.isfinite(phi).all():
+            raise io.DatasetError(
+                f"{file}: field 'phi' has shape {phi.shape}, expected (bandit.n_arms, bandit.dim) = "
+                f"({bc.n_arms}, {bc.dim}) of finite numbers (--set bandit.n_arms=K bandit.dim=D for yours)"
+            )
+        test = brought.tables["bandit"]
+        kinds = test.filter(test.column("split").to_numpy(zero_copy_only=False) == "test").column("kind")
+        return {"bandit": to_dict(bc), "phi": phi.tolist(), "kinds": sorted(set(kinds.to_pylist()))}
+
     def evaluate(
         self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
     ) -> Evaluation:
@@ -104,11 +139,11 @@ class DuelingBandit(StudyBase):
         policy.eval()
         t0 = time.perf_counter()
         curves, problems, kinds = [], [], []
-        for kind in bdata.KINDS if split == "test" else ("uniform",):  # pretraining splits: uniform contexts
+        for kind in bdata.kinds_of(dataset) if split == "test" else (None,):  # pretraining splits: every row
             b, thetas, phi = bdata.load(dataset, split, kind)
             curves.append(policy_regret(policy, b, thetas, phi, seed=20_000 + seed))
             problems.append(np.arange(len(b)))
-            kinds.append(np.full(len(b), kind))
+            kinds.append(np.full(len(b), kind or split))
         values = np.concatenate(curves)
         return Evaluation(
             values, np.concatenate(problems), np.concatenate(kinds), time.perf_counter() - t0, len(values)
@@ -119,15 +154,16 @@ class DuelingBandit(StudyBase):
 
     def report(self, ctx: Context) -> StudyReport:
         cfg = ctx.cfg
+        kinds = bdata.kinds_of(ctx.dataset)
         per_seed: dict[tuple[str, int], dict[str, np.ndarray]] = {
-            job: {kind: ev.values[ev.group == kind] for kind in bdata.KINDS} for job, ev in ctx.evals.items()
+            job: {kind: ev.values[ev.group == kind] for kind in kinds} for job, ev in ctx.evals.items()
         }
         per_seed.update(ctx.baselines)
         per_unit: dict[tuple[str, str], list[np.ndarray]] = {}
         for (algo, _), res in per_seed.items():
             for kind, reg in res.items():
                 per_unit.setdefault((algo, kind), []).append(reg)
-        for kind in bdata.KINDS:
+        for kind in kinds:
             b, thetas, phi = bdata.load(ctx.dataset, "test", kind)
             per_unit[("behavior", kind)] = [behavior_regret(b, thetas, phi)]
         curves = regret_curves(per_unit)
@@ -176,7 +212,7 @@ class DuelingBandit(StudyBase):
         return plots.regret_curves(
             ctx.out / "weak_regret.png",
             f"Dueling bandits ({ctx.cfg.preset})",
-            bdata.KINDS,
+            bdata.kinds_of(ctx.dataset),
             {(c.algo, c.kind): (c.mean, c.ci95) for c in curves},
         )
 

@@ -149,6 +149,22 @@ def log_reevaluation(
     return run
 
 
+def log_search(
+    cfg: Any, tags: Mapping[str, str], spec: Any, result: Mapping[str, Any], out: Path, seconds: float
+) -> str:
+    """``--tune``'s run: the base config and the space as params, the best score, the best config and
+    every trial's table as artifacts."""
+    tr = Tracker(cfg.tracking, cfg.tracking.experiment)
+    params = {**flatten(cfg), "search.space": json.dumps(dict(spec.space)), "search.metric": spec.metric,
+              "search.num_samples": str(len(result["trials"]))}  # fmt: skip
+    run = tr.start(f"search-{spec.study}-{spec.algo}", dict(tags), params)
+    tr.metrics(run, {f"best_{spec.metric}": float(result["score"]), "search_seconds": seconds})
+    for name in ("best_config.json", "trials.csv"):
+        tr.artifact(run, out / name)
+    tr.finish(run)
+    return run
+
+
 def log_file(cfg: TrackingConfig, experiment: str, run_id: str, path: Path, folder: str) -> None:
     """One file as an artifact of a run (the sweep's ``git.diff`` under ``provenance``)."""
     Tracker(cfg, experiment).artifact(run_id, path, folder)
