@@ -89,7 +89,8 @@ def _walk(s, g, e, horizon, size, rng):
 
 def tprl_folder(folder: Path, horizon: int = 12, size: int = 10, seed: int = 0) -> Path:
     """Trajectory pairs by hand: two walks of one walker, the one that spent more steps on the goal
-    preferred (ties by a coin), and a third walk as the behavior trajectory."""
+    preferred (ties by a coin), and a third walk as the behavior trajectory. The labeller saw the walks,
+    not their rewards: ``reward_k`` and ``return_k`` are NaN (unknown) except trajectory 1's returns."""
     rng = np.random.default_rng(seed)
     cells = rng.permutation(size * size)[:20]
     goals = np.stack([cells // size, cells % size], 1)
@@ -102,9 +103,11 @@ def tprl_folder(folder: Path, horizon: int = 12, size: int = 10, seed: int = 0) 
             for k in ("1", "2", "3"):
                 o, a, n, r = _walk(rng.integers(0, size, 2), g, e, horizon, size, rng)
                 row |= {f"obs_{k}": o, f"action_{k}": a, f"next_obs_{k}": n, f"reward_{k}": r, f"return_{k}": sum(r)}
-            row["label"] = int(
-                row["return_1"] > row["return_2"] or (row["return_1"] == row["return_2"] and rng.random() < 0.5)
-            )
+            r1, r2 = row["return_1"], row["return_2"]
+            row["label"] = int(r1 > r2 or (r1 == r2 and rng.random() < 0.5))
+            for k in ("1", "2", "3"):
+                row[f"reward_{k}"] = [float("nan")] * horizon  # pandas writes these as nulls in the list
+                row[f"return_{k}"] = row[f"return_{k}"] if k == "1" else float("nan")
             q_obs = rng.integers(0, size, (4, 2))
             row |= {"query_obs": q_obs.tolist(), "query_action": [int(np.argmax(_toward(x, g, size))) for x in q_obs]}
             rows.append(row)
@@ -242,7 +245,9 @@ def test_trajectory_pairs_by_hand_train_icrg_and_deploy(tmp_path):
     checkpoint.save(ck, tmp_path / "ckpt")
     ev = study.evaluate(cfg, str(tmp_path / "ckpt"), str(path), 0)
     assert ev.values.shape == (10, cfg.eval.episodes_per_context) and set(ev.group) == {"low", "high"}
-    assert 0.0 <= ev.metrics["pref_accuracy"] <= 1.0
+    # no true rewards: the metrics that need them are NaN, the agreement with the labels is not
+    assert np.isnan(ev.metrics["reward_pearson"]) and np.isnan(ev.metrics["pref_accuracy"])
+    assert 0.0 <= ev.metrics["pref_accuracy_all"] <= 1.0
 
 
 @pytest.mark.slow

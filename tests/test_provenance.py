@@ -6,6 +6,7 @@ import dataclasses
 import subprocess
 from pathlib import Path
 
+import pytest
 import torch
 
 from icprl.app import provenance, rerun
@@ -43,3 +44,26 @@ def test_rerun_is_refused_across_code_versions_unless_allowed():
     assert "uncommitted changes" in rerun.code_problem(src(git_commit="a" * 40, git_dirty="true"), "a" * 40, False)
     assert "records no git commit" in rerun.code_problem(src(), "a" * 40, False)
     assert rerun.code_problem(src(git_commit="a" * 40), "b" * 40, True) is None
+
+
+def test_reevaluation_rows_carry_the_contexts_behavior_and_the_goals_optimum():
+    """Two seeds of one method on two goals of quality high: the mean return over both seeds' contexts,
+    the contexts' own mean return as the behavior line, the goals' optimal return (closed form)."""
+    import numpy as np
+
+    from icprl.app import reevaluate
+    from icprl.config import preset
+    from icprl.report.records import Evaluation
+    from icprl.tasks import registry
+
+    cfg = preset("smoke")
+    manifest = {"goals": [[0, 0], [9, 9], [3, 4]]}
+
+    def ev(values):
+        v = np.asarray(values, dtype=float)[:, None]
+        return Evaluation(v, np.array([1, 2]), np.array(["high", "high"]), 1.0, 2, context_return=np.array([4.0, 6.0]))
+
+    (row,) = reevaluate.rows("darkroom_iprl", {("icpo", 0): ev([1, 3]), ("icpo", 1): ev([5, 7])}, manifest, cfg)
+    want = registry.get("darkroom").optimal_return(np.array([[9, 9], [3, 4]]), cfg.env).mean()
+    assert (row.algo, row.quality, row.n, row.mean, row.behavior) == ("icpo", "high", 4, 4.0, 5.0)
+    assert row.optimum == pytest.approx(want)

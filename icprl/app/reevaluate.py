@@ -28,6 +28,7 @@ from icprl.report.stats import mean_ci95
 from icprl.runtime import cluster, driver
 from icprl.runtime import output as runtime_log
 from icprl.store import io, storage
+from icprl.tasks import registry
 from icprl.tracking.log import log_reevaluation
 
 SPLITS = {"test": "test", "validation": "val"}
@@ -130,23 +131,40 @@ def select(ev: Evaluation, tasks: set[int] | None, qualities: set[str] | None) -
     )  # fmt: skip
 
 
-def rows(study: str, evals: Mapping[Job, Evaluation]) -> list[ResultRow]:
+def rows(
+    study: str, evals: Mapping[Job, Evaluation], manifest: Mapping[str, Any] | None = None,
+    cfg: ExperimentConfig | None = None,
+) -> list[ResultRow]:  # fmt: skip
     """Mean ± 95% CI per method and context quality over every selected context of every seed: the
-    return (DarkRoom: the mean of a context's episodes), or for bandits the weak regret at the horizon."""
+    return (DarkRoom: the mean of a context's episodes), or for bandits the weak regret at the horizon.
+    Beside them, where the study has them: the contexts' own mean return (the behavior line) and, on
+    DarkRoom goals, the optimal return of the same contexts' goals."""
     s = studies.get(study)
     out = []
+    nan = float("nan")
     for algo in dict.fromkeys(a for a, _ in evals):
         mine = [e for (a, _), e in evals.items() if a == algo]
         groups = {str(g) for e in mine for g in e.group}
         for g in sorted(groups, key=lambda q: (QUALITIES.index(q) if q in QUALITIES else len(QUALITIES), q)):
-            parts = [e.values[e.group.astype(str) == g] for e in mine]
+            keep = [e.group.astype(str) == g for e in mine]
+            parts = [e.values[k] for e, k in zip(mine, keep, strict=True)]
             if study == "dueling_bandit":
                 x, metric = np.concatenate([p[:, -1] for p in parts]), f"weak_regret@h{parts[0].shape[-1]}"
             else:
                 x, metric = np.concatenate([p.reshape(len(p), -1).mean(1) for p in parts]), "return"
             m, ci, _ = mean_ci95(x)
-            nan = float("nan")
-            out.append(ResultRow(study, "reevaluated", s.env, s.setting, algo, g, metric, m, ci, len(x), nan, nan))
+            behavior = optimum = nan
+            if all(e.context_return is not None for e in mine):
+                behavior = float(
+                    np.concatenate([np.asarray(e.context_return)[k] for e, k in zip(mine, keep, strict=True)]).mean()
+                )
+            if s.env == "darkroom" and manifest is not None and cfg is not None:
+                ids = np.concatenate([e.task_id[k] for e, k in zip(mine, keep, strict=True)])
+                goals = np.asarray(manifest["goals"], dtype=np.int64)[ids]
+                optimum = float(np.mean(registry.get(cfg.env.name).optimal_return(goals, cfg.env)))
+            out.append(
+                ResultRow(study, "reevaluated", s.env, s.setting, algo, g, metric, m, ci, len(x), behavior, optimum)
+            )
     return out
 
 
@@ -207,7 +225,7 @@ def run(args: argparse.Namespace, say: Any = print) -> int:
     empty = [job for job, ev in evals.items() if len(ev.values) == 0]
     if empty:
         raise EvaluateError(f"no {args.split} context matches --tasks {args.tasks} --quality {args.quality}")
-    result = rows(src.study, evals)
+    result = rows(src.study, evals, data.manifest, src.cfg)
     params = {
         "split": args.split, "tasks": args.tasks or "all", "quality": args.quality or "all",
         "episodes_per_context": str(src.cfg.eval.episodes_per_context), "dataset": data.dataset,

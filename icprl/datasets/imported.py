@@ -98,6 +98,10 @@ def conform_file(file: Path, expected: pa.Schema, hints: Mapping[str, str] | Non
 
 
 def _conform(arr: pa.Array, typ: pa.DataType, where: Where, column: str, hint: str = "") -> pa.Array:
+    if arr.null_count and pa.types.is_floating(typ) and not pa.types.is_nested(arr.type):
+        # a missing number is NaN (pandas writes a NaN inside a list as null): the value rules say
+        # where NaN is not allowed (a cell, a probability); elsewhere (true rewards you do not know) it is
+        arr = pc.fill_null(arr.cast(pa.float64()), float("nan"))
     if arr.null_count:
         i = int(np.flatnonzero(arr.is_null().to_numpy(zero_copy_only=False))[0])
         raise DatasetError(f"{where(i)}: missing value")

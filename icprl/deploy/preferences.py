@@ -40,7 +40,7 @@ def preference_metrics(
             r2 = estimate_rewards(reward, ctx, tgt.traj(2)).sum(1)
             pred = (r1 > r2).long()
             true1, true2 = tgt.reward_1.sum(1), tgt.reward_2.sum(1)
-            strict = true1 != true2
+            strict = (true1 != true2) & true1.isfinite() & true2.isfinite()  # NaN: a brought pair's unknown rewards
             correct += int((pred[strict] == (true1 > true2)[strict].long()).sum())
             n += int(strict.sum())
             correct_all += int((pred == tgt.label.long()).sum())
@@ -51,7 +51,7 @@ def preference_metrics(
     true = b.reward_3.flatten().cpu().numpy()
     given = rhat.flatten().cpu().numpy()
     out = {
-        "pref_accuracy": correct / max(n, 1),
+        "pref_accuracy": correct / n if n else float("nan"),
         "pref_accuracy_all": correct_all / max(n_all, 1),
         "pref_pairs": float(n),
         "reward_pearson": _pearson(centred, true),

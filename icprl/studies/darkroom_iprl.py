@@ -114,7 +114,6 @@ class DarkRoomIPRL(StudyBase):
         acts = f"DarkRoom has {n_actions} actions"
         common = [imported.Check(c, "range", 0, size, why=cells) for c in ("task", "obs", "next_obs", "query_obs")]
         common += [imported.Check("query_action", "range", 0, n_actions, why=acts)]
-        common += [imported.Check(c, "finite") for c in ("p", "context_return")]
         checks = {
             "iprl": (*common, *(imported.Check(c, "range", 0, n_actions, why=acts) for c in ("action_a", "action_b")),
                      imported.Check("label", "binary", why="1: action_a preferred")),

@@ -122,7 +122,6 @@ class DarkRoomTPRL(TPRLStudyBase):
             *(imported.Check(c, "range", 0, n_actions, why=acts) for c in ["query_action",
               *(f"action_{k}" for k in tdata.TRAJS)]),
             imported.Check("label", "binary", why="1: trajectory 1 preferred"),
-            imported.Check("p", "finite"),
         )  # fmt: skip
         horizon = f"trajectories are env.horizon = {cfg.env.horizon} steps (--set env.horizon=N for yours)"
         hints = {f"{c}_{k}": horizon for k in tdata.TRAJS for c in ("obs", "next_obs", "action", "reward")}
