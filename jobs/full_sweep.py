@@ -13,6 +13,7 @@ import os
 # expert actor's progress in the log file; it reads this when ray is first imported
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
+import json  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -56,9 +57,11 @@ def search(plan: cli.Plan, logs: Path) -> int:
     args, cfg, spec = plan.args, plan.cfg, plan.search
     study = studies.get(spec.study)
     t0 = time.perf_counter()
+    staged = tune_search.staged(study, cfg, spec.algo)
+    stopping = f"no early stopping: {spec.algo}'s stages each restart their steps" if staged else "ASHA on val_loss"
     print(
         f"icprl search: {spec.study} {spec.algo} seed {spec.seed}, {args.num_samples} configs of "
-        f"{', '.join(spec.space)} (Optuna TPE, ASHA on val_loss), ranked by {spec.metric} on the validation tasks"
+        f"{', '.join(spec.space)} (Optuna TPE, {stopping}), ranked by {spec.metric} on the validation tasks"
     )
     with runtime_log.capture(logs / "ray.log", args.verbose) as out:
         cluster.init_ray(args.address, args.num_cpus)
@@ -71,8 +74,14 @@ def search(plan: cli.Plan, logs: Path) -> int:
         tags = {"kind": "search", "study": spec.study, "algo": spec.algo, "data_source": args.dataset or "generated",
                 **provenance.collect()}  # fmt: skip
         run_id = tracking.log_search(cfg, tags, spec, result, logs, time.perf_counter() - t0)
+        # the whole config of the search, not only the searched keys: the held-out run is the same config
         best = logs / "best_config.json"
+        given = dict(item.split("=", 1) for item in [*cli._config_files(args.config), *args.sets])
+        best.write_text(json.dumps({**given, **result["best"]}, indent=2) + "\n")
         brought = f" --dataset {args.dataset}" if args.dataset else ""
+        for flag in ("storage", "tracking_uri", "address"):
+            if getattr(args, flag):
+                brought += f" --{flag.replace('_', '-')} {getattr(args, flag)}"
         print(
             f"\n{tune_search.table(result, spec)}\n\nbest {spec.metric} {result['score']:.4g} with {result['best']} "
             f"-> {best}\nThe held-out evaluation is a separate step: python jobs/full_sweep.py --preset {args.preset} "

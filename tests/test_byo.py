@@ -21,10 +21,11 @@ from icprl import studies
 from icprl.config import ExperimentConfig, override, preset
 from icprl.datasets import build
 from icprl.store import io
+from icprl.studies.base import Context
 
 ROOT = Path(__file__).resolve().parents[1]
-MOVES = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]])
-"""DarkRoom's actions as a person would script them: stay, and the four moves."""
+MOVES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [0, 0]])
+"""DarkRoom's actions as docs/datasets.md numbers them: +x, -x, +y, -y, stay."""
 
 
 def _step(s: np.ndarray, a: int, size: int) -> np.ndarray:
@@ -181,8 +182,18 @@ def test_the_checks_name_the_file_the_column_and_the_row(tmp_path):
         "fixed_size_list<item: float>[2]>[12]); contexts are env.horizon = 12 steps (--set env.horizon=N for yours)"
     )
     assert bad(label_two).startswith(f"{file}: column 'label', row 3: [2 ") and "expected 0 or 1" in bad(label_two)
-    assert bad(typo) == f"{file.parent}: table 'iprl', row 5: split 'tset', expected one of train, val, test"
-    assert bad(moved).endswith("row 80: task_id 20 is in split 'val', at row 0 in 'train'; a task belongs to one split")
+    assert bad(typo) == f"{file}, row 5: split 'tset', expected one of train, val, test"
+    assert bad(moved) == (
+        f"{file}, row 80: task_id 20 is in split 'val', and in 'train' at {file}, row 0; a task belongs to one split"
+    )
+
+    def numbered_otherwise(df):  # actions numbered stay, +x, -x, +y, -y: the moves no longer match
+        df["action_a"] = [[(a + 1) % 5 for a in row] for row in df["action_a"]]
+        df["action_b"] = [[(a + 1) % 5 for a in row] for row in df["action_b"]]
+
+    assert bad(numbered_otherwise).startswith(f"{file}, row 0: step ") and "actions 0..4 are +x, -x, +y, -y" in bad(
+        numbered_otherwise
+    )
     assert f"{file}: column 'query_obs', row 9" in bad(off_grid) and "env.size = 10" in bad(off_grid)
     assert "expected 24" in bad(lambda df: None, **{"env.horizon": 24})
     assert bad(lambda df: df.drop(columns="label", inplace=True)) == f"{file}: missing column 'label' (expected " + (
@@ -192,6 +203,15 @@ def test_the_checks_name_the_file_the_column_and_the_row(tmp_path):
         good, small(cfg, algos=["dpt", "dp2t", "icpo"])
     )
     assert "does not take a brought dataset" in _error(good, cfg, "metaworld_iprl")
+    split = tmp_path / "split"  # a table in several files: errors name the file and its own row
+    (split / "iprl").mkdir(parents=True)
+    frame.iloc[:50].to_parquet(split / "iprl" / "a.parquet")
+    rest = frame.iloc[50:].copy()
+    rest.loc[rest.index[3], "split"] = "tset"
+    rest.to_parquet(split / "iprl" / "b.parquet")
+    assert (
+        _error(split, cfg) == f"{split / 'iprl' / 'b.parquet'}, row 3: split 'tset', expected one of train, val, test"
+    )
     (tmp_path / "empty").mkdir()
     assert "no iprl.parquet (or iprl/*.parquet)" in _error(tmp_path / "empty", cfg)
 
@@ -206,6 +226,10 @@ def test_bandit_comparisons_by_hand_train_and_deploy(tmp_path):
     arms = json.loads((folder / "arms.json").read_text())
     (folder / "arms.json").write_text(json.dumps({"phi": arms["phi"][:4]}))
     assert "field 'phi' has shape (4, 3), expected (bandit.n_arms, bandit.dim) = (5, 3)" in _error(
+        folder, cfg, "dueling_bandit"
+    )
+    (folder / "arms.json").write_text(json.dumps({"phi": list(reversed(arms["phi"]))}))  # arms in another order
+    assert "optimal_arm" in _error(folder, cfg, "dueling_bandit") and "highest utility" in _error(
         folder, cfg, "dueling_bandit"
     )
     (folder / "arms.json").write_text(json.dumps(arms))
@@ -232,7 +256,7 @@ def test_trajectory_pairs_by_hand_train_icrg_and_deploy(tmp_path):
     """A brought T-PRL dataset in-process: ICRG's three stages on it, deployed on its held-out goals."""
     from icprl.pretrain import checkpoint
 
-    cfg = override(preset("smoke"), {"env.horizon": 12})
+    cfg = override(preset("smoke"), {"env.horizon": 12, "tprl.algos": ["icrg"]})
     folder = tprl_folder(tmp_path / "pairs")
     study = studies.get("darkroom_tprl")
     plan = study.import_data(cfg, str(folder), lambda m: None)
@@ -248,6 +272,13 @@ def test_trajectory_pairs_by_hand_train_icrg_and_deploy(tmp_path):
     # no true rewards: the metrics that need them are NaN, the agreement with the labels is not
     assert np.isnan(ev.metrics["reward_pearson"]) and np.isnan(ev.metrics["pref_accuracy"])
     assert 0.0 <= ev.metrics["pref_accuracy_all"] <= 1.0
+    # the report takes the qualities the data has (here two, neither of them "medium")
+    ctx = Context(cfg, "default", plan, str(path), io.read_manifest(path), {}, {("icrg", 0): str(tmp_path / "ckpt")},
+                  {("icrg", 0): ev}, {}, tmp_path / "out", lambda m: None)  # fmt: skip
+    (tmp_path / "out").mkdir()
+    rows = {(r.algo, r.quality): r for r in study.report(ctx).rows if r.metric == "return"}
+    assert set(rows) == {("icrg", "low"), ("icrg", "high")} and rows[("icrg", "high")].n == 5
+    assert np.isnan(rows[("icrg", "high")].behavior)  # the pairs' own returns: trajectory 2's are unknown
 
 
 @pytest.mark.slow
@@ -281,8 +312,9 @@ def test_research_loop_on_a_brought_dataset(tmp_path):
     assert any(ln.endswith("| yes |") for ln in table) and any(ln.endswith("| no |") for ln in table), out
     (best,) = re.findall(r"-> (\S+best_config\.json)", out)
     chosen = json.loads(Path(best).read_text())
-    assert set(chosen) == {"train.lr", "train.lam"} and 1e-4 <= chosen["train.lr"] <= 3e-3
-    assert f"--dataset {folder} --config {best}" in out
+    # the whole config of the search (its --set flags too), so the held-out run below is that config
+    assert chosen["env.horizon"] == "12" and chosen["algos"] == "dp2t,icpo" and 1e-4 <= chosen["train.lr"] <= 3e-3
+    assert f"--dataset {folder} --storage {tmp_path / 'store'} --tracking-uri {uri} --config {best}" in out
 
     out = job(*common, "--studies", "darkroom_iprl", "--config", best)
     assert "| method | low | medium | high |  (return, n = 5)" in out and "| icpo | " in out and "| dp2t | " in out

@@ -93,6 +93,8 @@ def test_search_spaces_are_checked(tmp_path):
         return str(e.value)
 
     assert "changes the dataset" in bad({"data.contexts_per_task": {"randint": [10, 20]}})
+    assert "not read by darkroom_iprl" in bad({"tprl.train.lr": {"uniform": [0, 1]}})
+    assert "field 'algo' is 'icrg'; darkroom_iprl trains" in bad({"train.lr": {"uniform": [0, 1]}}, algo="icrg")
     assert "not a config field" in bad({"train.lrr": {"uniform": [0, 1]}})
     assert "must be one of" in bad({"train.lr": {"gaussian": [0, 1]}})
     assert "searches report 'val_return'" in bad({"train.lr": {"uniform": [0, 1]}}, metric="test_return")

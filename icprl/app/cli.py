@@ -196,6 +196,7 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
             )
         if not Path(args.dataset).expanduser().is_dir():
             raise UsageError(f"--dataset {args.dataset!r}: not a folder (its <table>.parquet files: docs/datasets.md)")
+        args.dataset = str(Path(args.dataset).expanduser().resolve())  # tags, manifests and Ray tasks get one path
     if args.tracking_uri:
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=args.tracking_uri))
     if args.storage:
@@ -271,6 +272,14 @@ def _from_run(args: argparse.Namespace) -> tuple[tuple[str, ...], ExperimentConf
             raise UsageError(problem)
         if src.study not in studies.REGISTRY:
             raise UsageError(f"--from-run {args.from_run!r}: its study {src.study!r} is not in this code's registry")
+        brought = src.tags.get("data_source", "generated")
+        if brought != "generated" and not args.dataset:  # the run trained on a brought folder: the same one
+            if not Path(brought).is_dir():
+                raise UsageError(
+                    f"--from-run {args.from_run!r}: the run trained on the brought dataset {brought}, which is gone; "
+                    "pass --dataset FOLDER"
+                )
+            args.dataset = brought
         return (src.study,), rerun.config(src)
     except rerun.RerunError as e:
         raise UsageError(str(e)) from None

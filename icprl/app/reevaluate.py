@@ -185,7 +185,9 @@ def build_source(args: argparse.Namespace) -> tuple[Source, str]:
     return dataclasses.replace(src, cfg=cfg), uri
 
 
-def parse_filters(args: argparse.Namespace) -> tuple[set[int] | None, set[str] | None]:
+def parse_filters(args: argparse.Namespace, own_labels: bool = False) -> tuple[set[int] | None, set[str] | None]:
+    """``--tasks`` and ``--quality`` as sets; qualities are checked against the generated data's names
+    unless the fits trained on a brought dataset (``own_labels``: its own names, checked once read)."""
     tasks = None
     if args.tasks:
         try:
@@ -196,7 +198,7 @@ def parse_filters(args: argparse.Namespace) -> tuple[set[int] | None, set[str] |
     if args.quality:
         qualities = {q.strip() for q in args.quality.split(",") if q.strip()}
         bad = qualities - {*QUALITIES, "uniform", "dirichlet", "dts"}
-        if bad:
+        if bad and not own_labels:
             raise EvaluateError(f"--quality {args.quality!r}: unknown {sorted(bad)}; choose from {list(QUALITIES)}")
     return tasks, qualities
 
@@ -204,7 +206,7 @@ def parse_filters(args: argparse.Namespace) -> tuple[set[int] | None, set[str] |
 def run(args: argparse.Namespace, say: Any = print) -> int:
     """Deploy, print the table, log the ``eval`` run; returns the exit status."""
     src, uri = build_source(args)
-    tasks, qualities = parse_filters(args)
+    tasks, qualities = parse_filters(args, src.brought is not None)
     split = SPLITS[args.split]
     study = studies.get(src.study)
     root = storage.root(src.cfg.storage)
@@ -221,10 +223,14 @@ def run(args: argparse.Namespace, say: Any = print) -> int:
         line(f"evaluating {what}; Ray's output: {logs / 'ray.log'}")
         run = driver.StudyRun(study, src.cfg, say=line, dataset=src.brought)
         data, evals = driver.evaluate_checkpoints(run, src.checkpoints, split)
+    all_evals = evals
     evals = {job: select(ev, tasks, qualities) for job, ev in evals.items()}
     empty = [job for job, ev in evals.items() if len(ev.values) == 0]
     if empty:
-        raise EvaluateError(f"no {args.split} context matches --tasks {args.tasks} --quality {args.quality}")
+        have = sorted({str(g) for ev in all_evals.values() for g in ev.group})
+        raise EvaluateError(
+            f"no {args.split} context matches --tasks {args.tasks} --quality {args.quality} (its qualities: {have})"
+        )
     result = rows(src.study, evals, data.manifest, src.cfg)
     params = {
         "split": args.split, "tasks": args.tasks or "all", "quality": args.quality or "all",

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from icprl import studies
-from icprl.config import ExperimentConfig, override, settings
+from icprl.config import ExperimentConfig, override, preset, settings
 from icprl.runtime import search
 
 
@@ -86,10 +86,21 @@ def load_search(path: str | Path, metric: str | None = None) -> search.SearchSpe
             raise ValueError(f"{file}: missing field {key!r}")
     if raw["study"] not in studies.REGISTRY:
         raise ValueError(f"{file}: field 'study' is {raw['study']!r}, expected one of {sorted(studies.NAMES)}")
+    study = studies.get(raw["study"])
+    cfg: Any = preset("paper")
+    for part in study.algo_field.split("."):
+        cfg = getattr(cfg, part)
+    if raw["algo"] not in cfg:
+        raise ValueError(f"{file}: field 'algo' is {raw['algo']!r}; {study.name} trains {list(cfg)}")
     types = settings.leaf_types()
     for key, dist in raw["space"].items():
         if key not in types:
             raise ValueError(f"{file}: space key {key!r} is not a config field (see --show-config)")
+        if key.split(".")[0] not in study.sections:
+            raise ValueError(
+                f"{file}: space key {key!r} is not read by {study.name}, which reads "
+                f"{', '.join(f'{x}.*' for x in study.sections)} (e.g. {study.train_field}.lr)"
+            )
         if not searchable(key):
             raise ValueError(f"{file}: space key {key!r} changes the dataset; a search varies training settings only")
         if not isinstance(dist, dict) or len(dist) != 1 or next(iter(dist)) not in search.DISTRIBUTIONS:

@@ -26,7 +26,8 @@ import pyarrow.parquet as pq
 
 import icprl
 from icprl.store import schema
-from icprl.store.io import DatasetError
+from icprl.store.io import MANIFEST, DatasetError, read_manifest
+from icprl.tasks import darkroom
 
 SPLITS = ("train", "val", "test")
 SOURCE = "imported"
@@ -98,7 +99,10 @@ def conform_file(file: Path, expected: pa.Schema, hints: Mapping[str, str] | Non
 
 
 def _conform(arr: pa.Array, typ: pa.DataType, where: Where, column: str, hint: str = "") -> pa.Array:
-    if arr.null_count and pa.types.is_floating(typ) and not pa.types.is_nested(arr.type):
+    if pa.types.is_dictionary(arr.type):  # pandas categoricals
+        arr = arr.dictionary_decode()
+    numeric = pa.types.is_integer(arr.type) or pa.types.is_floating(arr.type) or pa.types.is_null(arr.type)
+    if arr.null_count and pa.types.is_floating(typ) and numeric:
         # a missing number is NaN (pandas writes a NaN inside a list as null): the value rules say
         # where NaN is not allowed (a cell, a probability); elsewhere (true rewards you do not know) it is
         arr = pc.fill_null(arr.cast(pa.float64()), float("nan"))
@@ -184,18 +188,28 @@ class Brought:
     tasks: dict[int, list[float]]
     splits: dict[str, list[int]]
     digest: str
-    extras: dict[str, Any] = field(default_factory=dict)
-    """Parsed ``extra_files`` (``arms.json``)."""
+    starts: dict[str, list[int]] = field(default_factory=dict)
+    """Per table: the first row of each of its files in the concatenated table."""
+
+    def where(self, table: str, row: int) -> str:
+        """``<file>, row <r>``: the file and the row in it of a row of the concatenated table."""
+        k = int(np.searchsorted(self.starts[table], row, side="right")) - 1
+        return f"{self.files[table][k]}, row {row - self.starts[table][k]}"
+
+
+MAX_TASK_ID = 1_000_000
+"""Task ids index the manifest's list of tasks: number them 0..N-1 (not hashes)."""
 
 
 def read_folder(folder: str | Path, layout: Layout) -> Brought:
     """Check every file of the folder against ``layout`` (types, list lengths, values, one split and
     one task per task id, unique contexts, every split present); the checked tables."""
-    root = Path(folder).expanduser()
+    root = Path(folder).expanduser().resolve()
     if not root.is_dir():
         raise DatasetError(f"--dataset {folder}: not a folder (expected <table>.parquet files, see {layout.doc})")
     tables: dict[str, pa.Table] = {}
     files: dict[str, list[str]] = {}
+    starts: dict[str, list[int]] = {}
     h = hashlib.sha256(f"{layout.study}/{schema.SCHEMA_VERSION}".encode())
     for name, expected in layout.tables.items():
         found = table_files(root, name)
@@ -205,57 +219,83 @@ def read_folder(folder: str | Path, layout: Layout) -> Brought:
             raise DatasetError(
                 f"{root}: no {name}.parquet (or {name}/*.parquet): {layout.study} reads table {name!r} ({layout.doc})"
             )
-        parts = []
+        parts, begin = [], [0]
         for f in found:
             t = conform_file(f, expected, layout.hints)
             check_values(f, t, layout.checks.get(name, ()))
             parts.append(t)
+            begin.append(begin[-1] + t.num_rows)
             h.update(f"{name}/{f.name}".encode())
             h.update(f.read_bytes())
         tables[name] = pa.concat_tables(parts)
         files[name] = [str(f) for f in found]
+        starts[name] = begin[:-1]
     for extra in layout.extra_files:
         f = root / extra
         if not f.is_file():
             raise DatasetError(f"{root}: no {extra} ({layout.study} needs it: {layout.doc})")
         h.update(f.read_bytes())
-    tasks: dict[int, list[float]] = {}
+    b = Brought(root, layout, tables, files, {}, {}, "byo-" + h.hexdigest()[:16], starts)
     splits: dict[int, str] = {}
+    first: dict[int, str] = {}
     for name, tab in tables.items():
-        where = f"{root}: table {name!r}"
         split = schema.column_numpy(tab, "split").astype(str)
         ids = schema.column_numpy(tab, "task_id").astype(np.int64)
         task = np.concatenate([schema.column_numpy(tab, c).reshape(len(ids), -1) for c in layout.task_columns], 1)
         ctx = schema.column_numpy(tab, "context_idx").astype(np.int64)
         seen: dict[tuple[int, int], int] = {}
-        first: dict[int, int] = {}
         for i, (s, t, c) in enumerate(zip(split.tolist(), ids.tolist(), ctx.tolist(), strict=True)):
+            at = b.where(name, i)
             if s not in SPLITS:
-                raise DatasetError(f"{where}, row {i}: split {s!r}, expected one of {', '.join(SPLITS)}")
-            if t < 0:
-                raise DatasetError(f"{where}, row {i}: task_id {t} is negative")
-            j = first.setdefault(t, i)
+                raise DatasetError(f"{at}: split {s!r}, expected one of {', '.join(SPLITS)}")
+            if not 0 <= t < MAX_TASK_ID:
+                raise DatasetError(f"{at}: task_id {t}; task ids are 0..{MAX_TASK_ID - 1} (number your tasks 0..N-1)")
+            j = first.setdefault(t, at)
             if splits.setdefault(t, s) != s:
                 raise DatasetError(
-                    f"{where}, row {i}: task_id {t} is in split {s!r}, at row {j} in {splits[t]!r}; "
-                    "a task belongs to one split"
+                    f"{at}: task_id {t} is in split {s!r}, and in {splits[t]!r} at {j}; a task belongs to one split"
                 )
-            if tasks.setdefault(t, task[i].tolist()) != task[i].tolist():
+            if b.tasks.setdefault(t, task[i].tolist()) != task[i].tolist():
                 raise DatasetError(
-                    f"{where}, row {i}: task_id {t} has {'/'.join(layout.task_columns)} {task[i].tolist()}, "
-                    f"at row {j} {tasks[t]}"
+                    f"{at}: task_id {t} has {'/'.join(layout.task_columns)} {task[i].tolist()}, {b.tasks[t]} at {j}"
                 )
             key = (t, c)
             if key in seen:
-                raise DatasetError(f"{where}, row {i}: task_id {t}, context_idx {c} again (first at row {seen[key]})")
+                raise DatasetError(f"{at}: task_id {t}, context_idx {c} again (first at {b.where(name, seen[key])})")
             seen[key] = i
         for s in SPLITS:
             if s not in split:
                 raise DatasetError(
-                    f"{where}: no row of split {s!r} (train and val pretrain and validate, test is deployed on)"
+                    f"{root}: table {name!r} has no row of split {s!r} (train and val pretrain and validate, test is "
+                    "deployed on)"
                 )
-    by_split = {s: sorted(t for t, x in splits.items() if x == s) for s in SPLITS}
-    return Brought(root, layout, tables, files, tasks, by_split, "byo-" + h.hexdigest()[:16])
+    b.splits.update({s: sorted(t for t, x in splits.items() if x == s) for s in SPLITS})
+    return b
+
+
+ACTION_NAMES = "actions 0..4 are +x, -x, +y, -y, stay"
+
+
+def check_moves(b: Brought, table: str, obs: str, action: np.ndarray, next_obs: str, size: int, taken: str) -> None:
+    """:func:`first_bad_step` on columns of a brought table, the row named in the error."""
+    tab = b.tables[table]
+    o, n = schema.column_numpy(tab, obs), schema.column_numpy(tab, next_obs)
+    bad = first_bad_step(o, action, n, size)
+    if bad is not None:
+        i, t = bad
+        raise DatasetError(
+            f"{b.where(table, i)}: step {t}: {next_obs} {n[i, t].tolist()} is not {obs} {o[i, t].tolist()} moved by "
+            f"{taken} {int(action[i, t])} ({ACTION_NAMES}; a move off the grid stays)"
+        )
+
+
+def first_bad_step(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, size: int) -> tuple[int, int] | None:
+    """The first (row, step) whose ``next_obs`` is not DarkRoom's move of ``action`` from ``obs``, or None
+    (``obs`` / ``next_obs`` ``(N, H, 2)``, ``action`` ``(N, H)``): the check that catches an action
+    numbering other than ours."""
+    want = np.clip(obs + darkroom.ACTIONS[action.astype(np.int64)], 0, size - 1)
+    bad = np.argwhere((want != next_obs).any(-1))
+    return (int(bad[0, 0]), int(bad[0, 1])) if len(bad) else None
 
 
 def base_manifest(b: Brought, row_counts: Mapping[str, int], seconds: float) -> dict[str, Any]:
@@ -300,13 +340,30 @@ def list_size(folder: Path, table: str, column: str) -> int | None:
         first = pq.ParquetFile(files[0]).read_row_group(0, columns=[column]).slice(0, 1).column(0)
     except Exception:  # noqa: BLE001 - conform_file names the problem
         return None
-    if len(first) == 0 or not pa.types.is_list(first.type) and not pa.types.is_fixed_size_list(first.type):
+    listed = (
+        pa.types.is_list(first.type) or pa.types.is_large_list(first.type) or pa.types.is_fixed_size_list(first.type)
+    )
+    if len(first) == 0 or not listed:
         return None
     return int(pc.list_value_length(first.combine_chunks())[0].as_py() or 0) or None
 
 
 def is_imported(manifest: Mapping[str, Any]) -> bool:
     return manifest.get("source", {}).get("kind") == SOURCE
+
+
+def store_copy(folder: str | Path) -> dict[str, Any] | None:
+    """The manifest of ``folder`` if it is the store's copy of a brought dataset (what a checkpoint
+    records, and ``jobs/evaluate.py`` deploys from), else None (a folder of your own Parquet files,
+    whatever else it holds)."""
+    file = Path(folder) / MANIFEST
+    try:
+        raw = json.loads(file.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(raw, dict) or not is_imported(raw) or "hash" not in raw:
+        return None
+    return read_manifest(folder)
 
 
 def context_behavior(

@@ -61,4 +61,6 @@ def preference_metrics(
         on_goal = b.reward_3 > 0
         out["reward_hat_goal"] = float(rhat[on_goal].mean()) if on_goal.any() else float("nan")
         out["reward_hat_other"] = float(rhat[~on_goal].mean())
+    elif bool(b.reward_3.isnan().all()):  # a brought dataset without true rewards: nothing to split by
+        out["reward_hat_goal"] = out["reward_hat_other"] = float("nan")
     return out

@@ -76,6 +76,7 @@ def darkroom(
     """DarkRoom returns per (algo, quality) over held-out goals x seeds, beside the calibrated behavior
     and the optimum; an eval run per (algo, seed, quality), a summary run per (algo, quality)."""
     results, per_seed = darkroom_returns(evals, algos, seeds)
+    qualities = tuple(dict.fromkeys(r.quality for r in results))  # a brought dataset's may be its own
     rows = tuple(
         ResultRow(c.study, c.variant, c.env, c.setting, r.algo, r.quality, "return", *r.summary,
                   behavior[r.quality].mean, optimum.mean)
@@ -102,10 +103,10 @@ def darkroom(
     figure = plots.returns_by_quality(
         c.out / "returns_by_quality.png",
         f"DarkRoom {c.setting.upper()} ({c.preset})",
-        QUALITIES,
+        qualities,
         algos,
         {(r.algo, r.quality): r.summary for r in results},
-        {q: behavior[q].mean for q in QUALITIES},
+        {q: behavior[q].mean for q in qualities},
         optimum.mean,
     )
     metrics = {f"return_mean.{r.algo}.{r.quality}": r.summary.mean for r in results}

@@ -40,13 +40,21 @@ class QualityResult:
     context_return: float
 
 
+def ordered_qualities(groups: Iterable[Any]) -> tuple[str, ...]:
+    """The context qualities present, the paper's three first (low, medium, high), then any other
+    (a brought dataset's own labels) in sorted order."""
+    present = {str(g) for g in groups}
+    return tuple(q for q in QUALITIES if q in present) + tuple(sorted(present - set(QUALITIES)))
+
+
 def darkroom_returns(
     evals: Mapping[Job, Evaluation], algos: Sequence[str], seeds: Sequence[int]
 ) -> tuple[list[QualityResult], dict[tuple[str, int, str], tuple[Summary, float]]]:
     """Per (algo, quality) over held-out goals x seeds, and per (algo, seed, quality) alone."""
     results, per_seed = [], {}
+    qualities = ordered_qualities(g for e in evals.values() for g in e.group)
     for algo in algos:
-        for q in QUALITIES:
+        for q in qualities:
             units, ctx = [], []
             for seed in seeds:
                 e = evals[(algo, seed)]

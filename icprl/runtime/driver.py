@@ -18,6 +18,7 @@ from typing import Any
 import ray
 
 from icprl.config import ExperimentConfig, to_dict
+from icprl.datasets import imported
 from icprl.report.records import Evaluation, Job, StudyReport
 from icprl.runtime import data, experts
 from icprl.runtime import evaluate as evaluation
@@ -85,6 +86,11 @@ def prepare_data(run: StudyRun) -> StudyData:
     study, cfg = run.study, run.cfg
     paths: Mapping[int, str] = {}
     if run.dataset is not None:
+        copy = imported.store_copy(run.dataset)
+        if copy is not None:  # a brought dataset already in a store: deployed from as it is
+            run.say(f"data: {run.dataset} (brought from {copy['source']['folder']})")
+            plan = DataPlan(copy["hash"], {}, imported.shard_table, lambda counts, seconds: copy)
+            return StudyData(plan, run.dataset, copy, paths)
         plan = study.import_data(cfg, run.dataset, run.say)
     else:
         need = study.prerequisites(cfg)

@@ -149,6 +149,13 @@ def _trial(config: dict[str, Any], base: dict[str, Any], study: Study, spec: Sea
     tune.report({spec.metric: validation_score(study, ev), "checkpoint_path": ckpt, "step": tc.max_steps})
 
 
+def staged(study: Study, cfg: ExperimentConfig, algo: str) -> bool:
+    """Whether ``algo``'s fit has several stages (ICRG: reward model, values, policy). Each restarts its
+    steps and reports a loss of its own, so ASHA's rungs would compare one stage's loss with another's:
+    a staged search runs every sampled config to its end (no early stopping)."""
+    return any(len(t.stages) > 1 for t in study.cost(cfg).trials if t.algo == algo)
+
+
 def run_search(
     cfg: ExperimentConfig, study: Study, spec: SearchSpec, dataset: str, device: str, num_samples: int,
     concurrent: int, out: Path,
@@ -158,7 +165,7 @@ def run_search(
     tc = cfg
     for part in study.train_field.split("."):
         tc = getattr(tc, part)
-    scheduler = ASHAScheduler(
+    scheduler = None if staged(study, cfg, spec.algo) else ASHAScheduler(
         metric="val_loss", mode="min", time_attr="step",
         # one past the fit's last step: ASHA stops a trial that reaches max_t, which would cut it off
         # between its last validation loss and its deployment on the validation tasks
@@ -208,10 +215,11 @@ def run_search(
 
 
 def table(result: Mapping[str, Any], spec: SearchSpec) -> str:
-    """Every trial, best first: its settings, its validation score, its steps, whether ASHA stopped it."""
+    """Every trial, best first: its settings, its validation score, its steps, whether ASHA stopped it
+    (at a rung, the last one included: a fit culled at its last step is not deployed)."""
     keys = list(spec.space)
     sign = -1 if spec.mode == "max" else 1
-    lines = [f"| {' | '.join(keys)} | {spec.metric} | steps | stopped early |", "|" + "---|" * (len(keys) + 3)]
+    lines = [f"| {' | '.join(keys)} | {spec.metric} | steps | stopped by ASHA |", "|" + "---|" * (len(keys) + 3)]
     for r in sorted(result["trials"], key=lambda x: (x[spec.metric] is None, sign * (x[spec.metric] or 0))):
         score = "-" if r[spec.metric] is None else f"{r[spec.metric]:.4g}"
         early = "failed" if r["error"] else "yes" if r["stopped_early"] else "no"

@@ -32,7 +32,7 @@ from icprl.pretrain import icrg
 from icprl.pretrain.fit import Problem, Report
 from icprl.report import builders
 from icprl.report.records import Evaluation, Job, StudyReport
-from icprl.store.io import MANIFEST, DatasetError, read_manifest
+from icprl.store.io import DatasetError
 
 Say = Callable[[str], None]
 
@@ -183,12 +183,6 @@ class StudyBase:
         return {}
 
     def import_data(self, cfg: ExperimentConfig, folder: str, say: Say) -> DataPlan:
-        if (Path(folder) / MANIFEST).is_file():  # the store's copy of a brought dataset (a fit's, re-evaluated)
-            manifest = read_manifest(folder)
-            if not imported.is_imported(manifest):
-                raise DatasetError(f"--dataset {folder}: a generated dataset; bring a folder of Parquet files")
-            say(f"data: {folder} (brought from {manifest['source']['folder']})")
-            return DataPlan(manifest["hash"], {}, imported.shard_table, lambda counts, seconds: manifest)
         layout = self.layout(cfg, Path(folder).expanduser())
         if layout is None:
             raise DatasetError(f"--dataset: {self.name} does not take a brought dataset; {IMPORTING}")

@@ -134,6 +134,13 @@ class DarkRoomIPRL(StudyBase):
                 f"{brought.folder}: no dpt.parquet (reward contexts), so DPT cannot be trained: "
                 f"--set algos={rest}, or add the table (docs/datasets.md)"
             )
+        size = cfg.env.size
+        t = brought.tables["iprl"]
+        a, b_, y = (schema.column_numpy(t, c) for c in ("action_a", "action_b", "label"))
+        imported.check_moves(brought, "iprl", "obs", np.where(y == 1, a, b_), "next_obs", size, "the preferred action")
+        if "dpt" in brought.tables:
+            act = schema.column_numpy(brought.tables["dpt"], "action")
+            imported.check_moves(brought, "dpt", "obs", act, "next_obs", size, "action")
         q = brought.tables["iprl"].schema.field("query_obs").type.list_size
         dims = schema.Dims(cfg.env.horizon, q, 2, 2, 0)
         return {"env": to_dict(cfg.env), "data": to_dict(cfg.data), "dims": dataclasses.asdict(dims)}

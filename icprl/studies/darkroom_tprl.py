@@ -130,7 +130,11 @@ class DarkRoomTPRL(TPRLStudyBase):
         return imported.Layout(self.name, table, {tdata.TABLE: checks}, hints=hints)
 
     def check_imported(self, cfg: ExperimentConfig, brought: imported.Brought) -> dict[str, Any]:
-        q = brought.tables[tdata.TABLE].schema.field("query_obs").type.list_size
+        tab = brought.tables[tdata.TABLE]
+        for k in tdata.TRAJS:
+            act = schema.column_numpy(tab, f"action_{k}")
+            imported.check_moves(brought, tdata.TABLE, f"obs_{k}", act, f"next_obs_{k}", cfg.env.size, f"action_{k}")
+        q = tab.schema.field("query_obs").type.list_size
         tprl = {"queries": q, "table": tdata.TABLE, "schema_version": schema.SCHEMA_VERSION}
         return {"study": self.name, "env": to_dict(cfg.env), "data": to_dict(cfg.data), "tprl": tprl}
 

@@ -26,7 +26,7 @@ from icprl.pretrain.fit import Problem
 from icprl.report import plots, tables
 from icprl.report.records import Evaluation, RunRecord, StudyReport
 from icprl.report.summaries import regret_curves, regret_rows
-from icprl.store import io, storage
+from icprl.store import io, schema, storage
 from icprl.studies.base import Baseline, Context, DataPlan, Say, StudyBase, Trials
 
 REPORT_STEPS = (10, 50, 100, 200)
@@ -124,7 +124,16 @@ class DuelingBandit(StudyBase):
                 f"{file}: field 'phi' has shape {phi.shape}, expected (bandit.n_arms, bandit.dim) = "
                 f"({bc.n_arms}, {bc.dim}) of finite numbers (--set bandit.n_arms=K bandit.dim=D for yours)"
             )
-        test = brought.tables["bandit"]
+        tab = brought.tables["bandit"]
+        best = (schema.column_numpy(tab, "task").astype(np.float64) @ phi.T).argmax(1)
+        wrong = np.flatnonzero(best != schema.column_numpy(tab, "optimal_arm"))
+        if wrong.size:
+            i = int(wrong[0])
+            raise io.DatasetError(
+                f"{brought.where('bandit', i)}: optimal_arm {int(schema.column_numpy(tab, 'optimal_arm')[i])}, but "
+                f"arm {int(best[i])} has the highest utility phi . theta (arms.json's phi, the row's task)"
+            )
+        test = tab
         kinds = test.filter(test.column("split").to_numpy(zero_copy_only=False) == "test").column("kind")
         return {"bandit": to_dict(bc), "phi": phi.tolist(), "kinds": sorted(set(kinds.to_pylist()))}
 
