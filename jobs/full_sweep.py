@@ -57,8 +57,8 @@ def search(plan: cli.Plan, logs: Path) -> int:
     args, cfg, spec = plan.args, plan.cfg, plan.search
     study = studies.get(spec.study)
     t0 = time.perf_counter()
-    staged = tune_search.staged(study, cfg, spec.algo)
-    stopping = f"no early stopping: {spec.algo}'s stages each restart their steps" if staged else "ASHA on val_loss"
+    why = tune_search.why_no_asha(study, cfg, spec)
+    stopping = f"no early stopping: {why}" if why else "ASHA on val_loss"
     print(
         f"icprl search: {spec.study} {spec.algo} seed {spec.seed}, {args.num_samples} configs of "
         f"{', '.join(spec.space)} (Optuna TPE, {stopping}), ranked by {spec.metric} on the validation tasks"

@@ -295,7 +295,9 @@ def test_research_loop_on_a_brought_dataset(tmp_path):
     space = tmp_path / "space.json"
     space.write_text(json.dumps({
         "study": "darkroom_iprl", "algo": "icpo",
-        "space": {"train.lr": {"loguniform": [1e-4, 3e-3]}, "train.lam": {"uniform": [0.0, 1.0]}},
+        # optimizer settings only: ASHA compares validation losses of one objective (a searched lambda
+        # would change what the loss measures, and the search would run without it)
+        "space": {"train.lr": {"loguniform": [1e-4, 3e-3]}, "train.batch_size": {"choice": [8, 16, 32]}},
         "asha": {"grace_period": 15, "reduction_factor": 2},
     }))  # fmt: skip
 
@@ -314,6 +316,7 @@ def test_research_loop_on_a_brought_dataset(tmp_path):
     chosen = json.loads(Path(best).read_text())
     # the whole config of the search (its --set flags too), so the held-out run below is that config
     assert chosen["env.horizon"] == "12" and chosen["algos"] == "dp2t,icpo" and 1e-4 <= chosen["train.lr"] <= 3e-3
+    assert chosen["train.batch_size"] in (8, 16, 32)
     assert f"--dataset {folder} --storage {tmp_path / 'store'} --tracking-uri {uri} --config {best}" in out
 
     out = job(*common, "--studies", "darkroom_iprl", "--config", best)

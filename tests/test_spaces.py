@@ -98,3 +98,24 @@ def test_search_spaces_are_checked(tmp_path):
     assert "not a config field" in bad({"train.lrr": {"uniform": [0, 1]}})
     assert "must be one of" in bad({"train.lr": {"gaussian": [0, 1]}})
     assert "searches report 'val_return'" in bad({"train.lr": {"uniform": [0, 1]}}, metric="test_return")
+
+
+def test_asha_only_compares_losses_of_one_objective():
+    """ASHA culls on validation loss: a search over the objective's own settings, or over ICRG's stages
+    (each restarts its steps), runs every config to its end instead."""
+    from icprl import studies
+    from icprl.runtime.search import SearchSpec, why_no_asha
+
+    cfg = preset("laptop")
+
+    def why(study, algo, *keys):
+        return why_no_asha(
+            studies.get(study), cfg, SearchSpec(study, algo, 0, "val_return", "max", dict.fromkeys(keys), 100, 2)
+        )
+
+    assert why("darkroom_iprl", "icpo", "train.lr", "train.batch_size", "model.n_layer") is None
+    assert (
+        why("darkroom_iprl", "icpo", "train.lr", "train.lam") == "train.lam changes what the validation loss measures"
+    )
+    assert why("dueling_bandit", "icpo", "bandit.train.lr", "bandit.model.n_embd") is None
+    assert why("darkroom_tprl", "icrg", "tprl.train.lr") == "icrg's stages each restart their steps"

@@ -149,11 +149,25 @@ def _trial(config: dict[str, Any], base: dict[str, Any], study: Study, spec: Sea
     tune.report({spec.metric: validation_score(study, ev), "checkpoint_path": ckpt, "step": tc.max_steps})
 
 
-def staged(study: Study, cfg: ExperimentConfig, algo: str) -> bool:
-    """Whether ``algo``'s fit has several stages (ICRG: reward model, values, policy). Each restarts its
-    steps and reports a loss of its own, so ASHA's rungs would compare one stage's loss with another's:
-    a staged search runs every sampled config to its end (no early stopping)."""
-    return any(len(t.stages) > 1 for t in study.cost(cfg).trials if t.algo == algo)
+LOSS_NEUTRAL = ("lr", "weight_decay", "batch_size", "grad_clip")
+"""Training settings that leave the validation loss's definition as it is (optimizer settings; the
+model sections too): ASHA may compare two trials' validation losses only if they measure the same thing."""
+
+
+def why_no_asha(study: Study, cfg: ExperimentConfig, spec: SearchSpec) -> str | None:
+    """Why this search runs every sampled config to its end (no ASHA), or None.
+
+    ICRG's fits have stages (reward model, values, policy) that each restart their steps and report a
+    loss of their own. And a searched setting of the objective (ICPO's lambda or beta, T-PRL's eta, ...)
+    changes what the validation loss measures: in the laptop search of 2026-12-16 the losses at
+    lambda = 0.9 were 0.67 and at lambda = 0.1 1.49, so ASHA culled every small-lambda trial at its
+    first rung for a loss that was never comparable."""
+    if any(len(t.stages) > 1 for t in study.cost(cfg).trials if t.algo == spec.algo):
+        return f"{spec.algo}'s stages each restart their steps"
+    changing = [k for k in spec.space if ".model." not in f".{k}" and k.rsplit(".", 1)[-1] not in LOSS_NEUTRAL]
+    if changing:
+        return f"{', '.join(changing)} change{'s' if len(changing) == 1 else ''} what the validation loss measures"
+    return None
 
 
 def run_search(
@@ -165,7 +179,7 @@ def run_search(
     tc = cfg
     for part in study.train_field.split("."):
         tc = getattr(tc, part)
-    scheduler = None if staged(study, cfg, spec.algo) else ASHAScheduler(
+    scheduler = None if why_no_asha(study, cfg, spec) else ASHAScheduler(
         metric="val_loss", mode="min", time_attr="step",
         # one past the fit's last step: ASHA stops a trial that reaches max_t, which would cut it off
         # between its last validation loss and its deployment on the validation tasks
