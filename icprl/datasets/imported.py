@@ -42,10 +42,9 @@ class Check:
 
     column: str
     rule: str
-    """``range`` (integers in [lo, hi)), ``binary`` (0 or 1), ``finite``, ``member`` (one of ``values``)."""
+    """``range`` (integers in [lo, hi)), ``binary`` (0 or 1) or ``finite``."""
     lo: float = 0
     hi: float = 0
-    values: tuple[str, ...] = ()
     why: str = ""
     """What the bound is, in the user's words (``env.size = 3``)."""
 
@@ -159,9 +158,6 @@ def check_values(file: Path, table: pa.Table, checks: Sequence[Check]) -> None:
             ok, text = (lambda x: (x == 0) | (x == 1)), "0 or 1"
         elif c.rule == "finite":
             ok, text = (lambda x: np.isfinite(x)), "finite numbers"
-        elif c.rule == "member":
-            ok = lambda x, c=c: np.isin(x.astype(str), c.values)  # noqa: E731
-            text = "one of " + ", ".join(c.values)
         else:
             raise ValueError(f"unknown check rule {c.rule!r}")
         i = _rows_where(table, c.column, ok)
