@@ -100,7 +100,8 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
         "--tune",
         default=None,
         metavar="SPACE.json",
-        help="search the file's settings on the validation tasks (Optuna TPE + ASHA), write the best config",
+        help="search the file's settings on the validation tasks (Optuna TPE; ASHA where the losses compare), "
+        "write the best config",
     )
     ap.add_argument(
         "--metric", default=None, help="with --tune: the validation metric (val_return; bandits val_weak_regret)"
