@@ -13,7 +13,6 @@ import os
 # expert actor's progress in the log file; it reads this when ray is first imported
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
-import json  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -49,6 +48,7 @@ def search(plan: cli.Plan, logs: Path) -> int:
 
     from icprl import estimate, studies
     from icprl.app import provenance
+    from icprl.config import field_at
     from icprl.runtime import cluster, driver
     from icprl.runtime import output as runtime_log
     from icprl.runtime import search as tune_search
@@ -68,16 +68,16 @@ def search(plan: cli.Plan, logs: Path) -> int:
         print(f"Ray's own output: {logs / 'ray.log'}", file=out, flush=True)
         say = lambda m: print(f"{spec.study}: {m}", file=out, flush=True)  # noqa: E731
         data = driver.prepare_data(driver.StudyRun(study, cfg, say=say, dataset=args.dataset))
-        device = cluster.resolve_device(cli._train(cli.Variant(spec.study, "", cfg)).device)
+        device = cluster.resolve_device(field_at(cfg, study.train_field).device)
         concurrent = max(1, int(cluster.cluster_cpus() // 1))
-        result = tune_search.run_search(cfg, study, spec, data.dataset, device, args.num_samples, concurrent, logs)
+        given = dict(item.split("=", 1) for item in [*cli._config_files(args.config), *args.sets])
+        result = tune_search.run_search(
+            cfg, study, spec, data.dataset, device, args.num_samples, concurrent, logs, given
+        )
         tags = {"kind": "search", "study": spec.study, "algo": spec.algo, "data_source": args.dataset or "generated",
                 **provenance.collect()}  # fmt: skip
         run_id = tracking.log_search(cfg, tags, spec, result, logs, time.perf_counter() - t0)
-        # the whole config of the search, not only the searched keys: the held-out run is the same config
         best = logs / "best_config.json"
-        given = dict(item.split("=", 1) for item in [*cli._config_files(args.config), *args.sets])
-        best.write_text(json.dumps({**given, **result["best"]}, indent=2) + "\n")
         brought = f" --dataset {args.dataset}" if args.dataset else ""
         for flag in ("storage", "tracking_uri", "address"):
             if getattr(args, flag):

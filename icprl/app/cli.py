@@ -19,7 +19,7 @@ from typing import Any
 
 from icprl import estimate, studies
 from icprl.app import provenance, rerun, spaces
-from icprl.config import ExperimentConfig, TrainConfig, locations, override, preset, presets, settings
+from icprl.config import ExperimentConfig, TrainConfig, field_at, locations, override, preset, presets, settings
 from icprl.store import storage
 
 PRESETS = ("smoke", "laptop", "paper")
@@ -150,19 +150,12 @@ class Plan:
         return sum(len(v.cfg.seeds) * len(_algos(v)) for v in self.variants)
 
 
-def _field(cfg: ExperimentConfig, dotted: str) -> Any:
-    node: Any = cfg
-    for part in dotted.split("."):
-        node = getattr(node, part)
-    return node
-
-
 def _algos(v: Variant) -> tuple[str, ...]:
-    return tuple(_field(v.cfg, studies.get(v.study).algo_field))
+    return tuple(field_at(v.cfg, studies.get(v.study).algo_field))
 
 
 def _train(v: Variant) -> TrainConfig:
-    return _field(v.cfg, studies.get(v.study).train_field)
+    return field_at(v.cfg, studies.get(v.study).train_field)
 
 
 def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:

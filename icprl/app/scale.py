@@ -31,7 +31,7 @@ import pyarrow.dataset as pads
 
 from icprl import estimate, studies
 from icprl.app.console import bytes_text
-from icprl.config import ExperimentConfig
+from icprl.config import ExperimentConfig, field_at
 from icprl.pretrain import checkpoint
 from icprl.store import io, storage
 
@@ -70,12 +70,6 @@ class StudyFigures:
     eval_every: int
     problems: list[str] = field(default_factory=list)
     projection: dict[str, float] = field(default_factory=dict)
-
-
-def _field(cfg: Any, dotted: str) -> Any:
-    for part in dotted.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
 
 
 def split_counts(dataset: str, table: str) -> dict[str, int]:
@@ -120,7 +114,7 @@ def measure(name: str, cfg: ExperimentConfig, full: ExperimentConfig, result: An
     for t, want in expected.items():
         if rows[t] != want:
             problems.append(f"{name}: table {t} has rows {rows[t]} per split, expected {want}")
-    model = _field(cfg, study.train_field.rsplit(".", 1)[0] + ".model" if "." in study.train_field else "model")
+    model = field_at(cfg, study.train_field.rsplit(".", 1)[0] + ".model" if "." in study.train_field else "model")
     fits = []
     for (algo, seed), ck in sorted(result.checkpoints.items()):
         c = checkpoint.read(storage.local(ck))
@@ -153,12 +147,12 @@ def measure(name: str, cfg: ExperimentConfig, full: ExperimentConfig, result: An
         infos = [io.read_manifest(p) for p in result.experts.values()]
         if infos:
             expert_steps = sum(i["train_seconds"] for i in infos) / max(1, sum(i["steps"] for i in infos))
-    full_tc = _field(full, study.train_field)
+    full_tc = field_at(full, study.train_field)
     fig = StudyFigures(
         name, rows, expected, {t: dict(v) for t, v in study.rows(full).items()}, _bytes(result.dataset),
         float(result.data_seconds), float(manifest.get("generation_seconds", 0.0)), expert_steps, fits,
         sum(e.seconds for e in evals), max((e.peak_rss_mb for e in evals), default=0.0),
-        len(_field(full, study.algo_field)) * len(full.seeds), full_tc.max_steps, full_tc.eval_every, problems,
+        len(field_at(full, study.algo_field)) * len(full.seeds), full_tc.max_steps, full_tc.eval_every, problems,
     )  # fmt: skip
     return fig
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from icprl import studies
-from icprl.config import ExperimentConfig, override, preset, settings
+from icprl.config import ExperimentConfig, field_at, override, preset, settings
 from icprl.runtime import search
 
 
@@ -87,11 +87,9 @@ def load_search(path: str | Path, metric: str | None = None) -> search.SearchSpe
     if raw["study"] not in studies.REGISTRY:
         raise ValueError(f"{file}: field 'study' is {raw['study']!r}, expected one of {sorted(studies.NAMES)}")
     study = studies.get(raw["study"])
-    cfg: Any = preset("paper")
-    for part in study.algo_field.split("."):
-        cfg = getattr(cfg, part)
-    if raw["algo"] not in cfg:
-        raise ValueError(f"{file}: field 'algo' is {raw['algo']!r}; {study.name} trains {list(cfg)}")
+    algos = field_at(preset("paper"), study.algo_field)
+    if raw["algo"] not in algos:
+        raise ValueError(f"{file}: field 'algo' is {raw['algo']!r}; {study.name} trains {list(algos)}")
     types = settings.leaf_types()
     for key, dist in raw["space"].items():
         if key not in types:

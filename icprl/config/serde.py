@@ -60,6 +60,13 @@ _CONFIG_CLASSES: dict[str, type] = {
 """Every config dataclass of this module by name (how :func:`from_dict` finds nested types)."""
 
 
+def field_at(cfg: Any, dotted: str) -> Any:
+    """The field (or section) of ``cfg`` at a dotted path, e.g. ``"tprl.train"`` (a study's ``train_field``)."""
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
 def override(cfg: ExperimentConfig, changes: dict[str, Any]) -> ExperimentConfig:
     """A copy of ``cfg`` with dotted-path fields replaced, e.g. ``{"train.lam": 5.0, "algos": ["icpo"]}``.
 

@@ -13,6 +13,7 @@ import torch
 
 from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, ExperimentConfig
+from icprl.datasets import imported
 from icprl.datasets.loader import ContextBatch
 from icprl.models.policy import DiscretePolicy
 from icprl.tasks import darkroom as dr
@@ -65,11 +66,20 @@ def deploy_offline(
 
 
 def reference_returns(
-    manifest: dict[str, Any], cfg: ExperimentConfig, episodes_per_task: int = 200
+    manifest: dict[str, Any], cfg: ExperimentConfig, episodes_per_task: int = 200, contexts: Any = None
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per held-out goal: the calibrated behavior mixture's mean return at each quality
-    ``(n_tasks,)`` and the optimal return ``(n_tasks,)``."""
+    ``(n_tasks,)`` and the optimal return ``(n_tasks,)``.
+
+    A brought dataset (``--dataset``) has no calibrated mixture to roll out: its behavior line is the
+    held-out ``contexts``' own returns (their ``task_id``, ``quality`` and ``context_return``), per quality."""
     goals = np.asarray(manifest["goals"], dtype=np.int64)[manifest["splits"]["test"]]
+    optimum = np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
+    if imported.is_imported(manifest):
+        if contexts is None:
+            raise ValueError("a brought dataset's behavior line is its held-out contexts' returns: pass contexts")
+        m = contexts
+        return imported.context_behavior(m.task_id, m.quality, m.context_return, manifest["splits"]["test"]), optimum
     behavior: dict[str, np.ndarray] = {}
     for q in QUALITIES:
         p = manifest["calibration"][q]["p"]
@@ -77,4 +87,4 @@ def reference_returns(
         g = np.repeat(goals, episodes_per_task, axis=0)
         ro = beh.rollout_mixed(g, np.full(len(g), p), cfg.env.horizon, cfg.env.size, cfg.env.start, rng)
         behavior[q] = ro.rewards.sum(1).reshape(len(goals), episodes_per_task).mean(1)
-    return behavior, np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
+    return behavior, optimum

@@ -29,7 +29,7 @@ from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 from ray.util.placement_group import PlacementGroup
 
-from icprl.config import ExperimentConfig, from_dict, override, to_dict
+from icprl.config import ExperimentConfig, field_at, from_dict, override, to_dict
 from icprl.report.records import Evaluation
 from icprl.runtime.fit import PLACEMENT_GROUP, fit_policy
 from icprl.store import storage
@@ -137,9 +137,7 @@ def validation_score(study: Study, ev: Evaluation) -> float:
 def _trial(config: dict[str, Any], base: dict[str, Any], study: Study, spec: SearchSpec, dataset: str, device: str):
     cfg = override(from_dict(ExperimentConfig, base), config)
     name = f"search-{study.name}-{spec.algo}-{tune.get_context().get_trial_id()}"
-    tc = cfg
-    for part in study.train_field.split("."):
-        tc = getattr(tc, part)
+    tc = field_at(cfg, study.train_field)
     ckpt = fit_policy(cfg, study, spec.algo, spec.seed, dataset, device, tc.num_workers, name, [TuneReportCallback()])
     # deployed in the trial's own process, which books no CPU (the fit's worker has released its CPU):
     # a one-CPU evaluation task could wait behind the next trial's fit
@@ -172,13 +170,12 @@ def why_no_asha(study: Study, cfg: ExperimentConfig, spec: SearchSpec) -> str | 
 
 def run_search(
     cfg: ExperimentConfig, study: Study, spec: SearchSpec, dataset: str, device: str, num_samples: int,
-    concurrent: int, out: Path,
+    concurrent: int, out: Path, fixed: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """The search; returns the best trial's settings, its score and the table of every trial (also
-    written to ``out``: ``best_config.json``, ``trials.csv``)."""
-    tc = cfg
-    for part in study.train_field.split("."):
-        tc = getattr(tc, part)
+    written to ``out``: ``trials.csv``, and ``best_config.json``: the ``fixed`` settings the search ran
+    with, as ``--set`` gave them, then the best trial's)."""
+    tc = field_at(cfg, study.train_field)
     scheduler = None if why_no_asha(study, cfg, spec) else ASHAScheduler(
         metric="val_loss", mode="min", time_attr="step",
         # one past the fit's last step: ASHA stops a trial that reaches max_t, which would cut it off
@@ -221,7 +218,8 @@ def run_search(
     best = (max if spec.mode == "max" else min)(done, key=lambda x: x[spec.metric])
     settings = {k: best[k] for k in spec.space}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "best_config.json").write_text(json.dumps(settings, indent=2) + "\n")
+    # the whole config of the search, not only the searched keys: the held-out run is the same config
+    (out / "best_config.json").write_text(json.dumps({**(fixed or {}), **settings}, indent=2) + "\n")
     keys = list(rows[0])
     lines = [",".join(keys)] + [",".join("" if x[k] is None else str(x[k]) for k in keys) for x in rows]
     (out / "trials.csv").write_text("\n".join(lines) + "\n")

@@ -164,14 +164,9 @@ class DarkRoomIPRL(StudyBase):
 
     def report(self, ctx: Context) -> StudyReport:
         cfg = ctx.cfg
-        if imported.is_imported(ctx.manifest):  # no calibrated mixture to roll out: the contexts' own returns
-            _, meta = loader.load(ctx.dataset, "iprl", "test")
-            test = ctx.manifest["splits"]["test"]
-            behavior = imported.context_behavior(meta.task_id, meta.quality, meta.context_return, test)
-            goals = np.asarray(ctx.manifest["goals"], dtype=np.int64)[test]
-            optimum = np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
-        else:
-            behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
+        # a brought dataset's behavior line is its held-out contexts' own returns
+        contexts = loader.load(ctx.dataset, "iprl", "test")[1] if imported.is_imported(ctx.manifest) else None
+        behavior, optimum = reference_returns(dict(ctx.manifest), cfg, contexts=contexts)
         c = self.common(ctx)
         behavior_s = {q: mean_ci95(v) for q, v in behavior.items()}
         return builders.darkroom(c, ctx.evals, cfg.algos, cfg.seeds, behavior_s, mean_ci95(optimum))

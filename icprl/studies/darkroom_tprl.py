@@ -41,7 +41,6 @@ from icprl.report.summaries import reward_summaries
 from icprl.store import io, schema
 from icprl.studies.base import Context, DataPlan, Say, TPRLStudyBase, Trials
 from icprl.tasks import darkroom as dr
-from icprl.tasks import registry
 
 
 def domain(cfg: ExperimentConfig) -> icrg.Domain:
@@ -172,11 +171,7 @@ class DarkRoomTPRL(TPRLStudyBase):
         if imported.is_imported(ctx.manifest):
             # no calibrated mixtures: the behavior line is the pairs' own returns, and the Bayes bound
             # (a posterior over goals under those mixtures) does not exist
-            _, m = tdata.load(ctx.dataset, "test")
-            test = ctx.manifest["splits"]["test"]
-            behavior = imported.context_behavior(m.task_id, m.quality, m.context_return, test)
-            goals = np.asarray(ctx.manifest["goals"], dtype=np.int64)[test]
-            optimum = np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
+            behavior, optimum = reference_returns(dict(ctx.manifest), cfg, contexts=tdata.load(ctx.dataset, "test")[1])
             bound = float("nan")
         else:
             behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
