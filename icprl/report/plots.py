@@ -7,13 +7,14 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from icprl.report.stats import Summary
 
 
 def _subplots(*grid: int, figsize: tuple[float, float], **kw: Any) -> tuple[Any, Any]:
     """A figure and its axes without pyplot (no global backend: the Agg canvas draws it)."""
+    from matplotlib.figure import Figure  # here: every Train worker imports this module, none draws
+
     fig = Figure(figsize=figsize)
     return fig, fig.subplots(*grid, **kw)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy import stats
 
 
 class Summary(NamedTuple):
@@ -22,5 +21,7 @@ def mean_ci95(values: np.ndarray) -> Summary:
         raise ValueError("mean_ci95 of no values")
     if x.size == 1:
         return Summary(float(x[0]), 0.0, 1)
+    from scipy import stats  # here, not at the top: every Train worker imports this module (0.6 s)
+
     half = stats.t.ppf(0.975, df=x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
     return Summary(float(x.mean()), float(half), int(x.size))

@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 
-from icprl.behavior import sac_experts
 from icprl.config import QUALITIES, MetaWorldConfig
 from icprl.report.records import Evaluation, Job, ResultRow
 from icprl.report.stats import Summary, mean_ci95
@@ -86,6 +85,8 @@ class MetaWorldRow:
 
 def expert_history(expert: str) -> list[dict[str, float]]:
     """An expert's SAC evaluation history (read from this node's copy of an object-store expert)."""
+    from icprl.behavior import sac_experts  # here: it imports SB3 and Meta-World, which a fit's workers don't need
+
     return json.loads((storage.local(expert) / sac_experts.HISTORY_FILE).read_text())
 
 
@@ -104,6 +105,8 @@ def metaworld_references(
         out["context"][q] = float(meta.context_return[sel].mean())
     by_id = {e["task_id"]: e for e in experts}
     out["expert"] = mean_ci95(np.array([by_id[t]["converged_return"] for t in test]))
+    from icprl.behavior import sac_experts
+
     budget = m.sac_scratch_episodes * m.horizon
     scratch = [sac_experts.scratch_baseline(expert_history(e["path"]), budget) for e in (by_id[t] for t in test)]
     out["sac_scratch"] = mean_ci95(np.array([s["return"] for s in scratch]))

@@ -32,6 +32,10 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
     # RAY_TRAIN_ENABLE_PRINT_PATCH: Train V2 reroutes print() in its workers to a logger that prints
     # it again, so every line of a worker came out twice
     env = {"env_vars": {"PYTHONHASHSEED": "0", "OMP_NUM_THREADS": "1", "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}}
+    # RAY_TRAIN_HEALTH_CHECK_INTERVAL_S: a Train controller polls its workers every 2 s by default and
+    # a finishing fit waits several polls (report seen, workers done, group shut down): 7 s of each
+    # fit's end at 2 s, 1 s at 0.25 s (docs/architecture.md "What a fit costs to start and end")
+    env["env_vars"]["RAY_TRAIN_HEALTH_CHECK_INTERVAL_S"] = os.environ.get("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.25")
     address = address or os.environ.get("RAY_ADDRESS")
     if address:
         ray.init(address=address, runtime_env=env, log_to_driver=True)
