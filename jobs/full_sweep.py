@@ -119,6 +119,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     reports: list[StudyReport] = []
     run_ids: dict[tuple[str, str], str] = {}
     checked: list = []
+    profile_md = None
     status, code = "FAILED", 1
     with runtime_log.capture(logs / "ray.log", args.verbose):
         cluster.init_ray(args.address, args.num_cpus)
@@ -186,6 +187,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         try:
             view = progress.TrialView(console, labels, stages, est["trials"])
             results = driver.run_studies(runs, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)))
+            profile_md = _write_profile(results, logs, time.perf_counter() - t0, cpus)
             for v, result in zip(plan.variants, results, strict=True):
                 checked.append((v, result))
                 rows += result.report.rows
@@ -202,7 +204,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
             files = tracking.close_sweep(
                 cfg.tracking, cfg.tracking.experiment, sweep_id, rows, reports, titles, logs, cfg.preset,
                 {"sweep_seconds": time.perf_counter() - t0, "studies_done": len({(r.study, r.variant) for r in rows})},
-                status, logs / "ray.log",
+                status, logs / "ray.log", [profile_md] if profile_md else [],
             )  # fmt: skip
     if rows:
         console.text(
@@ -210,6 +212,9 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         )
         tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
         console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
+    if profile_md is not None:
+        table = profile_md.read_text().split("\n\n", 1)[1].strip()
+        console.text(f"\nWhere the time went, in seconds ({profile_md}):\n\n{table}")
     if plan.full is not None and checked:
         code = max(code, _paper_check(plan, checked, logs, console, cpus))
     console.text(
@@ -217,6 +222,17 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         f"(sweep run {sweep_id})"
     )
     return code
+
+
+def _write_profile(results, logs: Path, seconds: float, cpus: int) -> Path:
+    """profile.md in the sweep's log folder: each study's experts, data, fits and reports (icprl.report.profile)."""
+    from icprl.report.profile import profile_table
+
+    table = profile_table([r.profile for r in results], seconds, results[0].trials_seconds if results else 0.0, cpus)
+    logs.mkdir(parents=True, exist_ok=True)
+    out = logs / "profile.md"
+    out.write_text(f"# Where the sweep's time went (seconds)\n\n{table}")
+    return out
 
 
 def _paper_check(plan: cli.Plan, checked: list, logs: Path, console, cpus: int) -> int:

@@ -14,6 +14,8 @@ import dataclasses
 import functools
 import json
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -307,6 +309,30 @@ def e2e_from_mlflow(uri: str) -> list[dict[str, Any]]:
     return rows
 
 
+# ------------------------------------------------------------------------------------ the sweep
+def profile_sweep(flags: list[str]) -> dict[str, Any]:
+    """Run ``jobs/full_sweep.py FLAGS`` (its console passes through) and return its profile (profile.md)."""
+    job = Path(__file__).resolve().parents[2] / "jobs" / "full_sweep.py"
+    if not job.is_file():
+        raise SystemExit(f"--profile-sweep runs jobs/full_sweep.py of a checkout of icprl; there is none at {job}")
+    from icprl.app import cli
+
+    try:
+        logs = cli.log_dir(cli.build(flags).cfg, "x").parent  # the folder the sweep's own log folder goes in
+    except cli.UsageError as e:
+        raise SystemExit(f"--profile-sweep: {e}") from e
+    t0 = time.time()
+    code = subprocess.call([sys.executable, str(job), *flags])
+    found = sorted(
+        (p for p in logs.glob("sweep-*/profile.md") if p.stat().st_mtime >= t0), key=lambda p: p.stat().st_mtime
+    )
+    if code != 0 or not found:
+        raise SystemExit(f"the sweep ended with exit code {code}{'' if found else ' and wrote no profile.md'}")
+    text = found[-1].read_text()
+    print(f"\nprofile of `python jobs/full_sweep.py {' '.join(flags)}` ({found[-1]}):\n\n{text}")
+    return {"flags": flags, "file": str(found[-1]), "markdown": text}
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--tiny", action="store_true", help="seconds-long run of every stage (tests)")
@@ -319,8 +345,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="only the paper-size DarkRoom fit and deployment on DEVICE (cuda, cpu), fp32 and bf16 autocast",
     )
     ap.add_argument("--skip", default="", help="comma-separated stages to skip (env,data,pretrain,deploy,sac,memory)")
+    ap.add_argument(
+        "--profile-sweep",
+        nargs=argparse.REMAINDER,
+        default=None,
+        metavar="SWEEP FLAGS",
+        help="run jobs/full_sweep.py with the flags that follow (its defaults: the laptop preset, all studies, "
+        "./icprl_store) and print where its time went: each study's experts, data, Train start-up and end, "
+        "steps, validation, deployment, reports (the profile.md every sweep writes)",
+    )
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
+    if args.profile_sweep is not None:
+        res = {"profile": profile_sweep(args.profile_sweep)}
+        Path(args.out).write_text(json.dumps(res, indent=2))
+        return res
     if args.device_check:
         rows = device_check(args.device_check, 3 if args.tiny else 50, 4 if args.tiny else 100)
         Path(args.out).write_text(json.dumps({"device_check": rows}, indent=2))

@@ -103,6 +103,8 @@ def fit_module(
         "steps": float(step),
         "step_seconds": step_time / max(step, 1),
         "val_seconds": val_time / max(n_val, 1),
+        "steps_seconds_total": step_time,
+        "val_seconds_total": val_time,
         "peak_rss_mb": peak_rss_mb(),
     }
     return {k: v.cpu() for k, v in best_state.items()}, summary, history

@@ -55,6 +55,17 @@ class Evaluation:
 
 
 @dataclass(frozen=True)
+class TrialTiming:
+    """Where a trial's wall time went, as its Tune trial saw it (the fit's own figures are in its checkpoint)."""
+
+    fit_seconds: float | None
+    """``TorchTrainer.fit()`` from call to return: Train's start-up and end, then the worker's fit.
+    None where the trial reused a finished fit (``--resume``, a retry) or did not run in this sweep."""
+    eval_seconds: float
+    """The evaluation call on its evaluation actor, from call to result."""
+
+
+@dataclass(frozen=True)
 class ResultRow:
     """One line of the long-format results table. ``quality`` is the context kind for bandits;
     ``metric`` is ``return``, ``success``, ``weak_regret@h<H>`` or a reward-estimator figure;

@@ -15,7 +15,7 @@ from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
 from icprl.config import ExperimentConfig, from_dict
-from icprl.report.records import Evaluation, Job
+from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
 from icprl.runtime.cluster import cluster_cpus
 from icprl.runtime.evaluate import Evaluator
@@ -78,8 +78,12 @@ class TrialBatch(NamedTuple):
     """Tags written into each fit's checkpoint."""
 
 
-Outcome = tuple[dict[Job, str], dict[Job, Evaluation]]
-"""Checkpoints and evaluations per job."""
+class Outcome(NamedTuple):
+    """A batch's checkpoints, evaluations and trial timings, per job."""
+
+    checkpoints: dict[Job, str]
+    evals: dict[Job, Evaluation]
+    timings: dict[Job, TrialTiming]
 
 
 class _TrialSpec(NamedTuple):
@@ -118,6 +122,7 @@ def _trial(
     marker = storage.join(trial_dir(cfg.storage, name), "fit_done")
     retried = storage.exists(marker)
     ckpt = finished_checkpoint(cfg.storage, name) if (spec.resume or retried) else None
+    fit_seconds, t0 = None, time.perf_counter()
     if ckpt is not None:
         print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
     else:
@@ -134,17 +139,19 @@ def _trial(
             spec.worker_cpus,
             spec.provenance,
         )
-        ckpt = fitted
+        ckpt, fit_seconds = fitted, time.perf_counter() - t0
         storage.write_bytes(marker, ckpt.encode())
         if name in crash_after_fit and not retried:
             print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
             os._exit(1)
     evaluation.use_actor(config["job"].get("evaluator"))
+    t0 = time.perf_counter()
     try:
         ev = ray.get(evaluation.evaluate(spec.study.evaluate, cfg, ckpt, spec.dataset, job[1]))
     finally:
         evaluation.use_actor(None)
-    record = {"job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": evaluation.evaluated_on()}
+    timing = TrialTiming(fit_seconds, time.perf_counter() - t0)
+    record = {"job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": evaluation.evaluated_on(), "timing": timing}
     _write_trial(cfg.storage, name, record)
     tune.report({"evaluated": 1, **ev.scalars()})
 
@@ -191,12 +198,14 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
         store = storage.root(b.cfg_dict["storage"])
         checkpoints: dict[Job, str] = {}
         evals: dict[Job, Any] = {}
+        timings: dict[Job, TrialTiming] = {}
         reused = []
         for job in b.jobs:
             name = b.names[job]
             rec = read_trial(store, name) if b.resume else None
             if rec is not None:
                 checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
+                timings[job] = TrialTiming(None, 0.0)  # not run in this sweep
                 reused.append(f"{job[0]} seed {job[1]}")
                 continue
             if not b.resume:
@@ -214,7 +223,7 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
                 f"{study_label(b.study.name, labels[i])}: {len(reused)} trial(s) finished before, not run again: "
                 + ", ".join(reused)
             )
-        outcomes.append((checkpoints, evals))
+        outcomes.append(Outcome(checkpoints, evals, timings))
     if grid:
         concurrent = max(1, int(slots // fit_cost))
         actor_names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(concurrent)]
@@ -262,7 +271,9 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
             if rec is None:
                 missing.append(g["run_name"])
                 continue
-            outcomes[g["batch"]][0][job], outcomes[g["batch"]][1][job] = rec["checkpoint"], rec["eval"]
+            out = outcomes[g["batch"]]
+            out.checkpoints[job], out.evals[job] = rec["checkpoint"], rec["eval"]
+            out.timings[job] = rec.get("timing") or TrialTiming(None, 0.0)
         if missing:
             raise TrialsFailed(_failure(results, missing, names, store))
     return outcomes

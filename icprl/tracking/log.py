@@ -182,9 +182,10 @@ def close_sweep(
     metrics: Mapping[str, float],
     status: str = "FINISHED",
     log_file: Path | None = None,
+    extra_files: Sequence[Path] = (),
 ) -> list[Path]:
-    """Log the combined table and the figures (written under ``out``) and the sweep's log file to the
-    sweep run, and end it with ``status``."""
+    """Log the combined table and the figures (written under ``out``), ``extra_files`` (the profile) and
+    the sweep's log file to the sweep run, and end it with ``status``."""
     tr = Tracker(cfg, experiment)
     files: list[Path] = []
     try:
@@ -193,6 +194,10 @@ def close_sweep(
             files = tables.write_tables(rows, out) + figures.figures(rows, titles, curves, out / "figures", preset)
             for f in files:
                 tr.artifact(run_id, f, "figures" if f.parent.name == "figures" else None)
+        for f in extra_files:
+            if f.is_file():
+                tr.artifact(run_id, f, None)
+                files.append(f)
         tr.metrics(run_id, metrics)
         if log_file is not None and log_file.is_file():
             tr.artifact(run_id, log_file, "logs")
