@@ -213,8 +213,8 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
         console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
     if profile_md is not None:
-        table = profile_md.read_text().split("\n\n", 1)[1].strip()
-        console.text(f"\nWhere the time went, in seconds ({profile_md}):\n\n{table}")
+        summary = profile_md.read_text().rsplit("\n\n", 1)[1].strip()  # the table itself is in the file
+        console.text(f"\nWhere the time went (per study: {profile_md}): {summary}")
     if plan.full is not None and checked:
         code = max(code, _paper_check(plan, checked, logs, console, cpus))
     console.text(

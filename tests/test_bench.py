@@ -18,6 +18,7 @@ def test_benchmark_tiny(tmp_path):
     assert [r["episodes"] for r in res["env"]] == [1, 100, 10_000]
     assert res["data"]["contexts_per_s_1_worker"] > 0 and res["data"]["contexts_per_s_2_workers"] > 0
     assert res["pretrain"][0]["size"] == "laptop" and res["pretrain"][0]["ours_step_ms"] > 0
+    assert res["pretrain"][0]["ours_bf16_step_ms"] > 0  # train.precision=bf16 beside fp32
     assert res["deploy"]["episodes"] > 0 and res["sac"]["one_actor_steps_per_s"] > 0
     assert "env" in bench.format_report(res)
     (mem,) = res["memory"]  # a real TorchTrainer fit on columns read from disk

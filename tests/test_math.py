@@ -10,6 +10,8 @@ import torch
 
 from icprl.objectives.dpt import dpt_loss
 from icprl.objectives.icpo import icpo_gaussian_loss, icpo_loss
+from icprl.report.profile import StudyProfile, fit_profile, profile_table
+from icprl.report.records import TrialTiming
 from icprl.report.stats import mean_ci95
 from icprl.tasks import preferences as labels
 
@@ -77,3 +79,21 @@ def test_mean_ci95():
     assert s.mean == 2.5 and s.n == 4
     assert s.ci95 == pytest.approx(3.182446 * 1.290994 / 2, rel=1e-5)
     assert mean_ci95(np.array([7.0])).ci95 == 0.0
+
+
+def test_profile_splits_a_fit_into_train_start_load_steps_validation():
+    """A fit of 10 s wall whose worker took 6 s (3 s of steps, 1 s of validation): 4 s of Train
+    start-up and end, 2 s of loading; a reused fit counts its deployment only."""
+    ck = {"steps": 100, "seconds": 6.0, "steps_seconds_total": 3.0, "val_seconds_total": 1.0, "step_seconds": 0.03}
+    f = fit_profile("icpo", 0, ck, TrialTiming(10.0, 0.5))
+    assert (f.train_overhead, f.load_seconds, f.steps_seconds, f.val_seconds) == (4.0, 2.0, 3.0, 1.0)
+    old = fit_profile("dpt", 0, {"steps": 100, "seconds": 6.0, "step_seconds": 0.02}, TrialTiming(None, 0.25))
+    assert old.steps_seconds == pytest.approx(2.0) and math.isnan(old.train_overhead)
+    p = StudyProfile("darkroom_iprl", "default", 0.0, 5.0, (f, old), 0.0, 1.5)
+    assert p.fit_sums() == {"train": 4.0, "load": 2.0, "steps": 3.0, "validation": 1.0, "deploy": 0.75}
+    md = profile_table([p], sweep_seconds=40.0, trials_seconds=20.0, cpus=2)
+    row = next(ln for ln in md.splitlines() if ln.startswith("| darkroom_iprl"))
+    assert row == "| darkroom_iprl | 0.0 | 5.0 | 1 (+1 reused) | 4.0 | 2.0 | 3.0 | 1.0 | 0.8 | 0.0 | 1.5 |"
+    # 40 s = 5 (data) + 20 (trials) + 1.5 (report) + 13.5 (the rest); 10.75 trial-seconds, 4 of Train's
+    assert "experts and data 5.0 s (12 %)" in md and "the rest (Ray start" in md and "14 s (34 %)" in md
+    assert "sum to 11 trial-seconds" in md and "Train's start-up and end 4.0 (37 %)" in md

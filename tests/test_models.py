@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import pytest
 import torch
 
 from icprl.config import ModelConfig
@@ -90,3 +93,23 @@ def test_device_is_chosen_once_from_config():
 
     with pytest.raises(ValueError, match="train.device"):
         resolve_device("tpu")
+
+
+def test_bf16_autocast_fit_trains_and_keeps_fp32_weights(smoke_cfg, smoke_dataset):
+    """``train.precision=bf16`` on the CPU: the losses stay close to fp32's, the weights stay fp32."""
+    bf = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, precision="bf16"))
+    fits = {
+        name: darkroom_iprl.STUDY.fit(c, "dp2t", 0, smoke_dataset, torch.device("cpu"), lambda m, ck: None)
+        for name, c in (("fp32", smoke_cfg), ("bf16", bf))
+    }
+    h32, h16 = fits["fp32"]["history"], fits["bf16"]["history"]
+    assert [h["step"] for h in h32] == [h["step"] for h in h16]
+    for a, b in zip(h32, h16, strict=True):  # bfloat16 keeps 8 bits of mantissa: a loss within 2 %
+        assert b["val_loss"] == pytest.approx(a["val_loss"], rel=0.02)
+    assert h16[-1]["train_loss"] < h16[0]["train_loss"] + 1e-3
+    assert all(v.dtype == torch.float32 for v in fits["bf16"]["state_dict"].values() if v.is_floating_point())
+    assert fits["bf16"]["config"]["train"]["precision"] == "bf16"
+    with pytest.raises(ValueError, match="train.precision must be fp32 or bf16, got 'fp16'"):
+        from icprl.pretrain.fit import autocast
+
+        autocast("fp16", torch.device("cpu"))

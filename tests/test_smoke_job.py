@@ -85,7 +85,14 @@ def test_full_sweep_smoke(tmp_path):
     sweep_files = {f.path for f in client.list_artifacts(sweep_id)} | {
         f.path for f in client.list_artifacts(sweep_id, "figures")
     }
-    assert {"results.csv", "results.md"} <= sweep_files
+    assert {"results.csv", "results.md", "profile.md"} <= sweep_files
+    # where the time went: a row per study, every fit's Train start-up and end, steps and deployment
+    assert "Where the time went (per study: " in out and "trial-seconds" in out
+    profile = Path(client.download_artifacts(sweep_id, "profile.md", str(tmp_path))).read_text()
+    rows = {ln.split(" | ")[0].strip("| *"): ln.split(" | ") for ln in profile.splitlines() if ln.startswith("| ")}
+    assert set(rows) >= set(studies) | {"all"} and rows["all"][3] == "12", profile
+    assert all(float(rows["all"][k]) > 0 for k in (4, 6, 8)), profile  # Train start+end, steps, deploy
+    assert float(rows["metaworld_iprl"][1]) > 0 and float(rows["dueling_bandit"][9]) > 0, profile  # experts, DTS
     assert {f"figures/{f}" for f in ("fig2_iprl.png", "fig3_tprl.png", "fig7_bandits.png")} <= sweep_files
     table = Path(client.download_artifacts(sweep_id, "results.csv", str(tmp_path)))
     rows = sweep.read_csv(table)

@@ -38,6 +38,7 @@ from icprl.deploy.darkroom import deploy_offline
 from icprl.models import transformer as tfm
 from icprl.models.policy import DiscretePolicy, PolicySpec
 from icprl.objectives.dpt import dpt_loss
+from icprl.pretrain.fit import autocast
 from icprl.runtime import cluster
 from icprl.runtime import data as ray_data
 from icprl.tasks import darkroom as dr
@@ -133,7 +134,8 @@ def bench_data(contexts_per_task: int) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------- pretraining
-def _ours_step(model_cfg: ModelConfig, batch: int, n_queries: int) -> Callable[[], None]:
+def _ours_step(model_cfg: ModelConfig, batch: int, n_queries: int, precision: str = "fp32") -> Callable[[], None]:
+    """One optimizer step of our DarkRoom policy, its forward pass and loss in ``precision`` (as a fit's)."""
 
     h = 100
     policy = DiscretePolicy(PolicySpec("iprl", 10, 5, h), model_cfg)
@@ -151,7 +153,8 @@ def _ours_step(model_cfg: ModelConfig, batch: int, n_queries: int) -> Callable[[
     visible = tfm.prefix_visible(n_queries, h)
 
     def step() -> None:
-        loss = dpt_loss(policy(policy.context_tokens(b), b.query_obs, visible), b.query_action)
+        with autocast(precision, torch.device("cpu")):
+            loss = dpt_loss(policy(policy.context_tokens(b), b.query_obs, visible), b.query_action)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -203,6 +206,7 @@ def bench_pretraining(
     rows = []
     for name, (mc, tc, n_queries) in sizes.items():
         t_ours = _timeit(_ours_step(mc, tc.batch_size, n_queries), min_seconds, 2)
+        t_bf16 = _timeit(_ours_step(mc, tc.batch_size, n_queries, "bf16"), min_seconds, 2)
         hf = _hf_step(mc, tc.batch_size)
         t_hf = _timeit(hf, min_seconds, 2) if hf else float("nan")
         rows.append(
@@ -213,10 +217,12 @@ def bench_pretraining(
                 "batch": tc.batch_size,
                 "ours_queries": n_queries,
                 "ours_step_ms": 1e3 * t_ours,
+                "ours_bf16_step_ms": 1e3 * t_bf16,
                 "hf_gpt2_step_ms": 1e3 * t_hf,
                 "ours_samples_per_s": tc.batch_size / t_ours,
                 "hf_samples_per_s": tc.batch_size / t_hf,
                 "speedup": t_hf / t_ours,
+                "speedup_bf16": t_hf / t_bf16,
             }
         )
     return rows
@@ -416,7 +422,8 @@ def format_report(res: dict[str, Any]) -> str:
         out.append(
             f"pretrain {r['size']:6s} ({r['layers']}x{r['width']}, batch {r['batch']}): "
             f"ours {r['ours_step_ms']:.1f} ms/step ({r['ours_samples_per_s']:.0f} samples/s), "
-            f"HF GPT2Model {r['hf_gpt2_step_ms']:.1f} ms/step, x{r['speedup']:.2f}"
+            f"HF GPT2Model {r['hf_gpt2_step_ms']:.1f} ms/step, x{r['speedup']:.2f}; ours in bf16 autocast "
+            f"{r['ours_bf16_step_ms']:.1f} ms/step, x{r['speedup_bf16']:.2f}"
         )
     if "deploy" in res:
         d = res["deploy"]

@@ -100,6 +100,11 @@ class TrainConfig:
     smoke sweep on 2 cores, 0.5 did not help: a fit's ~40 s of process start-up is CPU-bound)."""
     torch_threads: int = 1
     """Intra-op threads per training worker (CPU)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """``bf16``: each step's forward pass and loss (and validation's) under ``torch.autocast`` in
+    bfloat16; weights, gradients and the optimizer stay fp32, so do checkpoints and deployment.
+    Measured on one core with AMX-BF16 (``python -m icprl.app.bench``, our DarkRoom model, batch 32):
+    x0.5 at 4 x 32 (the laptop size), x0.97 at 4 x 64, x1.19 at 4 x 128, x1.3-1.6 at 6 x 256 (paper)."""
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ state is kept.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import resource
 import time
@@ -39,6 +40,15 @@ class Problem(NamedTuple):
     tc: TrainConfig
 
 
+def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    """The forward pass's precision (``TrainConfig.precision``): bf16 autocast on ``device``, or fp32."""
+    if precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    if precision != "fp32":
+        raise ValueError(f"train.precision must be fp32 or bf16, got {precision!r}")
+    return contextlib.nullcontext()
+
+
 def peak_rss_mb() -> float:
     """This process's peak resident memory so far, in MiB (Linux reports ``ru_maxrss`` in KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -68,7 +78,8 @@ def fit_module(
     for step in range(1, tc.max_steps + 1):
         ts = time.perf_counter()
         idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen)
-        loss = loss_fn(policy, to_device(select_rows(train_data, idx), device), True)
+        with autocast(tc.precision, device):
+            loss = loss_fn(policy, to_device(select_rows(train_data, idx), device), True)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
@@ -77,7 +88,8 @@ def fit_module(
         step_time += time.perf_counter() - ts
         if step % tc.eval_every == 0 or step == tc.max_steps:
             tv = time.perf_counter()
-            val = mean_loss(policy, loss_fn, val_data, device)
+            with autocast(tc.precision, device):
+                val = mean_loss(policy, loss_fn, val_data, device)
             val_time, n_val = val_time + time.perf_counter() - tv, n_val + 1
             row = {
                 "step": float(step),
