@@ -75,6 +75,7 @@ def fit_policy(
     callbacks: list[Any] | None = None,
     worker_cpus: float = 1.0,
     provenance: Mapping[str, str] | None = None,
+    max_failures: int = 1,
 ) -> str:
     """One TorchTrainer fit; returns the ref of its best (last reported) checkpoint folder.
 
@@ -97,7 +98,7 @@ def fit_policy(
         run_config=RunConfig(
             name=run_name,
             storage_path=storage.join(storage.root(cfg.storage), "ray_results"),
-            failure_config=FailureConfig(max_failures=1),
+            failure_config=FailureConfig(max_failures=max_failures),
             callbacks=callbacks or [],
         ),
     )

@@ -138,7 +138,12 @@ def _trial(config: dict[str, Any], base: dict[str, Any], study: Study, spec: Sea
     cfg = override(from_dict(ExperimentConfig, base), config)
     name = f"search-{study.name}-{spec.algo}-{tune.get_context().get_trial_id()}"
     tc = field_at(cfg, study.train_field)
-    ckpt = fit_policy(cfg, study, spec.algo, spec.seed, dataset, device, tc.num_workers, name, [TuneReportCallback()])
+    # no Train retry: when ASHA stops this trial, TrialLog removes the fit's placement group, and a
+    # controller still alive to see its worker go would start a new group that nobody removes (the next
+    # trials' workers then wait for CPUs forever; seen with the controller polling every 0.25 s)
+    ckpt = fit_policy(
+        cfg, study, spec.algo, spec.seed, dataset, device, tc.num_workers, name, [TuneReportCallback()], max_failures=0
+    )
     # deployed in the trial's own process, which books no CPU (the fit's worker has released its CPU):
     # a one-CPU evaluation task could wait behind the next trial's fit
     torch.set_num_threads(1)
