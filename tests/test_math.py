@@ -84,11 +84,10 @@ def test_mean_ci95():
 def test_profile_splits_a_fit_into_train_start_load_steps_validation():
     """A fit of 10 s wall whose worker took 6 s (3 s of steps, 1 s of validation): 4 s of Train
     start-up and end, 2 s of loading; a reused fit counts its deployment only."""
-    ck = {"steps": 100, "seconds": 6.0, "steps_seconds_total": 3.0, "val_seconds_total": 1.0, "step_seconds": 0.03}
-    f = fit_profile("icpo", 0, ck, TrialTiming(10.0, 0.5))
+    f = fit_profile("icpo", 0, TrialTiming(10.0, 0.5, worker_seconds=6.0, steps_seconds=3.0, val_seconds=1.0))
     assert (f.train_overhead, f.load_seconds, f.steps_seconds, f.val_seconds) == (4.0, 2.0, 3.0, 1.0)
-    old = fit_profile("dpt", 0, {"steps": 100, "seconds": 6.0, "step_seconds": 0.02}, TrialTiming(None, 0.25))
-    assert old.steps_seconds == pytest.approx(2.0) and math.isnan(old.train_overhead)
+    old = fit_profile("dpt", 0, TrialTiming(None, 0.25))
+    assert old.steps_seconds == 0.0 and math.isnan(old.train_overhead)
     p = StudyProfile("darkroom_iprl", "default", 0.0, 5.0, (f, old), 0.0, 1.5)
     assert p.fit_sums() == {"train": 4.0, "load": 2.0, "steps": 3.0, "validation": 1.0, "deploy": 0.75}
     md = profile_table([p], sweep_seconds=40.0, trials_seconds=20.0, cpus=2)

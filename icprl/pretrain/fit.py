@@ -40,6 +40,10 @@ class Problem(NamedTuple):
     tc: TrainConfig
 
 
+TIMING_KEYS = ("seconds", "steps_seconds_total", "val_seconds_total")
+"""The final report's timing figures of a fit (its whole time in the worker, its steps', its validations')."""
+
+
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager[Any]:
     """The forward pass's precision (``TrainConfig.precision``): bf16 autocast on ``device``, or fp32."""
     if precision == "bf16":
@@ -169,5 +173,5 @@ def train(
         "history": history,
         "seconds": time.perf_counter() - t0,
     }
-    report(summary, ckpt)
+    report({**summary, "seconds": ckpt["seconds"]}, ckpt)
     return ckpt

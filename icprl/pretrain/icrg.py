@@ -33,7 +33,7 @@ from icprl.models.reward_labels import label_rewards
 from icprl.models.tprl import Codec, DeployablePair, PairPolicy, RewardEstimator, ValueNet
 from icprl.objectives import icrg
 from icprl.pretrain import fit as loop
-from icprl.pretrain.fit import Problem, Report, fit_module
+from icprl.pretrain.fit import TIMING_KEYS, Problem, Report, fit_module
 
 
 class PartnerSampler:
@@ -335,6 +335,7 @@ def fit(
     if algo == "icrg":
         torch.manual_seed(seed)
         ckpt = train_icrg(dom, cfg, seed, dataset, device, report, rank, wrap)
-        report({k: ckpt[k] for k in ("best_val_loss", "best_step", "steps", "step_seconds", "peak_rss_mb")}, ckpt)
+        keys = ("best_val_loss", "best_step", "steps", "step_seconds", "peak_rss_mb", *TIMING_KEYS)
+        report({k: ckpt[k] for k in keys}, ckpt)
         return ckpt
     return loop.train(lambda: dp2t_problem(dom, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)

@@ -12,9 +12,8 @@ fit`` at once), so they add up to more than the trial phase's wall time.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 from icprl.report.records import TrialTiming
 
@@ -29,7 +28,6 @@ class FitProfile:
     """``TorchTrainer.fit()``'s wall time in the trial; None where a finished fit was reused."""
     worker_seconds: float
     """The worker's own fit (opening data, building the model, steps, validation)."""
-    steps: int
     steps_seconds: float
     val_seconds: float
     eval_seconds: float
@@ -45,14 +43,11 @@ class FitProfile:
         return max(0.0, self.worker_seconds - self.steps_seconds - self.val_seconds)
 
 
-def fit_profile(algo: str, seed: int, ckpt: Mapping[str, Any], timing: TrialTiming) -> FitProfile:
-    """A fit's profile from its checkpoint (the worker's figures) and its trial's timing."""
-    steps = int(ckpt["steps"])
-    # checkpoints of older fits carry only means: the steps' mean x steps, validation unknown (0)
-    step_total = float(ckpt.get("steps_seconds_total", float(ckpt.get("step_seconds", 0.0)) * steps))
+def fit_profile(algo: str, seed: int, timing: TrialTiming) -> FitProfile:
+    """A fit's profile from its trial's timing record (a reused fit's worker figures count as 0)."""
     return FitProfile(
-        algo, seed, timing.fit_seconds, float(ckpt["seconds"]), steps, step_total,
-        float(ckpt.get("val_seconds_total", 0.0)), timing.eval_seconds,
+        algo, seed, timing.fit_seconds, timing.worker_seconds or 0.0, timing.steps_seconds or 0.0,
+        timing.val_seconds or 0.0, timing.eval_seconds,
     )  # fmt: skip
 
 
@@ -84,14 +79,16 @@ def _s(x: float) -> str:
 
 COLUMNS = ("experts", "data", "fits", "Train start+end", "fit: load", "fit: steps", "fit: validation",
            "deploy", "baselines", "report")  # fmt: skip
+_FIT_SUMS = ("train", "load", "steps", "validation", "deploy")
+"""The keys of :meth:`StudyProfile.fit_sums`, in column order."""
+_AFTER_FITS = (*_FIT_SUMS, "baselines", "report")
 
 
 def profile_table(profiles: Sequence[StudyProfile], sweep_seconds: float, trials_seconds: float, cpus: int) -> str:
     """The profile as markdown: a row per study (seconds), the totals, and where the sweep's wall time went."""
     head = "| study | " + " | ".join(COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 1)]
-    total = dict.fromkeys(("experts", "data", "train", "load", "steps", "validation", "deploy", "baselines",
-                           "report"), 0.0)  # fmt: skip
+    total = dict.fromkeys(("experts", "data", *_AFTER_FITS), 0.0)
     n_fits = 0
     for p in profiles:
         sums = p.fit_sums()
@@ -103,15 +100,11 @@ def profile_table(profiles: Sequence[StudyProfile], sweep_seconds: float, trials
             total[k] += v
         name = p.study if p.variant == "default" else f"{p.study} [{p.variant}]"
         fits = f"{ran}" + (f" (+{len(p.fits) - ran} reused)" if ran < len(p.fits) else "")
-        cells = [_s(row["experts"]), _s(row["data"]), fits] + [
-            _s(row[k]) for k in ("train", "load", "steps", "validation", "deploy", "baselines", "report")
-        ]
+        cells = [_s(row["experts"]), _s(row["data"]), fits] + [_s(row[k]) for k in _AFTER_FITS]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    cells = [_s(total["experts"]), _s(total["data"]), str(n_fits)] + [
-        _s(total[k]) for k in ("train", "load", "steps", "validation", "deploy", "baselines", "report")
-    ]
+    cells = [_s(total["experts"]), _s(total["data"]), str(n_fits)] + [_s(total[k]) for k in _AFTER_FITS]
     lines.append("| **all** | " + " | ".join(cells) + " |")
-    fit_total = sum(total[k] for k in ("train", "load", "steps", "validation", "deploy"))
+    fit_total = sum(total[k] for k in _FIT_SUMS)
     prep = total["experts"] + total["data"]
     after = total["baselines"] + total["report"]
     other = max(0.0, sweep_seconds - prep - trials_seconds - after)

@@ -56,13 +56,18 @@ class Evaluation:
 
 @dataclass(frozen=True)
 class TrialTiming:
-    """Where a trial's wall time went, as its Tune trial saw it (the fit's own figures are in its checkpoint)."""
+    """Where a trial's wall time went: as its Tune trial saw it, and as its fit's worker measured it
+    (its final report). The fit's figures are None where the trial reused a finished fit
+    (``--resume``, a retry) or did not run in this sweep."""
 
     fit_seconds: float | None
-    """``TorchTrainer.fit()`` from call to return: Train's start-up and end, then the worker's fit.
-    None where the trial reused a finished fit (``--resume``, a retry) or did not run in this sweep."""
+    """``TorchTrainer.fit()`` from call to return: Train's start-up and end, then the worker's fit."""
     eval_seconds: float
     """The evaluation call on its evaluation actor, from call to result."""
+    worker_seconds: float | None = None
+    """The worker's own fit: opening its data, building the model, steps and validation."""
+    steps_seconds: float | None = None
+    val_seconds: float | None = None
 
 
 @dataclass(frozen=True)

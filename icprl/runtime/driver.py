@@ -19,7 +19,6 @@ import ray
 
 from icprl.config import ExperimentConfig, to_dict
 from icprl.datasets import imported
-from icprl.pretrain import checkpoint
 from icprl.report.profile import StudyProfile, fit_profile
 from icprl.report.records import Evaluation, Job, StudyReport
 from icprl.runtime import data, experts
@@ -168,9 +167,7 @@ def run_studies(
             report = run.study.report(ctx)
             seconds = time.perf_counter() - p.t0
             run_id = log_report(report, run.cfg, run.tags, run.tags.get("sweep_run_id"), seconds)
-        fits = tuple(
-            fit_profile(job[0], job[1], checkpoint.read(checkpoints[job]), timings[job]) for job in sorted(checkpoints)
-        )
+        fits = tuple(fit_profile(job[0], job[1], timings[job]) for job in sorted(checkpoints))
         prof = StudyProfile(
             run.study.name, run.variant, d.experts_seconds, d.data_seconds, fits, t_report - t_base,
             time.perf_counter() - t_report,

@@ -63,7 +63,7 @@ def _train_loop(config: dict[str, Any]) -> None:
     study.fit(cfg, config["algo"], config["seed"], dataset, device, report, rank, wrap)
 
 
-def fit_policy(
+def fit_run(
     cfg: ExperimentConfig,
     study: Study,
     algo: str,
@@ -76,8 +76,9 @@ def fit_policy(
     worker_cpus: float = 1.0,
     provenance: Mapping[str, str] | None = None,
     max_failures: int = 1,
-) -> str:
-    """One TorchTrainer fit; returns the ref of its best (last reported) checkpoint folder.
+) -> tuple[str, dict[str, Any]]:
+    """One TorchTrainer fit; returns the ref of its best (last reported) checkpoint folder and the
+    metrics of its last report (the fit's summary: steps, timing figures, best validation loss).
 
     Inside a Tune trial, pass ``[TuneReportCallback()]`` so every report reaches Tune as a result."""
     loop_config = {
@@ -107,7 +108,13 @@ def fit_policy(
         raise RuntimeError(f"training run {run_name} reported no checkpoint")
     path = result.checkpoint.path
     # an object store's checkpoint path comes without its scheme (``bucket/key``)
-    return f"{storage.root(cfg.storage).split('://')[0]}://{path}" if storage.is_uri(cfg.storage) else path
+    ref = f"{storage.root(cfg.storage).split('://')[0]}://{path}" if storage.is_uri(cfg.storage) else path
+    return ref, dict(result.metrics or {})
+
+
+def fit_policy(*args: Any, **kwargs: Any) -> str:
+    """:func:`fit_run`'s checkpoint ref alone."""
+    return fit_run(*args, **kwargs)[0]
 
 
 def finished_checkpoint(store: str | Path, run_name: str) -> str | None:

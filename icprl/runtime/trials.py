@@ -15,11 +15,12 @@ from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
 from icprl.config import ExperimentConfig, from_dict
+from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
 from icprl.runtime.cluster import cluster_cpus
 from icprl.runtime.evaluate import Evaluator
-from icprl.runtime.fit import finished_checkpoint, fit_policy
+from icprl.runtime.fit import finished_checkpoint, fit_run
 from icprl.runtime.progress import (
     PlainDisplay,
     TrialsFailed,
@@ -122,11 +123,11 @@ def _trial(
     marker = storage.join(trial_dir(cfg.storage, name), "fit_done")
     retried = storage.exists(marker)
     ckpt = finished_checkpoint(cfg.storage, name) if (spec.resume or retried) else None
-    fit_seconds, t0 = None, time.perf_counter()
+    fit_seconds, worker, t0 = None, dict.fromkeys(TIMING_KEYS), time.perf_counter()
     if ckpt is not None:
         print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
     else:
-        fitted = fit_policy(
+        fitted, metrics = fit_run(
             cfg,
             spec.study,
             job[0],
@@ -140,6 +141,7 @@ def _trial(
             spec.provenance,
         )
         ckpt, fit_seconds = fitted, time.perf_counter() - t0
+        worker = {k: metrics.get(k) for k in TIMING_KEYS}
         storage.write_bytes(marker, ckpt.encode())
         if name in crash_after_fit and not retried:
             print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
@@ -150,7 +152,7 @@ def _trial(
         ev = ray.get(evaluation.evaluate(spec.study.evaluate, cfg, ckpt, spec.dataset, job[1]))
     finally:
         evaluation.use_actor(None)
-    timing = TrialTiming(fit_seconds, time.perf_counter() - t0)
+    timing = TrialTiming(fit_seconds, time.perf_counter() - t0, *(worker[k] for k in TIMING_KEYS))
     record = {"job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": evaluation.evaluated_on(), "timing": timing}
     _write_trial(cfg.storage, name, record)
     tune.report({"evaluated": 1, **ev.scalars()})
