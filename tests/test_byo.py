@@ -181,7 +181,9 @@ def test_the_checks_name_the_file_the_column_and_the_row(tmp_path):
         f"{file}: column 'obs', row 7: a list of 11 items, expected 12 (fixed_size_list<item: "
         "fixed_size_list<item: float>[2]>[12]); contexts are env.horizon = 12 steps (--set env.horizon=N for yours)"
     )
-    assert bad(label_two).startswith(f"{file}: column 'label', row 3: [2 ") and "expected 0 or 1" in bad(label_two)
+    assert bad(label_two).startswith(
+        f"{file}: column 'label', row 3: [2"
+    ) and "expected 0, 1, 0.5 (a tie) or NaN" in bad(label_two)
     assert bad(typo) == f"{file}, row 5: split 'tset', expected one of train, val, test"
     assert bad(moved) == (
         f"{file}, row 80: task_id 20 is in split 'val', and in 'train' at {file}, row 0; a task belongs to one split"
@@ -197,7 +199,7 @@ def test_the_checks_name_the_file_the_column_and_the_row(tmp_path):
     assert f"{file}: column 'query_obs', row 9" in bad(off_grid) and "env.size = 10" in bad(off_grid)
     assert "expected 24" in bad(lambda df: None, **{"env.horizon": 24})
     assert bad(lambda df: df.drop(columns="label", inplace=True)) == f"{file}: missing column 'label' (expected " + (
-        "fixed_size_list<item: int8>[12])"
+        "fixed_size_list<item: float>[12])"
     )
     assert "no dpt.parquet (reward contexts), so DPT cannot be trained: --set algos=dp2t,icpo" in _error(
         good, small(cfg, algos=["dpt", "dp2t", "icpo"])

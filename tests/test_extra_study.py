@@ -28,7 +28,7 @@ from icprl.report import tables
 from icprl.report.records import Evaluation, ResultRow, RunRecord, StudyReport
 from icprl.report.stats import mean_ci95
 from icprl.runtime import cluster, driver
-from icprl.store import io
+from icprl.store import io, schema
 from icprl.studies.base import Baseline, Context, DataPlan, Experts, Say, Trials
 from icprl.tasks import metaworld_reach as mw
 from icprl.tracking import log as tracking
@@ -108,7 +108,12 @@ class ToyMeans:
         shards = [("train", 0, 64), ("val", 64, 16), ("test", 80, 16)]
 
         def manifest(rows: dict[str, int], seconds: float) -> dict[str, Any]:
-            return {"hash": "toymeans0001", "row_counts": rows, "expert": experts[0], "schema_version": 1}
+            return {
+                "hash": "toymeans0001",
+                "row_counts": rows,
+                "expert": experts[0],
+                "schema_version": schema.SCHEMA_VERSION,
+            }
 
         return DataPlan("toymeans0001", {"means": shards}, make_table, manifest)
 

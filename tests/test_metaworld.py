@@ -192,7 +192,8 @@ def test_context_rows_follow_the_preferred_action(tiny_expert):
     path, task = tiny_expert
     shard = mwdata.MWShard("test", 0, "high", (0.8, 0.8), 3, (0, 1))
     tab = mwdata.shard_table(shard, TINY, str(path), task, chunk=2)
-    assert tab.num_rows == 3 and tab.schema == mwdata.mw_schema(20, 4, 39, 4)
+    assert tab.num_rows == 3 and tab.drop_columns(["clean_label"]).schema == mwdata.mw_schema(20, 4, 39, 4)
+    assert tab.schema.field("clean_label").type.list_size == 20  # the noiseless label, beside the teacher's
     cols = {n: np.array(tab.column(n).to_pylist()) for n in ("action_a", "action_b", "label", "action", "reward")}
     first_wins = cols["label"][..., None] == 1
     np.testing.assert_allclose(cols["action"], np.where(first_wins, cols["action_a"], cols["action_b"]))

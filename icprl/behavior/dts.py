@@ -65,11 +65,12 @@ class DoubleThompsonSampling:
         assert 0 <= first < k and 0 <= second < k
         return first, second
 
-    def update(self, first: int, second: int, first_won: bool) -> None:
-        """Record one comparison (a comparison of an arm with itself carries no information)."""
+    def update(self, first: int, second: int, first_won: float) -> None:
+        """Record one comparison (a comparison of an arm with itself carries no information). ``first_won``
+        is 1 / 0, or a teacher's tie 0.5 (half a win each); a comparison the teacher skipped (NaN) is
+        not recorded."""
         self.t += 1
-        if first != second:
-            if first_won:
-                self.wins[first, second] += 1
-            else:
-                self.wins[second, first] += 1
+        y = float(first_won)
+        if first != second and not np.isnan(y):
+            self.wins[first, second] += y
+            self.wins[second, first] += 1.0 - y

@@ -52,6 +52,10 @@ class DataConfig:
     """Return of the low / medium / high behavior policies as a fraction of the optimum."""
     bt_temperature: float = 1.0
     """Bradley-Terry temperature: P(a > a') = sigmoid((A*(s,a) - A*(s,a')) / temperature) (eq. 3)."""
+    teacher: str = "stochastic(1)"
+    """Who labels every study's pretraining pairs (:mod:`icprl.tasks.teachers`): ``stochastic(r)``,
+    ``mistake(eps)``, ``myopic(gamma)`` (T-PRL), ``equal(margin)``, ``skip(threshold)``, composed with ``+``
+    (``myopic(0.9)+mistake(0.1)``). The default is the paper's Bradley-Terry labeller."""
     calibration_episodes: int = 4000
     """Episodes simulated per bisection step when calibrating the mixing probability p."""
     n_shards: int = 4
@@ -113,6 +117,9 @@ class EvalConfig:
     """Deployment episodes from random start states per deployment context."""
     action_selection: Literal["sample", "greedy"] = "greedy"
     """Take the argmax of T(a|s, D), or sample from it (appendix H's wording)."""
+    teacher: str = ""
+    """Who labels the deployment contexts of every study (as ``data.teacher``); empty: ``data.teacher``.
+    Fits do not depend on it: a sweep varying only this deploys the same fits on other contexts."""
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,12 @@ def config_hash(*parts: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def fit_config(cfg: Any) -> Any:
+    """``cfg`` as its fits see it: ``eval.teacher`` reset (fits are named by this, so variants that differ
+    only in who labels the deployment contexts share their fits)."""
+    return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, teacher=""))
+
+
 _CONFIG_CLASSES: dict[str, type] = {
     name: c for name, c in vars(schema).items() if isinstance(c, type) and dataclasses.is_dataclass(c)
 }

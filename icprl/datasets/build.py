@@ -20,9 +20,9 @@ import pyarrow.parquet as pq
 import icprl
 from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, DataConfig, EnvConfig, config_hash, to_dict
-from icprl.datasets import collect
+from icprl.datasets import collect, label_stats
 from icprl.store import io, schema
-from icprl.tasks import registry
+from icprl.tasks import registry, teachers
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,8 @@ class DatasetPlan:
     """Task ids per split (``train`` / ``val`` are pretraining tasks; ``test`` held out)."""
     goals: np.ndarray
     """Goal of every task id, ``(n_tasks, 2)``."""
+    teachers: dict[str, Any]
+    """The manifest's ``teachers``: who labelled pretraining and deployment pairs, and the scale."""
 
     def manifest(self, row_counts: dict[str, int], seconds: float) -> dict[str, Any]:
         return {
@@ -57,6 +59,7 @@ class DatasetPlan:
                 }
                 for q, c in zip(QUALITIES, self.calibration, strict=True)
             },
+            "teachers": self.teachers,
             "row_counts": row_counts,
             "generation_seconds": round(seconds, 2),
             "code_version": icprl.__version__,
@@ -80,8 +83,11 @@ def split_rows(env: EnvConfig, data: DataConfig, per_task: int, per_test_quality
     return {"train": n["train"] * per_task, "val": n["val"] * per_task, "test": n["test"] * len(QUALITIES) * test}
 
 
-def plan(env: EnvConfig, data: DataConfig) -> DatasetPlan:
-    """Split tasks, calibrate the behavior mixtures on the *pretraining* goals, and cut shards."""
+def plan(env: EnvConfig, data: DataConfig, eval_teacher: str = "") -> DatasetPlan:
+    """Split tasks, calibrate the behavior mixtures on the *pretraining* goals, and cut shards. The
+    pretraining splits' pairs are labelled by ``data.teacher``, the held-out split's by ``eval_teacher``
+    (empty: the same); the digest names both."""
+    pre, dep = teachers.pair(data.teacher, eval_teacher, "iprl")
     family = registry.get(env.name)
     if family.name != "darkroom":
         raise ValueError(f"context datasets for env {env.name!r} are not implemented yet")
@@ -101,6 +107,12 @@ def plan(env: EnvConfig, data: DataConfig) -> DatasetPlan:
         )
         for i, t in enumerate(data.target_fractions)
     )
+    scale = None
+    if pre.needs_scale or dep.needs_scale:
+        scale = collect.utility_scale(
+            train_goals[: n_train - n_val], tuple(c.p for c in calib), env.horizon, env.size, env.start,
+            data.bt_temperature, data.seed,
+        )  # fmt: skip
     n_queries = data.queries_per_context or env.horizon + 1
     dims = schema.Dims(horizon=env.horizon, n_queries=n_queries, obs_dim=2, task_dim=2)
     specs = []
@@ -118,10 +130,12 @@ def plan(env: EnvConfig, data: DataConfig) -> DatasetPlan:
                         ps=tuple(c.p for c in calib),
                         contexts_per_quality=data.eval_contexts_per_task if split == "test" else data.contexts_per_task,
                         seed=(data.seed, t_i, s_i, c_i),
+                        teacher=(dep if split == "test" else pre).name,
+                        scale=scale,
                     )
                 )
-    digest = config_hash(env, data, {"schema_version": schema.SCHEMA_VERSION})
-    return DatasetPlan(digest, env, data, dims, tuple(specs), calib, splits, goals)
+    digest = config_hash(env, data, {"schema_version": schema.SCHEMA_VERSION}, *teachers.deploy_key(pre, dep))
+    return DatasetPlan(digest, env, data, dims, tuple(specs), calib, splits, goals, teachers.record(pre, dep, scale))
 
 
 def run_spec(p: DatasetPlan, spec: collect.ShardSpec):
@@ -146,9 +160,15 @@ def write_tables_local(
                 tab = make_table(spec)
                 pq.write_table(tab, tmp / table / f"part-{i:05d}.parquet")
                 counts[table] = counts.get(table, 0) + tab.num_rows
+        stats.update(label_stats.dataset_stats(tmp, tables))
         return counts
 
-    return io.write_atomically(root, digest, write, manifest)
+    stats: dict[str, Any] = {}
+
+    def full(counts: dict[str, int], seconds: float) -> dict[str, Any]:
+        return {**manifest(counts, seconds), **({"label_stats": stats} if stats else {})}
+
+    return io.write_atomically(root, digest, write, full)
 
 
 def write_local(p: DatasetPlan, root: str | Path) -> Path:

@@ -17,7 +17,7 @@ import pyarrow as pa
 from icprl.behavior import darkroom as beh
 from icprl.store import schema
 from icprl.tasks import darkroom as dr
-from icprl.tasks import preferences as labels
+from icprl.tasks import teachers
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,10 @@ class ShardSpec:
     """For test: contexts per (task, quality). For train/val: contexts per task (qualities cycle)."""
     seed: tuple[int, ...]
     """Entropy of this shard's SeedSequence (data seed, table, split, shard index)."""
+    teacher: str = teachers.DEFAULT
+    """Who labels this shard's pairs (``data.teacher``; ``eval.teacher`` for the held-out split)."""
+    scale: teachers.Scale | None = None
+    """The utility scale equal/skip are relative to (measured on the pretraining pairs)."""
 
 
 def iprl_rollout(
@@ -47,26 +51,37 @@ def iprl_rollout(
     start: str,
     temperature: float,
     rng: np.random.Generator,
+    teacher: teachers.Teacher = teachers.PAPER,
+    scale: teachers.Scale | None = None,
 ) -> dict[str, np.ndarray]:
-    """N I-PRL contexts at once; returns obs/next_obs ``(N, H, 2)``, action_a/b, label ``(N, H)``."""
+    """N I-PRL contexts at once; returns obs/next_obs ``(N, H, 2)``, action_a/b, label, clean_label and the
+    pair's true utilities (``utility_a/b``: A* of each action) ``(N, H)``. The step takes the action the
+    teacher preferred (the behavior's own on a tie or a skip: :func:`teachers.executed`)."""
     n = len(goals)
     s = dr.start_states(n, size, start, rng)
     obs = np.empty((n, horizon, 2), np.int64)
     act_a = np.empty((n, horizon), np.int64)
     act_b = np.empty((n, horizon), np.int64)
-    lab = np.empty((n, horizon), np.int8)
+    lab = np.empty((n, horizon), np.float32)
+    u = np.empty((2, n, horizon), np.float64)
     ret = np.zeros(n, np.float32)
+    rows = np.arange(n)
     for h in range(horizon):
         a = beh.mixed_actions(s, goals, p, rng)
         b = rng.integers(0, dr.N_ACTIONS, n)
         adv = dr.optimal_advantage(s, goals, horizon - h, size)  # (N, 5)
-        y = labels.bt_labels(adv[np.arange(n), a], adv[np.arange(n), b], temperature, rng)
-        nxt = dr.step_states(s, np.where(y == 1, a, b), size)
+        u[0, :, h], u[1, :, h] = adv[rows, a], adv[rows, b]
+        y = teachers.labels(teacher, u[0, :, h], u[1, :, h], rng, temperature, scale)
+        nxt = dr.step_states(s, teachers.executed(y, a, b), size)
         obs[:, h], act_a[:, h], act_b[:, h], lab[:, h] = s, a, b, y
         ret += dr.rewards(nxt, goals)
         s = nxt
     next_obs = np.concatenate([obs[:, 1:], s[:, None]], axis=1)
-    return {"obs": obs, "next_obs": next_obs, "action_a": act_a, "action_b": act_b, "label": lab, "context_return": ret}
+    return {
+        "obs": obs, "next_obs": next_obs, "action_a": act_a, "action_b": act_b, "label": lab,
+        "clean_label": teachers.clean_labels(u[0], u[1]), "utility_a": u[0], "utility_b": u[1],
+        "context_return": ret,
+    }  # fmt: skip
 
 
 def dpt_rollout(
@@ -107,7 +122,8 @@ def generate_shard(
         q_idx = ctx % n_q
     p = np.asarray(spec.ps, np.float64)[q_idx]
     if spec.table == "iprl":
-        cols = iprl_rollout(goals, p, horizon, size, start, temperature, rng)
+        teacher = teachers.parse(spec.teacher)
+        cols = iprl_rollout(goals, p, horizon, size, start, temperature, rng, teacher, spec.scale)
     else:
         cols = dpt_rollout(goals, p, horizon, size, start, rng)
     cols.update(queries(goals, n_queries, size, rng))
@@ -123,4 +139,19 @@ def generate_shard(
     cols["obs"], cols["next_obs"] = cols["obs"].astype(np.float32), cols["next_obs"].astype(np.float32)
     cols["query_obs"] = cols["query_obs"].astype(np.float32)
     dims = schema.Dims(horizon=horizon, n_queries=n_queries, obs_dim=2, task_dim=2)
-    return schema.to_arrow(cols, schema.schema(spec.table, dims))
+    tab = schema.to_arrow(cols, schema.schema(spec.table, dims))
+    return schema.with_clean_labels(tab, cols["clean_label"]) if spec.table == "iprl" else tab
+
+
+def utility_scale(
+    goals: np.ndarray, ps: tuple[float, ...], horizon: int, size: int, start: str, temperature: float, seed: int,
+    contexts: int = 240,
+) -> teachers.Scale:  # fmt: skip
+    """The I-PRL pretraining pairs' utility scale (:class:`teachers.Scale`), from ``contexts`` clean contexts
+    of the pretraining goals (qualities cycling), seeded apart from every shard."""
+    rng = np.random.default_rng([seed, 424242])
+    idx = np.arange(contexts)
+    g = np.asarray(goals, np.int64)[idx % len(goals)]
+    p = np.asarray(ps, np.float64)[idx % len(ps)]
+    cols = iprl_rollout(g, p, horizon, size, start, temperature, rng)
+    return teachers.Scale.of(cols["utility_a"], cols["utility_b"])

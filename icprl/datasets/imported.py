@@ -42,7 +42,7 @@ class Check:
 
     column: str
     rule: str
-    """``range`` (integers in [lo, hi)), ``binary`` (0 or 1) or ``finite``."""
+    """``range`` (integers in [lo, hi)), ``binary`` (0 or 1), ``preference`` (0, 1, 0.5 or NaN) or ``finite``."""
     lo: float = 0
     hi: float = 0
     why: str = ""
@@ -156,6 +156,9 @@ def check_values(file: Path, table: pa.Table, checks: Sequence[Check]) -> None:
             text = f"integers in [{c.lo:g}, {c.hi:g})"
         elif c.rule == "binary":
             ok, text = (lambda x: (x == 0) | (x == 1)), "0 or 1"
+        elif c.rule == "preference":
+            ok = lambda x: (x == 0) | (x == 1) | (x == 0.5) | np.isnan(x)  # noqa: E731
+            text = "0, 1, 0.5 (a tie) or NaN (not labelled)"
         elif c.rule == "finite":
             ok, text = (lambda x: np.isfinite(x)), "finite numbers"
         else:

@@ -37,6 +37,20 @@ class ContextBatch(NamedTuple):
         return to_device(self, device)
 
 
+def kept_steps(label: torch.Tensor | None) -> torch.Tensor | None:
+    """``(B, H)`` True where the teacher labelled the pair (a skipped pair's label is NaN), or None where
+    every pair is labelled (the models then take their unmasked path)."""
+    if label is None or not label.is_floating_point():
+        return None
+    skipped = torch.isnan(label)
+    return ~skipped if bool(skipped.any()) else None
+
+
+def soft_labels(label: torch.Tensor) -> torch.Tensor:
+    """Labels as the models read them: 1 / 0 / 0.5 (a tie), skipped pairs' NaN as 0.5 (they are masked)."""
+    return torch.nan_to_num(label.float(), nan=0.5)
+
+
 B = TypeVar("B", bound=tuple)
 
 

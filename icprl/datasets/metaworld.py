@@ -11,6 +11,7 @@ an episode of the plain checkpoint (the behavior policy the context quality name
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,7 @@ from icprl.behavior.sac_experts import Expert
 from icprl.config import QUALITIES, MetaWorldConfig, config_hash, to_dict
 from icprl.store import columns, io, schema, storage
 from icprl.tasks import metaworld_reach as mw
-from icprl.tasks.preferences import bt_probability
+from icprl.tasks import teachers
 
 TABLE = "mw"
 PRETRAIN = "mixed"
@@ -70,6 +71,8 @@ class MWShard:
     """The two checkpoints each step's actions come from."""
     n_contexts: int
     seed: tuple[int, ...]
+    teacher: str = teachers.DEFAULT
+    """Who labels the shard's pairs (``data.teacher``; ``eval.teacher`` for the held-out split)."""
 
 
 class Rollout:
@@ -81,23 +84,28 @@ class Rollout:
         self.first = np.zeros((n, horizon, act_dim), np.float32)
         self.second = np.zeros_like(self.first)
         self.label = np.zeros((n, horizon), np.int8)
+        self.clean_label = np.zeros((n, horizon), np.float32)
         self.action = np.zeros_like(self.first)
         self.reward = np.zeros((n, horizon), np.float32)
         self.success = np.zeros(n, np.float32)
 
 
 def pair_rollout(
-    expert: Expert, envs: list[Any], fractions: tuple[float, float], m: MetaWorldConfig, rng: np.random.Generator
-) -> Rollout:
-    """I-PRL episodes: a pair per step from the two checkpoints, BT on A*, step with the preferred."""
+    expert: Expert, envs: list[Any], fractions: tuple[float, float], m: MetaWorldConfig, rng: np.random.Generator,
+    teacher: teachers.Teacher = teachers.PAPER,
+) -> Rollout:  # fmt: skip
+    """I-PRL episodes: a pair per step from the two checkpoints, labelled by ``teacher`` on A* (the
+    paper's: Bradley-Terry), step with the preferred."""
     n, horizon = len(envs), m.horizon
     obs = np.stack([e.reset(seed=0)[0] for e in envs]).astype(np.float32)
     ro = Rollout(n, horizon, obs.shape[1], envs[0].action_space.shape[0])
     for t in range(horizon):
         a, b = expert.sample(fractions[0], obs), expert.sample(fractions[1], obs)
         adv = expert.advantage(np.concatenate([obs, obs]), np.concatenate([a, b]), m.advantage_samples)
-        a_wins = rng.random(n) < bt_probability(adv[:n], adv[n:], m.bt_temperature)
+        a_wins = teachers.labels(teacher, adv[:n], adv[n:], rng, m.bt_temperature) == 1.0
         swap = rng.random(n) < 0.5  # which checkpoint's action is listed first carries no information
+        clean = teachers.clean_labels(adv[:n], adv[n:])
+        ro.clean_label[:, t] = np.where(swap, 1.0 - clean, clean)
         ro.first[:, t] = np.where(swap[:, None], b, a)
         ro.second[:, t] = np.where(swap[:, None], a, b)
         ro.label[:, t] = a_wins != swap  # 1: the first-listed action is preferred
@@ -150,7 +158,7 @@ def shard_table(shard: MWShard, m: MetaWorldConfig, expert_path: str, task: np.n
     parts: list[dict[str, np.ndarray]] = []
     for lo in range(0, shard.n_contexts, len(envs)):
         k = min(len(envs), shard.n_contexts - lo)
-        ro = pair_rollout(expert, envs[:k], shard.fractions, m, rng)
+        ro = pair_rollout(expert, envs[:k], shard.fractions, m, rng, teachers.parse(shard.teacher))
         # query states from another trajectory of the same task (the next context's, cyclically)
         src = np.roll(np.arange(k), -1) if k > 1 else np.zeros(1, np.int64)
         times = rng.integers(0, m.horizon, size=(k, m.queries_per_context))
@@ -172,6 +180,7 @@ def shard_table(shard: MWShard, m: MetaWorldConfig, expert_path: str, task: np.n
                 "action_a": ro.first,
                 "action_b": ro.second,
                 "label": ro.label,
+                "clean_label": ro.clean_label,
                 "action": ro.action,
                 "reward": ro.reward,
                 "query_obs": query_obs,
@@ -185,7 +194,8 @@ def shard_table(shard: MWShard, m: MetaWorldConfig, expert_path: str, task: np.n
     for e in envs:
         e.close()
     cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    return schema.to_arrow(cols, mw_schema(m.horizon, m.queries_per_context, obs_dim, act_dim, len(task)))
+    tab = schema.to_arrow(cols, mw_schema(m.horizon, m.queries_per_context, obs_dim, act_dim, len(task)))
+    return schema.with_clean_labels(tab, cols["clean_label"])
 
 
 # ------------------------------------------------------------ the Meta-World I-PRL dataset
@@ -234,6 +244,10 @@ class ExpertPlan:
     experts: dict[int, str]
     shards: tuple[Any, ...]
     dims: tuple[int, int]
+    teachers: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """The manifest's ``teachers`` (:func:`icprl.tasks.teachers.record`)."""
+    fit_digest: str = ""
+    """What the fits depend on of this dataset: its digest without the deployment teacher."""
 
 
 class MWPlan(ExpertPlan):
@@ -263,6 +277,7 @@ def manifest_of(
         "experts": {str(k): storage.name(v) for k, v in p.experts.items()},
         "obs_dim": p.dims[0],
         "act_dim": p.dims[1],
+        "teachers": p.teachers,
         "row_counts": row_counts,
         "generation_seconds": round(seconds, 2),
     }
@@ -291,8 +306,11 @@ def tasks_and_split(m: MetaWorldConfig) -> tuple[np.ndarray, dict[str, list[int]
     return mw.task_vectors(m.env_name, m.n_tasks, m.split_seed), mw.task_split(m.n_tasks, m.n_test_tasks, m.n_val_tasks)
 
 
-def plan(m: MetaWorldConfig, experts: dict[int, str]) -> MWPlan:
-    """Shards of the dataset, given every task's trained expert."""
+def plan(m: MetaWorldConfig, experts: dict[int, str], pretrain_teacher: str = teachers.DEFAULT,
+         deploy_teacher: str = "") -> MWPlan:  # fmt: skip
+    """Shards of the dataset, given every task's trained expert; pretraining pairs labelled by
+    ``pretrain_teacher``, held-out ones by ``deploy_teacher`` (empty: the same)."""
+    pre, dep = teachers.pair(pretrain_teacher, deploy_teacher, "iprl", scale_known=False)
     for f in (*m.pair_fractions, *m.quality_fractions):
         if f not in m.checkpoint_fractions:
             raise ValueError(
@@ -300,16 +318,22 @@ def plan(m: MetaWorldConfig, experts: dict[int, str]) -> MWPlan:
             )
     tasks, splits = tasks_and_split(m)
     shards = [
-        MWShard(split, t, PRETRAIN, m.pair_fractions, n, (m.data_seed, j, t, c))
+        MWShard(split, t, PRETRAIN, m.pair_fractions, n, (m.data_seed, j, t, c), pre.name)
         for j, split, t, c, n in pretrain_chunks(splits, m.contexts_per_task)
     ]
     for t in splits["test"]:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
-            shards.append(MWShard("test", t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, 2, t, qi)))
+            shards.append(MWShard("test", t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, 2, t, qi), dep.name))
     expert_hashes = [storage.name(experts[t]) for t in range(len(tasks))]
     data_part = {k: v for k, v in to_dict(m).items() if k in DATA_FIELDS}
-    digest = config_hash(data_part, {"schema_version": schema.SCHEMA_VERSION, "table": TABLE, "experts": expert_hashes})
-    return MWPlan(digest, m, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name))
+    key = {"schema_version": schema.SCHEMA_VERSION, "table": TABLE, "experts": expert_hashes}
+    teach = () if pre.is_default else ({"teacher": pre.name},)
+    fit_digest = config_hash(data_part, key, *teach)
+    digest = config_hash(data_part, key, *teach, *teachers.deploy_key(pre, dep))
+    return MWPlan(
+        digest, m, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name), teachers.record(pre, dep, None),
+        fit_digest,
+    )  # fmt: skip
 
 
 def load(path: str | Path, split: str) -> tuple[MWBatch, MWMeta]:

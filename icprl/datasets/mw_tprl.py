@@ -26,7 +26,7 @@ from icprl.datasets.metaworld import PRETRAIN, ExpertPlan, manifest_of, pretrain
 from icprl.datasets.pairs import PairBatch, same_task_partners
 from icprl.store import columns, io, schema, storage
 from icprl.tasks import metaworld_reach as mw
-from icprl.tasks import preferences as labels
+from icprl.tasks import teachers
 
 TABLE = "mwtprl"
 TRAJS = ("1", "2", "3")
@@ -69,6 +69,8 @@ class MWTPRLShard:
     """The checkpoint every trajectory of the shard comes from."""
     n_pairs: int
     seed: tuple[int, ...]
+    teacher: str = teachers.DEFAULT
+    """Who labels the shard's pairs (``data.teacher``; ``eval.teacher`` for the held-out split)."""
 
 
 def shard_table(
@@ -89,7 +91,10 @@ def shard_table(
             cols[f"obs_{name}"], cols[f"action_{name}"], cols[f"next_obs_{name}"] = ro.obs, ro.action, ro.next_obs
             cols[f"reward_{name}"], cols[f"return_{name}"] = ro.reward, ro.reward.sum(1)
             cols[f"success_{name}"] = ro.success.copy()
-        cols["label"] = labels.bt_labels(cols["return_1"], cols["return_2"], t.bt_temperature, rng)
+        teacher = teachers.parse(shard.teacher)
+        u1, u2 = (teacher.utility(cols[f"reward_{k}"]) for k in (1, 2))  # returns, or myopic's weighted sums
+        cols["label"] = teachers.labels(teacher, u1, u2, rng, t.bt_temperature).astype(np.int8)
+        cols["clean_label"] = teachers.clean_labels(cols["return_1"], cols["return_2"])
         src = np.roll(np.arange(k), -1) if k > 1 else np.zeros(1, np.int64)  # another row's behavior states
         times = rng.integers(0, m.horizon, size=(k, t.queries_per_context))
         query_obs = cols["obs_3"][src[:, None], times]  # (k, Q, o)
@@ -107,7 +112,8 @@ def shard_table(
     for e in envs:
         e.close()
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    return schema.to_arrow(out, mw_tprl_schema(m.horizon, t.queries_per_context, obs_dim, act_dim, len(task)))
+    tab = schema.to_arrow(out, mw_tprl_schema(m.horizon, t.queries_per_context, obs_dim, act_dim, len(task)))
+    return schema.with_clean_labels(tab, out["clean_label"])
 
 
 # ------------------------------------------------------------ the Meta-World T-PRL dataset
@@ -154,21 +160,28 @@ def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
                 f"metaworld_tprl: checkpoint fraction {f} is used but not in metaworld.checkpoint_fractions "
                 f"{m.checkpoint_fractions}"
             )
+    pre, dep = teachers.pair(cfg.data.teacher, cfg.eval.teacher, "tprl", scale_known=False)
     tasks, splits = tasks_and_split(m)
     shards = [
-        MWTPRLShard(split, task, PRETRAIN, t.pair_fraction, n, (m.data_seed, 11, j, task, c))
+        MWTPRLShard(split, task, PRETRAIN, t.pair_fraction, n, (m.data_seed, 11, j, task, c), pre.name)
         for j, split, task, c, n in pretrain_chunks(splits, t.pairs_per_task)
     ]
     for task in splits["test"]:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
-            shards.append(MWTPRLShard("test", task, q, f, t.eval_pairs_per_task, (m.data_seed, 12, task, qi)))
+            shards.append(MWTPRLShard("test", task, q, f, t.eval_pairs_per_task, (m.data_seed, 12, task, qi), dep.name))
     data = {
         "metaworld": {k: v for k, v in to_dict(m).items() if k in MW_DATA_FIELDS},
         "metaworld_tprl": {k: v for k, v in to_dict(t).items() if k in TPRL_DATA_FIELDS},
     }
     expert_hashes = [storage.name(experts[i]) for i in range(len(tasks))]
-    digest = config_hash(data, {"schema_version": schema.SCHEMA_VERSION, "table": TABLE, "experts": expert_hashes})
-    return Plan(digest, cfg, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name))
+    key = {"schema_version": schema.SCHEMA_VERSION, "table": TABLE, "experts": expert_hashes}
+    teach = () if pre.is_default else ({"teacher": pre.name},)
+    fit_digest = config_hash(data, key, *teach)
+    digest = config_hash(data, key, *teach, *teachers.deploy_key(pre, dep))
+    return Plan(
+        digest, cfg, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name), teachers.record(pre, dep, None),
+        fit_digest,
+    )  # fmt: skip
 
 
 def load(path: str | Path, split: str) -> tuple[PairBatch, Meta]:

@@ -8,6 +8,7 @@ True per-step rewards are stored for the metrics (``reward_pearson``) and are ne
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from icprl.config import QUALITIES, ExperimentConfig, config_hash
 from icprl.datasets import build, collect
 from icprl.datasets.pairs import PairBatch, same_task_partners
 from icprl.store import columns, io, schema
-from icprl.tasks import preferences as labels
+from icprl.tasks import teachers
 
 TABLE = "tprl"
 TRAJS = ("1", "2", "3")
@@ -63,6 +64,8 @@ class TPRLShard:
     pairs: int
     """Pairs per task (train / val: qualities cycle) or per (task, quality) (test)."""
     seed: tuple[int, ...]
+    teacher: str = teachers.DEFAULT
+    """Who labels the shard's pairs (``data.teacher``; ``eval.teacher`` for the held-out split)."""
 
 
 def generate(spec: TPRLShard, horizon: int, size: int, start: str, temperature: float, n_queries: int) -> pa.Table:
@@ -82,7 +85,9 @@ def generate(spec: TPRLShard, horizon: int, size: int, start: str, temperature: 
         cols[f"next_obs_{k}"] = ro.next_states.astype(np.float32)
         cols[f"reward_{k}"] = ro.rewards.astype(np.float32)
         cols[f"return_{k}"] = ro.rewards.sum(1).astype(np.float32)
-    cols["label"] = labels.bt_labels(cols["return_1"], cols["return_2"], temperature, rng)  # 1: traj 1 preferred
+    teacher = teachers.parse(spec.teacher)
+    u1, u2 = (teacher.utility(cols[f"reward_{k}"]) for k in (1, 2))  # the returns, or myopic's weighted sums
+    cols["label"] = teachers.labels(teacher, u1, u2, rng, temperature).astype(np.int8)  # 1: traj 1 preferred
     q = collect.queries(goals, n_queries, size, rng)
     cols["query_obs"] = q["query_obs"].astype(np.float32)
     cols["query_action"] = q["query_action"].astype(np.int16)
@@ -94,7 +99,8 @@ def generate(spec: TPRLShard, horizon: int, size: int, start: str, temperature: 
         quality=np.asarray(spec.qualities)[q_idx],
         p=p.astype(np.float32),
     )
-    return schema.to_arrow(cols, tprl_schema(horizon, n_queries))
+    clean = teachers.clean_labels(cols["return_1"], cols["return_2"])
+    return schema.with_clean_labels(schema.to_arrow(cols, tprl_schema(horizon, n_queries)), clean)
 
 
 # ------------------------------------------------------------------ the DarkRoom T-PRL dataset
@@ -104,16 +110,19 @@ class TPRLPlan:
     base: build.DatasetPlan
     shards: tuple[TPRLShard, ...]
     data_fields: dict[str, Any]
+    teachers: dict[str, Any]
 
     def manifest(self, row_counts: dict[str, int], seconds: float) -> dict[str, Any]:
         """The I-PRL manifest's split, goals and calibration, plus the T-PRL data settings."""
         m = self.base.manifest(row_counts, seconds)
-        m.update(hash=self.digest, study="darkroom_tprl", tprl=self.data_fields)
+        m.update(hash=self.digest, study="darkroom_tprl", tprl=self.data_fields, teachers=self.teachers)
         return m
 
 
 def plan(cfg: ExperimentConfig) -> tuple[TPRLPlan, Callable[[TPRLShard], Any]]:
-    base = build.plan(cfg.env, cfg.data)  # the split and the calibrated mixtures of the I-PRL study
+    pre, dep = teachers.pair(cfg.data.teacher, cfg.eval.teacher, "tprl")
+    # the split and the calibrated mixtures of the I-PRL study (its labels are not used here)
+    base = build.plan(cfg.env, dataclasses.replace(cfg.data, teacher=teachers.DEFAULT))
     t = cfg.tprl
     ps = tuple(c.p for c in base.calibration)
     shards = []
@@ -128,6 +137,7 @@ def plan(cfg: ExperimentConfig) -> tuple[TPRLPlan, Callable[[TPRLShard], Any]]:
                     ps,
                     t.eval_pairs_per_task if split == "test" else t.pairs_per_task,
                     (cfg.data.seed, 7, s_i, c_i),
+                    (dep if split == "test" else pre).name,
                 )
             )
     data_fields = {
@@ -138,8 +148,8 @@ def plan(cfg: ExperimentConfig) -> tuple[TPRLPlan, Callable[[TPRLShard], Any]]:
         "table": TABLE,
         "schema_version": schema.SCHEMA_VERSION,
     }
-    digest = config_hash(cfg.env, cfg.data, data_fields)
-    p = TPRLPlan(digest, base, tuple(shards), data_fields)
+    digest = config_hash(cfg.env, cfg.data, data_fields, *teachers.deploy_key(pre, dep))
+    p = TPRLPlan(digest, base, tuple(shards), data_fields, teachers.record(pre, dep, None))
     e = cfg.env
 
     def make(shard: TPRLShard) -> Any:

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from icprl.behavior.dts import DoubleThompsonSampling
+from icprl.datasets.loader import kept_steps
 from icprl.models.bandit import BanditPolicy
 from icprl.tasks import dueling_bandit as db
 
@@ -27,7 +28,7 @@ def policy_regret(
     for lo in range(0, n, chunk):
         s = slice(lo, lo + chunk)
         tokens = policy.context_tokens(b.first[s], b.second[s], b.label[s])
-        first[s] = policy(tokens, visible).argmax(-1).numpy()
+        first[s] = policy(tokens, visible, kept_steps(b.label[s])).argmax(-1).numpy()
     second = rng.integers(0, policy.n_arms, size=(n, horizon))
     return db.weak_regret(r, first, second)
 
@@ -41,7 +42,7 @@ def dts_regret(b: Any, thetas: np.ndarray, phi: np.ndarray, alpha: float, seed: 
     for i in range(n):
         dts = DoubleThompsonSampling(phi.shape[0], alpha, seed=seed * 1_000_003 + i)
         for h in range(horizon):
-            dts.update(int(f[i, h]), int(s[i, h]), bool(y[i, h]))
+            dts.update(int(f[i, h]), int(s[i, h]), float(y[i, h]))
             first[i, h], second[i, h] = dts.select_pair()
     return db.weak_regret(r, first, second)
 

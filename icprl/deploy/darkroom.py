@@ -14,7 +14,7 @@ import torch
 from icprl.behavior import darkroom as beh
 from icprl.config import QUALITIES, ExperimentConfig
 from icprl.datasets import imported
-from icprl.datasets.loader import ContextBatch
+from icprl.datasets.loader import ContextBatch, kept_steps
 from icprl.models.policy import DiscretePolicy
 from icprl.tasks import darkroom as dr
 from icprl.tasks import registry
@@ -44,18 +44,21 @@ def deploy_offline(
     out = np.zeros((len(contexts), episodes), np.float64)
     for lo in range(0, len(contexts), per_chunk):
         ids = torch.arange(lo, min(lo + per_chunk, len(contexts)))
-        tokens = policy.context_tokens(contexts.select(ids).to(dev))  # (c, H, D)
+        part = contexts.select(ids).to(dev)
+        tokens = policy.context_tokens(part)  # (c, H, D)
+        keep = kept_steps(part.label)  # (c, H) or None: the pairs the teacher skipped are left out
         # the context is fixed: encode each once, then share its keys/values with its episodes
         cache = [
             (k.repeat_interleave(episodes, 0), v.repeat_interleave(episodes, 0))
-            for k, v in policy.encode_context(tokens)
+            for k, v in policy.encode_context(tokens, keep)
         ]
+        keep = None if keep is None else keep.repeat_interleave(episodes, 0)
         env = dr.VecDarkRoom(np.repeat(goals[ids.numpy()], episodes, axis=0), size)
         env.reset(dr.start_states(len(ids) * episodes, size, start, rng))
         ret = np.zeros(len(ids) * episodes)
         for _ in range(horizon):
             q = torch.as_tensor(env.states, dtype=torch.float32, device=dev)[:, None, :]  # (b, 1, 2)
-            logits = policy.logits_cached(cache, q)[:, 0].float().cpu()  # (b, A)
+            logits = policy.logits_cached(cache, q, keep)[:, 0].float().cpu()  # (b, A)
             if selection == "greedy":
                 a = logits.argmax(-1)
             else:

@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from icprl.config import ModelConfig
+from icprl.datasets.loader import soft_labels
 from icprl.models.transformer import ContextQueryTransformer
 
 
@@ -30,13 +31,14 @@ class BanditPolicy(nn.Module):
     def context_tokens(self, first: torch.Tensor, second: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
         """``(B, H, 3K + 1)`` (or ``2K + 1``) from arms ``(B, H)`` long and labels ``(B, H)``."""
         k = self.n_arms
-        a, b, y = F.one_hot(first, k).float(), F.one_hot(second, k).float(), label[..., None].float()
+        a, b, y = F.one_hot(first, k).float(), F.one_hot(second, k).float(), soft_labels(label)[..., None]
         parts = [a, b, y]
         if self.winner_features:
-            parts.append((2 * y - 1) * (a - b))  # +1 on the winner, -1 on the loser
+            parts.append((2 * y - 1) * (a - b))  # +1 on the winner, -1 on the loser, 0 on a tie
         return torch.cat(parts, -1)
 
-    def forward(self, tokens: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
-        """Logits ``(B, Q, K)``, one query per row of ``visible`` ``(Q, H)``."""
+    def forward(self, tokens: torch.Tensor, visible: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits ``(B, Q, K)``, one query per row of ``visible`` ``(Q, H)``; comparisons the teacher
+        skipped (``keep`` ``(B, H)`` False) are left out."""
         query = tokens.new_zeros(tokens.shape[0], visible.shape[0], 1)  # (B, Q, 1)
-        return self.head(self.net(tokens, query, visible))
+        return self.head(self.net(tokens, query, visible, keep))

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from icprl.config import ModelConfig
-from icprl.datasets.loader import ContextBatch
+from icprl.datasets.loader import ContextBatch, soft_labels
 from icprl.models.transformer import ContextQueryTransformer
 
 
@@ -50,21 +50,29 @@ class DiscretePolicy(nn.Module):
         parts = [self.features(b.obs)]
         if self.spec.context_kind == "iprl":
             assert b.action_a is not None and b.action_b is not None and b.label is not None
-            parts += [F.one_hot(b.action_a, a).float(), F.one_hot(b.action_b, a).float(), b.label[..., None]]
+            y = soft_labels(b.label)[..., None]
+            parts += [F.one_hot(b.action_a, a).float(), F.one_hot(b.action_b, a).float(), y]
         else:
             assert b.action is not None and b.reward is not None
             parts += [F.one_hot(b.action, a).float(), b.reward[..., None]]
         parts.append(self.features(b.next_obs))
         return torch.cat(parts, dim=-1)
 
-    def forward(self, tokens: torch.Tensor, query_obs: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
-        """Logits ``(B, Q, n_actions)`` for query cells ``(B, Q, 2)`` given context tokens."""
-        h = self.net(tokens, self.features(query_obs), visible)  # (B, Q, E)
+    def forward(
+        self, tokens: torch.Tensor, query_obs: torch.Tensor, visible: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Logits ``(B, Q, n_actions)`` for query cells ``(B, Q, 2)`` given context tokens (of which the
+        steps ``keep`` ``(B, H)`` allows, :func:`~icprl.datasets.loader.kept_steps`: skipped pairs dropped)."""
+        h = self.net(tokens, self.features(query_obs), visible, keep)  # (B, Q, E)
         return self.head(h)
 
-    def encode_context(self, tokens: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        return self.net.encode_context(tokens)
+    def encode_context(
+        self, tokens: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        return self.net.encode_context(tokens, keep)
 
-    def logits_cached(self, cache: list[tuple[torch.Tensor, torch.Tensor]], query_obs: torch.Tensor) -> torch.Tensor:
+    def logits_cached(
+        self, cache: list[tuple[torch.Tensor, torch.Tensor]], query_obs: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Same as ``forward`` with the whole context visible, from :meth:`encode_context`'s cache."""
-        return self.head(self.net.query_cached(cache, self.features(query_obs)))
+        return self.head(self.net.query_cached(cache, self.features(query_obs), keep))

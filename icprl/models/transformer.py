@@ -27,6 +27,25 @@ def attention_mask(visible: torch.Tensor) -> torch.Tensor:
     return mask
 
 
+def with_keep(mask: torch.Tensor, keep: torch.Tensor | None, n_context: int) -> torch.Tensor:
+    """``mask`` ``(L, C + X)`` narrowed to the kept context steps of each row: ``(B, 1, L, C + X)`` (heads
+    broadcast), or ``mask`` itself where ``keep`` (``(B, C)`` bool) is None. A step left out (a pair the
+    teacher skipped) is attended by no token; its own token attends to itself, so no row is empty."""
+    if keep is None:
+        return mask
+    b, c = keep.shape
+    if c != n_context:
+        raise ValueError(f"keep mask {tuple(keep.shape)} must be (batch, context) with context {n_context}")
+    rows, cols = mask.shape
+    keys = torch.ones(b, cols, dtype=torch.bool, device=mask.device)
+    keys[:, :c] = keep
+    out = mask[None] & keys[:, None, :]  # (B, L, C + X)
+    diag = torch.zeros(rows, cols, dtype=torch.bool, device=mask.device)  # each token sees itself
+    r = torch.arange(rows, device=mask.device)
+    diag[r, r + cols - rows] = True
+    return (out | diag[None])[:, None]  # (B, 1, L, C + X)
+
+
 def prefix_visible(n_queries: int, n_context: int, device: torch.device | None = None) -> torch.Tensor:
     """Query k (of ``n_queries``) sees the first ``round(k * C / (Q - 1))`` context steps: every prefix
     length 0..C when ``Q = C + 1``."""
@@ -80,14 +99,18 @@ class Block(nn.Module):
         )
         return self._finish(x, y), k, v
 
-    def forward_queries(self, x: torch.Tensor, k_ctx: torch.Tensor, v_ctx: torch.Tensor) -> torch.Tensor:
-        """Query tokens ``(B, Q, E)`` against cached context keys/values; each sees all context and itself."""
+    def forward_queries(
+        self, x: torch.Tensor, k_ctx: torch.Tensor, v_ctx: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Query tokens ``(B, Q, E)`` against cached context keys/values; each sees all context (its kept
+        steps, ``keep`` ``(B, C)``) and itself."""
         q, k, v = self._heads(x)
         n_q, c = x.shape[1], k_ctx.shape[2]
         mask = torch.cat(
             [torch.ones(n_q, c, dtype=torch.bool, device=x.device), torch.eye(n_q, dtype=torch.bool, device=x.device)],
             dim=1,
         )  # (Q, C + Q)
+        mask = with_keep(mask, keep, c)
         y = F.scaled_dot_product_attention(q, torch.cat([k_ctx, k], 2), torch.cat([v_ctx, v], 2), attn_mask=mask)
         return self._finish(x, y)
 
@@ -107,7 +130,9 @@ class ContextQueryTransformer(nn.Module):
         self.ln_f = nn.LayerNorm(cfg.n_embd)
         self.apply(_init)
 
-    def forward(self, context: torch.Tensor, query: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, context: torch.Tensor, query: torch.Tensor, visible: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
         b, c, _ = context.shape
         q = query.shape[1]
         if c > self.max_context:
@@ -118,29 +143,35 @@ class ContextQueryTransformer(nn.Module):
         pos_q = self.pos.weight[self.max_context]  # (E,)
         x = torch.cat([self.ctx_in(context) + pos_c, self.query_in(query) + pos_q], dim=1)  # (B, C+Q, E)
         x = self.drop(x)
-        mask = attention_mask(visible)
+        mask = with_keep(attention_mask(visible), keep, c)
         for blk in self.blocks:
             x = blk(x, mask)[0]
         return self.ln_f(x[:, c:])  # (B, Q, E)
 
     @torch.no_grad()
-    def encode_context(self, context: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def encode_context(
+        self, context: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-layer keys and values of the context. Context tokens never attend to queries, so this
         cache is exact: deployment encodes a context once and then scores one query per step."""
         c = context.shape[1]
         x = self.ctx_in(context) + self.pos(torch.arange(c, device=context.device))  # (B, C, E)
+        causal = torch.ones(c, c, dtype=torch.bool, device=context.device).tril()
+        mask = None if keep is None else with_keep(causal, keep, c)
         cache = []
         for blk in self.blocks:
-            x, k, v = blk(x, None, is_causal=True)
+            x, k, v = blk(x, mask, is_causal=keep is None)
             cache.append((k, v))
         return cache
 
     @torch.no_grad()
-    def query_cached(self, cache: list[tuple[torch.Tensor, torch.Tensor]], query: torch.Tensor) -> torch.Tensor:
-        """Hidden states ``(B, Q, E)`` of queries that see the whole cached context."""
+    def query_cached(
+        self, cache: list[tuple[torch.Tensor, torch.Tensor]], query: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Hidden states ``(B, Q, E)`` of queries that see the whole cached context (its kept steps)."""
         x = self.query_in(query) + self.pos.weight[self.max_context]  # (B, Q, E)
         for blk, (k, v) in zip(self.blocks, cache, strict=True):
-            x = blk.forward_queries(x, k, v)
+            x = blk.forward_queries(x, k, v, keep)
         return self.ln_f(x)
 
 

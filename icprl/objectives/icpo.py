@@ -17,16 +17,18 @@ def icpo_loss(
     """Eq. 9 as a loss: ``-mean log sigmoid(beta * (log T(a+|s,D) - lam * log T(a-|s,D)))``.
 
     The uniform reference policy's terms cancel (section 6.1). ``logp_a``/``logp_b`` ``(B, H)`` are
-    log-probabilities of the pair's two actions, ``label`` ``(B, H)`` is 1 where ``a`` is preferred.
+    log-probabilities of the pair's two actions, ``label`` ``(B, H)`` is 1 where ``a`` is preferred, 0
+    where ``b`` is; a soft label y (a teacher's tie: 0.5) weighs the two orders, ``y * loss(a over b) +
+    (1 - y) * loss(b over a)`` (the cross-entropy form of eq. 9, equal to it on hard labels).
     ``mask`` (``(B, H)`` bool) drops steps from the mean; we drop pairs whose two actions coincide,
-    which carry no preference information.
+    which carry no preference information, and pairs the teacher skipped.
     """
     if not (logp_a.shape == logp_b.shape == label.shape):
         raise ValueError(f"shapes differ: {logp_a.shape}, {logp_b.shape}, {label.shape}")
     y = label.to(logp_a.dtype)
-    logp_pos = y * logp_a + (1 - y) * logp_b
-    logp_neg = y * logp_b + (1 - y) * logp_a
-    per_step = -F.logsigmoid(beta * (logp_pos - lam * logp_neg))  # (B, H)
+    a_over_b = -F.logsigmoid(beta * (logp_a - lam * logp_b))  # (B, H)
+    b_over_a = -F.logsigmoid(beta * (logp_b - lam * logp_a))
+    per_step = y * a_over_b + (1 - y) * b_over_a  # (B, H)
     return _masked_mean(per_step, mask)
 
 

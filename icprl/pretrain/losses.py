@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from icprl.config import TrainConfig
-from icprl.datasets.loader import ContextBatch
+from icprl.datasets.loader import ContextBatch, kept_steps, soft_labels
 from icprl.models import transformer as tfm
 from icprl.models.bandit import BanditPolicy
 from icprl.models.gaussian import GaussianPolicy, gaussian_tokens
@@ -46,20 +46,22 @@ def darkroom(
     """DPT / DP²T: the optimal action at query states seeing growing prefixes; ICPO (eq. 9) on the
     context's own comparisons (``tc.icpo_query_mask``: the steps before, or all but its own)."""
     tokens = core.context_tokens(b)  # (B, H, D)
+    keep = kept_steps(b.label)  # (B, H) or None: the pairs the teacher skipped are left out
     horizon = tokens.shape[1]
     if algo in ("dpt", "dp2t"):
         visible = tfm.prefix_visible(b.query_obs.shape[1], horizon, tokens.device)
-        return dpt_loss(policy(tokens, b.query_obs, visible), b.query_action)
+        return dpt_loss(policy(tokens, b.query_obs, visible, keep), b.query_action)
     steps = query_steps(horizon, n_queries, tokens.device)  # (Q,)
     if tc.icpo_query_mask == "leave_one_out":
         visible = torch.arange(horizon, device=tokens.device)[None, :] != steps[:, None]  # (Q, H)
     else:
         visible = before(steps, horizon)  # (Q, H)
     assert b.action_a is not None and b.action_b is not None and b.label is not None
-    act_a, act_b, label = b.action_a[:, steps], b.action_b[:, steps], b.label[:, steps]  # (B, Q)
-    logp = torch.log_softmax(policy(tokens, b.obs[:, steps], visible), dim=-1)  # (B, Q, A)
+    act_a, act_b, label = b.action_a[:, steps], b.action_b[:, steps], soft_labels(b.label[:, steps])  # (B, Q)
+    logp = torch.log_softmax(policy(tokens, b.obs[:, steps], visible, keep), dim=-1)  # (B, Q, A)
     logp_a, logp_b = pair_logps(logp, act_a, act_b)
-    return icpo_loss(logp_a, logp_b, label, tc.beta, tc.lam, mask=act_a != act_b)
+    mask = act_a != act_b if keep is None else (act_a != act_b) & keep[:, steps]
+    return icpo_loss(logp_a, logp_b, label, tc.beta, tc.lam, mask=mask)
 
 
 def bandit(
@@ -68,17 +70,19 @@ def bandit(
     """ICPO (eq. 9) on the context's own comparisons, each query seeing only earlier ones; or DPT's
     eq. 1 with the optimal arm at evenly spaced prefixes."""
     tokens = core.context_tokens(b.first, b.second, b.label)  # (B, H, 2K + 1)
+    keep = kept_steps(b.label)
     horizon = tokens.shape[1]
     if algo == "dpt":
         lens = torch.linspace(0, horizon, dpt_queries, device=tokens.device).round().long()
         ctx_idx = torch.arange(horizon, device=tokens.device)[None, :]
-        logits = policy(tokens, ctx_idx < lens[:, None])  # (B, Q, K)
+        logits = policy(tokens, ctx_idx < lens[:, None], keep)  # (B, Q, K)
         return dpt_loss(logits, b.optimal_arm[:, None].expand(-1, dpt_queries))
     steps = query_steps(horizon, n_queries, tokens.device)
-    logp = torch.log_softmax(policy(tokens, before(steps, horizon)), -1)  # (B, Q, K)
+    logp = torch.log_softmax(policy(tokens, before(steps, horizon), keep), -1)  # (B, Q, K)
     first, second = b.first[:, steps], b.second[:, steps]
     logp_a, logp_b = pair_logps(logp, first, second)
-    return icpo_loss(logp_a, logp_b, b.label[:, steps], tc.beta, tc.lam, mask=first != second)
+    mask = first != second if keep is None else (first != second) & keep[:, steps]
+    return icpo_loss(logp_a, logp_b, soft_labels(b.label[:, steps]), tc.beta, tc.lam, mask=mask)
 
 
 def gaussian(

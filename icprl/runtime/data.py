@@ -11,6 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import ray
 
+from icprl.datasets import label_stats
 from icprl.runtime.cluster import cluster_cpus
 from icprl.store import io, storage
 from icprl.studies.base import DataPlan
@@ -51,9 +52,18 @@ def build_tables(
             for f in storage.files(storage.join(tmp, table), ".parquet"):
                 fs, path = storage.filesystem(f)
                 counts[table] += pq.read_metadata(path, filesystem=fs).num_rows
+        stats.update(label_stats.dataset_stats(tmp, tables))
         return counts
 
-    return str(io.write_atomically(root, digest, write, manifest, remote_staging=True))
+    stats: dict[str, Any] = {}
+    return str(io.write_atomically(root, digest, write, with_label_stats(manifest, stats), remote_staging=True))
+
+
+def with_label_stats(
+    manifest: Callable[[dict[str, int], float], dict[str, Any]], stats: dict[str, Any]
+) -> Callable[[dict[str, int], float], dict[str, Any]]:
+    """The manifest with the written tables' label statistics (filled by the write) under ``label_stats``."""
+    return lambda counts, seconds: {**manifest(counts, seconds), **({"label_stats": stats} if stats else {})}
 
 
 def build(plan: DataPlan, store: str) -> str:

@@ -20,13 +20,13 @@ import ray
 from icprl.config import ExperimentConfig, to_dict
 from icprl.datasets import imported
 from icprl.report.profile import StudyProfile, fit_profile
-from icprl.report.records import Evaluation, Job, StudyReport
+from icprl.report.records import Evaluation, Job, StudyReport, TrialTiming
 from icprl.runtime import data, experts
 from icprl.runtime import evaluate as evaluation
 from icprl.runtime.cluster import resolve_device
 from icprl.runtime.evaluate import call_remote
 from icprl.runtime.progress import TrialView
-from icprl.runtime.trials import TrialBatch, run_trials
+from icprl.runtime.trials import Outcome, TrialBatch, run_trials
 from icprl.store import io, storage
 from icprl.studies.base import Context, DataPlan, Say, Study
 from icprl.tracking.log import log_report
@@ -150,7 +150,9 @@ def run_studies(
     for i in range(len(runs)):
         stage(i, "trials")
     t_trials = time.perf_counter()
-    outcomes = run_trials([p.batch for p in prepared], view)
+    batches, shared = share_fits([p.batch for p in prepared])
+    outcomes = run_trials(batches, view)
+    outcomes = redeploy_shared(runs, prepared, outcomes, shared)
     t_trials = time.perf_counter() - t_trials
     results = []
     for i, (run, p, (checkpoints, evals, timings)) in enumerate(zip(runs, prepared, outcomes, strict=True)):
@@ -177,6 +179,55 @@ def run_studies(
         )
         stage(i, "done")
     return results
+
+
+def share_fits(batches: Sequence[TrialBatch]) -> tuple[list[TrialBatch], list[dict[Job, tuple[int, Job]]]]:
+    """Variants whose fits are named alike (they differ only in how they deploy, e.g. ``eval.teacher``)
+    fit once: a job whose run name an earlier batch already has is left out of the trials, and deploys
+    the earlier batch's checkpoint on its own dataset instead (:func:`redeploy_shared`). Returns the
+    batches to run and, per batch, its shared jobs -> (the batch that fits them, their job there)."""
+    first: dict[str, tuple[int, Job]] = {}
+    out, shared = [], []
+    for i, b in enumerate(batches):
+        mine: dict[Job, tuple[int, Job]] = {}
+        for job in b.jobs:
+            name = b.names[job]
+            if name in first:
+                mine[job] = first[name]
+            else:
+                first[name] = (i, job)
+        out.append(b._replace(jobs=[j for j in b.jobs if j not in mine]) if mine else b)
+        shared.append(mine)
+    return out, shared
+
+
+def redeploy_shared(
+    runs: Sequence[StudyRun], prepared: Sequence[_Prepared], outcomes: Sequence[Outcome],
+    shared: Sequence[Mapping[Job, tuple[int, Job]]],
+) -> list[Outcome]:  # fmt: skip
+    """Each shared job's checkpoint (fitted by another batch of the sweep) deployed on this batch's dataset,
+    on one-CPU tasks, side by side."""
+    refs: dict[tuple[int, Job], Any] = {}
+    t0 = time.perf_counter()
+    for i, mine in enumerate(shared):
+        for job, (lead, lead_job) in mine.items():
+            ckpt = outcomes[lead].checkpoints[lead_job]
+            refs[(i, job)] = evaluation.evaluate(
+                runs[i].study.evaluate, runs[i].cfg, ckpt, prepared[i].data.dataset, job[1]
+            )
+    out = [Outcome(dict(o.checkpoints), dict(o.evals), dict(o.timings)) for o in outcomes]
+    for (i, job), ref in refs.items():
+        lead, lead_job = shared[i][job]
+        out[i].checkpoints[job] = outcomes[lead].checkpoints[lead_job]
+        out[i].evals[job] = ray.get(ref)
+        out[i].timings[job] = TrialTiming(None, time.perf_counter() - t0)
+    for i in sorted({i for i, _ in refs}):
+        lead = {shared[i][j][0] for j in shared[i]}
+        runs[i].say(
+            f"deployed {len(shared[i])} fit(s) of variant {', '.join(runs[k].variant for k in sorted(lead))} on "
+            "this variant's contexts (the fits are shared, not retrained)"
+        )
+    return out
 
 
 def run_baselines(run: StudyRun, dataset: str) -> dict[Any, Any]:

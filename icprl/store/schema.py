@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 TABLES = ("iprl", "dpt")
 """``iprl``: per-step action pairs with preference labels; ``dpt``: behavior trajectories with rewards."""
 
@@ -54,13 +54,26 @@ def schema(table: str, d: Dims) -> pa.Schema:
         extra = [
             pa.field("action_a", act_seq),
             pa.field("action_b", act_seq),
-            pa.field("label", pa.list_(pa.int8(), d.horizon)),
+            pa.field("label", pa.list_(pa.float32(), d.horizon)),
         ]
     elif table == "dpt":
         extra = [pa.field("action", act_seq), pa.field("reward", pa.list_(pa.float32(), d.horizon))]
     else:
         raise ValueError(f"unknown table {table!r}; expected one of {TABLES}")
     return pa.schema(common + extra)
+
+
+CLEAN_LABEL = "clean_label"
+"""A generated table's extra column: the noiseless label of each pair (1 / 0 / 0.5 where the utilities are
+equal), beside the teacher's ``label``. Learners never read it (it is not in any table's schema); the
+dataset's manifest measures each teacher against it (``label_stats``)."""
+
+
+def with_clean_labels(tab: pa.Table, clean: np.ndarray) -> pa.Table:
+    """``tab`` with the :data:`CLEAN_LABEL` column (``(N,)`` or ``(N, H)`` float32) appended."""
+    c = np.asarray(clean, np.float32)
+    typ = pa.float32() if c.ndim == 1 else pa.list_(pa.float32(), c.shape[1])
+    return tab.append_column(pa.field(CLEAN_LABEL, typ), pa.chunked_array([_array(c, typ, CLEAN_LABEL)]))
 
 
 def to_arrow(columns: Mapping[str, np.ndarray], sch: pa.Schema) -> pa.Table:

@@ -59,6 +59,12 @@ class DataPlan:
     info: Any = None
     """The study's own plan object (splits, tasks), handed back to ``trials`` and ``report``."""
 
+    @property
+    def fit_key(self) -> str:
+        """What the fits depend on of the dataset: its digest less the deployment teacher (``eval.teacher``),
+        where the study's plan says (``info.fit_digest``), else the digest."""
+        return getattr(self.info, "fit_digest", "") or self.digest
+
 
 @dataclass(frozen=True)
 class Trials:

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import QUALITIES, ExperimentConfig, ModelConfig, config_hash, from_dict, to_dict
+from icprl.config import QUALITIES, ExperimentConfig, ModelConfig, config_hash, fit_config, from_dict, to_dict
 from icprl.datasets import build, imported, loader
 from icprl.deploy.darkroom import deploy_offline, reference_returns
 from icprl.models.policy import DiscretePolicy, PolicySpec
@@ -27,7 +27,7 @@ from icprl.report.records import Evaluation, StudyReport
 from icprl.report.stats import mean_ci95
 from icprl.store import io, schema
 from icprl.studies.base import Context, DataPlan, Say, StudyBase, Trials
-from icprl.tasks import registry
+from icprl.tasks import registry, teachers
 
 CONTEXT_TABLE: dict[str, Literal["iprl", "dpt"]] = {"dpt": "dpt", "dp2t": "iprl", "icpo": "iprl"}
 """Which dataset table each method pretrains on (DPT: rewards; DP²T and ICPO: preferences)."""
@@ -87,7 +87,7 @@ class DarkRoomIPRL(StudyBase):
         return estimate.StudyCost(5 + cfg.env.n_tasks * d.contexts_per_task / 5000, (), 0, trials)
 
     def data(self, cfg: ExperimentConfig, experts: Mapping[int, str], say: Say) -> DataPlan:
-        plan = build.plan(cfg.env, cfg.data)
+        plan = build.plan(cfg.env, cfg.data, cfg.eval.teacher)
         say(
             "data: behavior policies calibrated: "
             + ", ".join(
@@ -99,8 +99,11 @@ class DarkRoomIPRL(StudyBase):
         return DataPlan(plan.digest, tables, functools.partial(build.run_spec, plan), plan.manifest, plan)
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
-        tag = config_hash(cfg)
-        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in cfg.algos for s in cfg.seeds}
+        # fits do not depend on eval.teacher, nor DPT's (reward contexts) on data.teacher: variants share them
+        tag = config_hash(fit_config(cfg))
+        clean = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, teacher=teachers.DEFAULT))
+        tags = {a: config_hash(fit_config(clean)) if CONTEXT_TABLE.get(a) == "dpt" else tag for a in cfg.algos}
+        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tags[a]}" for a in cfg.algos for s in cfg.seeds}
         return Trials(cfg.train, names)
 
     problem = staticmethod(problem)
@@ -116,7 +119,8 @@ class DarkRoomIPRL(StudyBase):
         common += [imported.Check("query_action", "range", 0, n_actions, why=acts)]
         checks = {
             "iprl": (*common, *(imported.Check(c, "range", 0, n_actions, why=acts) for c in ("action_a", "action_b")),
-                     imported.Check("label", "binary", why="1: action_a preferred")),
+                     imported.Check("label", "preference", why="1: action_a preferred, 0: action_b, 0.5: a tie, "
+                                    "NaN: not labelled")),
             "dpt": (*common, imported.Check("action", "range", 0, n_actions, why=acts),
                     imported.Check("reward", "finite")),
         }  # fmt: skip
@@ -137,7 +141,9 @@ class DarkRoomIPRL(StudyBase):
         size = cfg.env.size
         t = brought.tables["iprl"]
         a, b_, y = (schema.column_numpy(t, c) for c in ("action_a", "action_b", "label"))
-        imported.check_moves(brought, "iprl", "obs", np.where(y == 1, a, b_), "next_obs", size, "the preferred action")
+        moved = teachers.executed(y, a, b_)
+        why = "the preferred action (action_a on a tie or a skip)"
+        imported.check_moves(brought, "iprl", "obs", moved, "next_obs", size, why)
         if "dpt" in brought.tables:
             act = schema.column_numpy(brought.tables["dpt"], "action")
             imported.check_moves(brought, "dpt", "obs", act, "next_obs", size, "action")

@@ -28,6 +28,7 @@ from icprl.report.records import Evaluation, RunRecord, StudyReport
 from icprl.report.summaries import regret_curves, regret_rows
 from icprl.store import io, schema, storage
 from icprl.studies.base import Baseline, Context, DataPlan, Say, StudyBase, Trials
+from icprl.tasks.teachers import parse
 
 REPORT_STEPS = (10, 50, 100, 200)
 """The horizons whose weak regret each evaluation run logs as a metric."""
@@ -84,12 +85,13 @@ class DuelingBandit(StudyBase):
             f"data: {bc.n_train} uniform pretraining contexts, {bc.n_test} held-out problems "
             f"x {len(bdata.KINDS)} kinds (H = {bc.horizon}, |A| = {bc.n_arms}, d = {bc.dim})"
         )
-        p = bdata.plan(bc)
+        p = bdata.plan(bc, cfg.data.teacher, cfg.eval.teacher)
         return DataPlan(p.digest, {"bandit": list(p.shards)}, p.table, p.manifest, p)
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
         bc = cfg.bandit
-        tag = config_hash(bc, list(cfg.seeds))
+        teacher = parse(cfg.data.teacher)  # the pretraining labels (fits do not depend on eval.teacher)
+        tag = config_hash(bc, list(cfg.seeds), *(() if teacher.is_default else (teacher.name,)))
         return Trials(bc.train, {(a, s): f"{self.env}-{a}-s{s}-{tag}" for a in bc.algos for s in cfg.seeds})
 
     problem = staticmethod(problem)
@@ -100,7 +102,7 @@ class DuelingBandit(StudyBase):
         arms = f"arms are 0..{bc.n_arms - 1} (bandit.n_arms = {bc.n_arms})"
         checks = (
             *(imported.Check(c, "range", 0, bc.n_arms, why=arms) for c in ("first", "second", "optimal_arm")),
-            imported.Check("label", "binary", why="1: first preferred"),
+            imported.Check("label", "preference", why="1: first preferred, 0: second, 0.5: a tie, NaN: not labelled"),
             imported.Check("task", "finite"),
         )
         horizon = f"contexts are bandit.horizon = {bc.horizon} comparisons (--set bandit.horizon=N for yours)"

@@ -94,12 +94,12 @@ class MetaWorldIPRL(StudyBase):
             f"data: {m.env_name}, {len(tasks)} tasks ({len(splits['train'])} pretraining, {len(splits['val'])} "
             f"validation, {len(splits['test'])} held out), SAC up to {m.sac.max_steps} steps each"
         )
-        p = mwdata.plan(m, dict(experts))
+        p = mwdata.plan(m, dict(experts), cfg.data.teacher, cfg.eval.teacher)
         return DataPlan(p.digest, {mwdata.TABLE: list(p.shards)}, p.table, p.manifest, p)
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
         m = cfg.metaworld
-        tag = config_hash(m, list(cfg.seeds), plan.digest)
+        tag = config_hash(m, list(cfg.seeds), plan.fit_key)
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in m.algos for s in cfg.seeds}
         return Trials(m.train, names)
 

@@ -107,7 +107,7 @@ class MetaWorldTPRL(TPRLStudyBase):
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
         m, t = cfg.metaworld, cfg.metaworld_tprl
-        tag = config_hash(t, m.policy_obs, list(cfg.seeds), plan.digest)
+        tag = config_hash(t, m.policy_obs, list(cfg.seeds), plan.fit_key)
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in t.algos for s in cfg.seeds}
         return Trials(t.train, names)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from icprl.tasks import preferences as labels
+from icprl.tasks import teachers
 
 
 def arm_features(n_arms: int, dim: int, feature_seed: int) -> np.ndarray:
@@ -28,10 +28,14 @@ def arm_rewards(thetas: np.ndarray, phi: np.ndarray) -> np.ndarray:
     return thetas @ phi.T
 
 
-def duel(r: np.ndarray, first: np.ndarray, second: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Labels y (1 = first won) for pairs of one problem per row: r ``(n, K)``, arms ``(n,)``."""
+def duel(
+    r: np.ndarray, first: np.ndarray, second: np.ndarray, rng: np.random.Generator,
+    teacher: teachers.Teacher = teachers.PAPER, scale: teachers.Scale | None = None,
+) -> np.ndarray:  # fmt: skip
+    """Labels y (1 = first won, 0 = second, 0.5 a tie, NaN skipped) from ``teacher`` (default: the
+    paper's Bradley-Terry comparisons) for pairs of one problem per row: r ``(n, K)``, arms ``(n,)``."""
     rows = np.arange(len(r))
-    return labels.bt_labels(r[rows, first], r[rows, second], 1.0, rng)
+    return teachers.labels(teacher, r[rows, first], r[rows, second], rng, 1.0, scale)
 
 
 def weak_regret(r: np.ndarray, first: np.ndarray, second: np.ndarray) -> np.ndarray:

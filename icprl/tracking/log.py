@@ -19,7 +19,16 @@ from icprl.pretrain import checkpoint
 from icprl.report import figures, tables
 from icprl.report.records import Job, ResultRow, StudyReport
 from icprl.store import storage
+from icprl.tasks import teachers
 from icprl.tracking.mlflow_store import Tracker
+
+
+def teacher_tags(cfg: Any) -> dict[str, str]:
+    """``teacher`` (who labelled the pretraining pairs) and ``eval_teacher`` (the deployment contexts), as
+    canonical teacher specs (:mod:`icprl.tasks.teachers`)."""
+    pre = teachers.parse(cfg.data.teacher, "data.teacher")
+    dep = teachers.parse(cfg.eval.teacher, "eval.teacher") if cfg.eval.teacher else pre
+    return {"teacher": pre.name, "eval_teacher": dep.name}
 
 
 def log_report(
@@ -36,6 +45,7 @@ def log_report(
         "setting": report.setting,
         "preset": cfg.preset,
         "dataset_hash": report.dataset_hash,
+        **teacher_tags(cfg),
         **tags,
     }
     run = tr.start(report.run_name, {**base, "kind": "study"}, params, parent)
