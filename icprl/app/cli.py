@@ -21,6 +21,7 @@ from icprl import estimate, studies
 from icprl.app import provenance, rerun, spaces
 from icprl.config import ExperimentConfig, TrainConfig, field_at, locations, override, preset, presets, settings
 from icprl.store import storage
+from icprl.tasks import teachers
 
 PRESETS = ("smoke", "laptop", "paper")
 
@@ -318,6 +319,10 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
             )
     if cfg.env.n_test_tasks >= cfg.env.n_tasks:
         return f"env.n_test_tasks = {cfg.env.n_test_tasks}: must be below env.n_tasks = {cfg.env.n_tasks}"
+    try:
+        teachers.pair(cfg.data.teacher, cfg.eval.teacher, info.setting, getattr(info, "teacher_scale", False))
+    except teachers.TeacherError as e:
+        return f"{e} ({study})"
     return None
 
 

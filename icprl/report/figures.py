@@ -76,4 +76,42 @@ def figures(
         ablation.append(_panel(chosen, f"{titles.get(s, s)}: {algo}", lambda r: r.variant))
     if ablation:
         made.append(plots.quality_grid(out / "fig9_ablation.png", f"Ablations ({preset})", QUALITIES, ablation))
+    made += noise_figures(rows, titles, out, preset)
+    return made
+
+
+TEACHER_KEYS = ("data.teacher=", "eval.teacher=")
+
+
+def noise_figures(rows: Sequence[ResultRow], titles: Mapping[str, str], out: Path, preset: str) -> list[Path]:
+    """Per study whose variants are teachers (a ``teacher_*`` grid): its metric (return; bandits: weak
+    regret at the last reported step) against the teacher, a line per method, a panel per quality."""
+    made = []
+    for study in dict.fromkeys(r.study for r in rows):
+        mine = [r for r in rows if r.study == study and r.variant.startswith(TEACHER_KEYS)]
+        variants = tuple(dict.fromkeys(r.variant for r in mine))
+        if len(variants) < 2:
+            continue
+        metrics = [m for m in dict.fromkeys(r.metric for r in mine) if m == "return" or m.startswith("weak_regret@h")]
+        if not metrics:
+            continue
+        metric = "return" if "return" in metrics else max(metrics, key=lambda m: int(m.split("@h")[1]))
+        chosen = [r for r in mine if r.metric == metric]
+        cell = {(r.variant, r.algo, r.quality): r for r in chosen}
+        panels = []
+        for q in dict.fromkeys(r.quality for r in chosen if r.quality != "-"):
+            algos = [a for a in dict.fromkeys(r.algo for r in chosen) if a != "behavior"]
+            series = {
+                a: ([cell[(v, a, q)].mean for v in variants], [cell[(v, a, q)].ci95 for v in variants])
+                for a in algos
+                if all((v, a, q) in cell for v in variants)
+            }
+            behavior = [next((r.behavior for r in chosen if r.variant == v and r.quality == q), float("nan"))
+                        for v in variants]  # fmt: skip
+            labels = tuple(v.split("=", 1)[1] for v in variants)
+            panels.append(plots.NoisePanel(str(q), labels, series, behavior, f"{metric} (mean, 95% CI)"))
+        if panels:
+            side = "deployment contexts" if variants[0].startswith("eval.") else "pretraining and deployment"
+            title = f"{titles.get(study, study)}: teacher noise at {side} ({preset})"
+            made.append(plots.noise_curves(out / f"fig_teachers_{study}.png", title, panels))
     return made

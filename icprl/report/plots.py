@@ -173,3 +173,31 @@ def reward_scatter(
     ax2.set_ylim(min(0.0, float(np.nanmin([0.0] + [per_seed[s]["reward_pearson"] for s in seeds]))), 1)
     ax2.legend(fontsize=8)
     return _save(fig, title, path)
+
+
+class NoisePanel(NamedTuple):
+    """One panel of :func:`noise_curves`: a metric by teacher (x) per method, at one quality or kind."""
+
+    title: str
+    teachers: tuple[str, ...]
+    series: dict[str, tuple[list[float], list[float]]]
+    """method -> (means, 95% CI half-widths), one per teacher."""
+    behavior: list[float]
+    ylabel: str
+
+
+def noise_curves(path: Path, title: str, panels: Sequence[NoisePanel]) -> Path:
+    """Return (or weak regret) against the teacher's noise, a line per method with its 95% CI, the
+    behavior's figure dashed: one panel per context quality (bandits: context kind)."""
+    fig, axes = _subplots(1, len(panels), figsize=(4.4 * len(panels), 3.8), squeeze=False)
+    for ax, p in zip(axes[0], panels, strict=True):
+        x = np.arange(len(p.teachers))
+        for algo, (mean, ci) in p.series.items():
+            ax.errorbar(x, mean, yerr=ci, marker="o", capsize=3, lw=1.4, label=LABELS.get(algo, algo.upper()))
+        if not np.all(np.isnan(p.behavior)):
+            ax.plot(x, p.behavior, "k--", lw=1, label="behavior")
+        ax.set_xticks(x, p.teachers, rotation=30, ha="right", fontsize=7)
+        ax.set_title(p.title)
+        ax.set_ylabel(p.ylabel)
+    axes[0][-1].legend(fontsize=7)
+    return _save(fig, title, path)

@@ -166,6 +166,8 @@ class StudyBase:
     title: str
     env: str
     setting: str
+    teacher_scale = False
+    """Whether the study measures the utility scale ``equal`` / ``skip`` teachers need (:mod:`icprl.tasks.teachers`)."""
 
     def problem(self, cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
         raise NotImplementedError(f"{type(self).__name__} defines neither problem() nor fit()")

@@ -64,6 +64,7 @@ def load_policy(ckpt_dir: str | Path) -> tuple[DiscretePolicy, dict[str, Any]]:
 class DarkRoomIPRL(StudyBase):
     name, title, env, setting = "darkroom_iprl", "DarkRoom I-PRL", "darkroom", "iprl"
     algo_field, train_field = "algos", "train"
+    teacher_scale = True
     sections = ("env", "data", "model", "train", "eval", "algos")
 
     def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:

@@ -61,6 +61,7 @@ def evaluate_dts(dataset: str, alpha: float, seed: int) -> dict[str, np.ndarray]
 class DuelingBandit(StudyBase):
     name, title, env, setting = "dueling_bandit", "dueling bandits", "dueling_bandit", "iprl"
     algo_field, train_field = "bandit.algos", "bandit.train"
+    teacher_scale = True
     sections = ("bandit",)
 
     def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:

@@ -14,9 +14,13 @@ actions in I-PRL, the returns of two trajectories in T-PRL) into the label a lea
 - ``skip(threshold)``: pairs where neither utility clears ``floor + threshold x scale`` are not labelled
   (NaN): they are dropped from the learner's context.
 
-``scale`` is the mean absolute utility difference of the study's pretraining pairs and ``floor`` their
-lowest utility (:class:`Scale`, measured once per dataset with the clean teacher), so ``0.1`` means the
-same on DarkRoom's A*, the bandits' arm rewards and trajectory returns.
+``scale`` is the mean absolute utility difference of the study's pretraining pairs and ``floor`` the mean
+of their worse side (:class:`Scale`, measured once per dataset with the clean teacher), so ``0.1`` means
+the same on DarkRoom's A*, the bandits' arm rewards and trajectory returns: ``skip`` drops pairs whose
+better side is no better than a typical worse side (B-Pref's "neither segment is good enough"; an
+absolute threshold at 0 would skip every A* pair, all of which are <= 0). Measured at the laptop preset:
+``skip(0.1)`` leaves 7.5 % of DarkRoom's I-PRL pairs unlabelled and 10.5 % of the bandits';
+``equal(0.1)`` ties 38 % of DarkRoom's (A* takes few values: many pairs are exactly equal) and 6.6 %.
 
 Teachers compose with ``+`` (``myopic(0.9)+mistake(0.1)``) and are applied in one fixed order whatever
 the order written: myopic (utility), stochastic (draw), mistake (flip), equal (tie), skip. A spec without
@@ -145,12 +149,12 @@ class Scale(NamedTuple):
     diff: float
     """Mean |u_a - u_b| over the pretraining pairs."""
     floor: float
-    """The lowest utility among them."""
+    """The mean utility of their worse side."""
 
     @staticmethod
     def of(u_a: np.ndarray, u_b: np.ndarray) -> Scale:
         a, b = np.asarray(u_a, np.float64).ravel(), np.asarray(u_b, np.float64).ravel()
-        return Scale(float(np.abs(a - b).mean()), float(min(a.min(), b.min())))
+        return Scale(float(np.abs(a - b).mean()), float(np.minimum(a, b).mean()))
 
 
 def clean_labels(u_a: np.ndarray, u_b: np.ndarray) -> np.ndarray:
