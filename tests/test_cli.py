@@ -70,6 +70,11 @@ BAD = {
     "set-literal": (["--set", "env.start=corner"], "env.start takes one of 'random', 'origin', got 'corner'"),
     "set-form": (["--set", "train.lr"], "--set 'train.lr': expected dotted.key=value"),
     "set-range": (["--set", "train.num_workers=0"], "train.num_workers = 0: a sweep's fits need at least one"),
+    "teacher": (["--set", "data.teacher=mistake(2)"], "data.teacher: mistake(2) in 'mistake(2)': expected a flip"),
+    "teacher-setting": (
+        ["--studies", "darkroom_iprl", "--set", "eval.teacher=myopic(0.9)"],
+        "eval.teacher: myopic(0.9) weighs a trajectory's steps; it applies to T-PRL studies only",
+    ),
 }
 
 

@@ -28,7 +28,7 @@ from icprl.report.stats import mean_ci95
 from icprl.runtime import cluster, driver
 from icprl.runtime import output as runtime_log
 from icprl.store import io, storage
-from icprl.tasks import registry
+from icprl.tasks import registry, teachers
 from icprl.tracking.log import log_reevaluation
 
 SPLITS = {"test": "test", "validation": "val"}
@@ -60,6 +60,10 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--tasks", default=None, help="comma-separated task ids of that split (default: all)")
     ap.add_argument("--quality", default=None, help=f"comma-separated context qualities, from {list(QUALITIES)}")
     ap.add_argument("--episodes", type=int, default=None, help="deployment episodes per context (DarkRoom studies)")
+    ap.add_argument(
+        "--teacher", default=None,
+        help="deploy on contexts labelled by this teacher (eval.teacher), e.g. 'mistake(0.2)' (tasks/teachers.py)",
+    )  # fmt: skip
     ap.add_argument("--tracking-uri", default=None, help="MLflow store or server (default: ./mlflow.db)")
     ap.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
     ap.add_argument("--num-cpus", type=int, default=None)
@@ -181,6 +185,15 @@ def build_source(args: argparse.Namespace) -> tuple[Source, str]:
         if args.episodes < 1:
             raise EvaluateError(f"--episodes {args.episodes}: must be at least 1")
         cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, episodes_per_context=args.episodes))
+    if args.teacher is not None:
+        if src.brought is not None:
+            raise EvaluateError("--teacher: these fits trained on a brought dataset, whose labels are its own")
+        try:
+            teachers.pair(cfg.data.teacher, args.teacher, studies.get(src.study).setting,
+                          getattr(studies.get(src.study), "teacher_scale", False))  # fmt: skip
+        except teachers.TeacherError as e:
+            raise EvaluateError(f"--teacher {args.teacher!r}: {str(e).replace('eval.teacher: ', '')}") from None
+        cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, teacher=args.teacher))
     cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, tracking_uri=uri))
     return dataclasses.replace(src, cfg=cfg), uri
 
@@ -235,6 +248,7 @@ def run(args: argparse.Namespace, say: Any = print) -> int:
     params = {
         "split": args.split, "tasks": args.tasks or "all", "quality": args.quality or "all",
         "episodes_per_context": str(src.cfg.eval.episodes_per_context), "dataset": data.dataset,
+        "eval_teacher": src.cfg.eval.teacher or src.cfg.data.teacher,
         "checkpoints": ",".join(sorted(src.checkpoints.values())),
     }  # fmt: skip
     seconds = time.perf_counter() - t0

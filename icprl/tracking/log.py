@@ -144,7 +144,10 @@ def log_reevaluation(
     fits' config and the evaluation's own params, a metric per (method, quality) and the tables."""
     tr = Tracker(cfg.tracking, cfg.tracking.experiment)
     run = tr.start(
-        f"eval-{params['split']}", {**tags, "kind": "eval", "reevaluation": "true"}, {**flatten(cfg), **params}, parent
+        f"eval-{params['split']}",
+        {**tags, **teacher_tags(cfg), "kind": "eval", "reevaluation": "true"},
+        {**flatten(cfg), **params},
+        parent,
     )
     try:
         metrics = {f"{r.algo}.{r.quality}.{r.metric}".replace("@", "_"): r.mean for r in rows}
