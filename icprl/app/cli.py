@@ -19,7 +19,18 @@ from typing import Any
 
 from icprl import estimate, studies
 from icprl.app import provenance, rerun, spaces
-from icprl.config import ExperimentConfig, TrainConfig, field_at, locations, override, preset, presets, settings
+from icprl.config import (
+    ExperimentConfig,
+    TrainConfig,
+    config_hash,
+    field_at,
+    fit_config,
+    locations,
+    override,
+    preset,
+    presets,
+    settings,
+)  # fmt: skip
 from icprl.store import storage
 from icprl.tasks import teachers
 
@@ -327,7 +338,19 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
 
 
 def costs(plan: Plan) -> list[estimate.StudyCost]:
-    return [studies.get(v.study).cost(v.cfg) for v in plan.variants]
+    """Each variant's cost; a variant whose fits an earlier one makes (they differ only in ``eval.teacher``:
+    the driver's ``share_fits``) costs its deployments only."""
+    out, seen = [], set()
+    for v in plan.variants:
+        c = studies.get(v.study).cost(v.cfg)
+        key = (v.study, config_hash(fit_config(v.cfg)))
+        if key in seen:
+            c = dataclasses.replace(
+                c, trials=(), report_seconds=c.report_seconds + sum(t.eval_seconds for t in c.trials)
+            )
+        seen.add(key)
+        out.append(c)
+    return out
 
 
 def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None = None) -> dict[str, float]:
