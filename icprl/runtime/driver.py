@@ -208,7 +208,6 @@ def redeploy_shared(
     """Each shared job's checkpoint (fitted by another batch of the sweep) deployed on this batch's dataset,
     on one-CPU tasks, side by side."""
     refs: dict[tuple[int, Job], Any] = {}
-    t0 = time.perf_counter()
     for i, mine in enumerate(shared):
         for job, (lead, lead_job) in mine.items():
             ckpt = outcomes[lead].checkpoints[lead_job]
@@ -219,8 +218,8 @@ def redeploy_shared(
     for (i, job), ref in refs.items():
         lead, lead_job = shared[i][job]
         out[i].checkpoints[job] = outcomes[lead].checkpoints[lead_job]
-        out[i].evals[job] = ray.get(ref)
-        out[i].timings[job] = TrialTiming(None, time.perf_counter() - t0)
+        out[i].evals[job] = ev = ray.get(ref)
+        out[i].timings[job] = TrialTiming(None, ev.seconds)  # the deployment's own time (they run side by side)
     for i in sorted({i for i, _ in refs}):
         lead = {shared[i][j][0] for j in shared[i]}
         runs[i].say(
