@@ -191,7 +191,8 @@ def test_import_icprl_registers_darkroom_cheaply():
 
 
 def _row(study, algo, quality, metric, mean, behavior=math.nan, optimum=1.0, env="darkroom"):
-    return ResultRow(study, "default", env, "iprl", algo, quality, metric, mean, 0.5, 60, behavior, optimum)
+    ci = (mean - 0.5, mean + 0.5, mean)
+    return ResultRow(study, "default", env, "iprl", algo, quality, metric, mean, *ci, 60, behavior, optimum)
 
 
 def test_paper_tables_are_methods_by_quality_and_regret_by_h():
@@ -204,11 +205,11 @@ def test_paper_tables_are_methods_by_quality_and_regret_by_h():
     rows.append(_row("darkroom_iprl", "icrg", "all", "pref_accuracy", 0.86))
     text = tables.paper_tables(rows, {})
     assert "| method | low | medium | high |  (return, n = 60)" in text
-    assert "| dpt | 80 ± 0.5 | 88 ± 0.5 | 89 ± 0.5 |" in text
+    assert "| dpt | 80 [79.5, 80.5] iqm 80 | 88 [87.5, 88.5] iqm 88 | 89 [88.5, 89.5] iqm 89 |" in text
     assert "| behavior | 18.2 | 36.9 | 75 |" in text and "| optimum | 94.5 | 94.5 | 94.5 |" in text
     assert "| method | context | h10 | h200 |  (weak regret, n = 60)" in text
-    assert "| icpo | dts | 0.34 ± 0.5 | 0.2 ± 0.5 |" in text and "| behavior | dts | 0.44 | 0.3 |" in text
-    assert "icrg (all): pref_accuracy 0.86 ± 0.5 (n = 60)" in text
+    assert "| icpo | dts | 0.34 [-0.16, 0.84] iqm 0.34 | 0.2 [-0.3, 0.7] iqm 0.2 |" in text and "| behavior | dts | 0.44 | 0.3 |" in text
+    assert "icrg (all): pref_accuracy 0.86 [0.36, 1.36] iqm 0.86 (n = 60)" in text
 
 
 def test_console_plain_lines_name_each_trial_and_the_eta():

@@ -26,7 +26,7 @@ from icprl.pretrain import fit as loop
 from icprl.pretrain.fit import Problem, Report
 from icprl.report import tables
 from icprl.report.records import Evaluation, ResultRow, RunRecord, StudyReport
-from icprl.report.stats import mean_ci95
+from icprl.report.stats import summarize
 from icprl.runtime import cluster, driver
 from icprl.store import io, schema
 from icprl.studies.base import Baseline, Context, DataPlan, Experts, Say, Trials
@@ -148,8 +148,8 @@ class ToyMeans:
         return (Baseline("first_sample", guess_mean, (dataset, 16)),)
 
     def report(self, ctx: Context) -> StudyReport:
-        ours = mean_ci95(ctx.evals[("icpo", 0)].values)
-        guess = mean_ci95(ctx.baselines["first_sample"])
+        ours = summarize(ctx.evals[("icpo", 0)].values)
+        guess = summarize(ctx.baselines["first_sample"])
         rows = (
             ResultRow(
                 self.name, ctx.variant, self.env, self.setting, "icpo", "all", "abs_error", *ours, guess.mean, 0.0

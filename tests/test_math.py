@@ -12,7 +12,7 @@ from icprl.objectives.dpt import dpt_loss
 from icprl.objectives.icpo import icpo_gaussian_loss, icpo_loss
 from icprl.report.profile import StudyProfile, fit_profile, profile_table
 from icprl.report.records import TrialTiming
-from icprl.report.stats import mean_ci95
+from icprl.report.stats import summarize, summarize_curves
 from icprl.tasks import preferences as labels
 
 
@@ -73,12 +73,38 @@ def test_icpo_gaussian_loss_hand_computed():
     assert icpo_gaussian_loss(mean, pos, neg, beta, gamma).item() == pytest.approx(want, rel=1e-6)
 
 
-def test_mean_ci95():
-    s = mean_ci95(np.array([1.0, 2.0, 3.0, 4.0]))
-    # t_{0.975, 3} = 3.182446, sd = 1.290994
-    assert s.mean == 2.5 and s.n == 4
-    assert s.ci95 == pytest.approx(3.182446 * 1.290994 / 2, rel=1e-5)
-    assert mean_ci95(np.array([7.0])).ci95 == 0.0
+def test_summary_is_rliables_stratified_bootstrap_with_the_iqm():
+    # IQM of 1..8: the middle half 3, 4, 5, 6 -> 4.5; one score: an interval of no width
+    s = summarize(np.arange(1.0, 9.0))
+    assert (s.mean, s.iqm, s.n) == (4.5, 4.5, 8) and s.ci_low < 4.5 < s.ci_high
+    assert summarize(np.array([7.0]))[:4] == (7.0, 7.0, 7.0, 7.0)
+    # the tasks are strata: seeds that agree on every task leave nothing to resample, however far
+    # apart the tasks are (a bootstrap over all 30 units would give a wide interval)
+    agree = np.tile(np.array([0.0, 50.0, 100.0]), (10, 1))  # (runs, tasks)
+    same = summarize(agree)
+    assert same.ci_low == pytest.approx(50.0) and same.ci_high == pytest.approx(50.0) and same.n == 30
+    pooled = summarize(agree.ravel())
+    assert pooled.ci_high - pooled.ci_low > 20
+    # seeded: the same interval twice, and the caller's numpy global generator left as it was
+    x = np.random.default_rng(3).normal(size=(3, 20))
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    assert summarize(x) == summarize(x)
+    assert (np.random.get_state()[1] == before).all()
+    # a single seed: its tasks are resampled (the interval has width)
+    one = summarize(x[:1])
+    assert one.ci_low < one.mean < one.ci_high
+    with pytest.raises(ValueError, match="non-finite"):
+        summarize(np.array([1.0, np.nan]))
+
+
+def test_curve_summary_bootstraps_only_the_asked_horizons():
+    x = np.random.default_rng(0).normal(size=(3, 10, 6)) + np.arange(6)  # (runs, problems, H)
+    mean, low, high = summarize_curves(x, np.array([0, 5]))
+    assert mean == pytest.approx(x.mean(axis=(0, 1)))
+    assert np.isnan(low[1:5]).all() and (low[[0, 5]] < mean[[0, 5]]).all() and (high[[0, 5]] > mean[[0, 5]]).all()
+    at_last = summarize(x[:, :, 5])
+    assert (low[5], high[5]) == pytest.approx((at_last.ci_low, at_last.ci_high), abs=0.1)
 
 
 def test_profile_splits_a_fit_into_train_start_load_steps_validation():

@@ -119,7 +119,14 @@ def test_full_sweep_smoke(tmp_path):
         assert r.data.tags["mlflow.parentRunId"] == parent.info.run_id
         assert {"env", "setting", "algo", "quality", "seed"} <= set(r.data.tags)
         assert r.data.tags["env"] == "darkroom" and r.data.tags["setting"] == "iprl"
-        for m in ("return_mean", "return_ci95", "behavior_return_mean", "optimal_return_mean"):
+        for m in (
+            "return_mean",
+            "return_ci_low",
+            "return_ci_high",
+            "return_iqm",
+            "behavior_return_mean",
+            "optimal_return_mean",
+        ):
             assert m in r.data.metrics
         assert 0 <= r.data.metrics["return_mean"] <= r.data.metrics["optimal_return_mean"] + 1e-6
         assert r.data.params["train.beta"] == "1.0" and r.data.params["train.lam"] == "0.1"

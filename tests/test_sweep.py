@@ -21,7 +21,22 @@ from icprl.tracking import log as sweep
 
 def _returns(study: str, variant: str, env: str, setting: str, algos: tuple[str, ...], bonus: float) -> list[ResultRow]:
     return [
-        ResultRow(study, variant, env, setting, algo, q, "return", 10.0 * i + bonus, 1.5, 60, 5.0 * i, 94.47)
+        ResultRow(
+            study,
+            variant,
+            env,
+            setting,
+            algo,
+            q,
+            "return",
+            10.0 * i + bonus,
+            8.5 * i + bonus,
+            11.5 * i + bonus,
+            10.0 * i + bonus,
+            60,
+            5.0 * i,
+            94.47,
+        )
         for algo in algos
         for i, q in enumerate(QUALITIES, start=1)
     ]
@@ -30,7 +45,7 @@ def _returns(study: str, variant: str, env: str, setting: str, algos: tuple[str,
 def _bandits() -> list[Curve]:
     h = np.linspace(0.4, 0.1, 200)
     return [
-        Curve(algo, kind, h * (1.5 if algo == "behavior" else 1.0), np.full(200, 0.02), 40)
+        Curve(algo, kind, h * (1.5 if algo == "behavior" else 1.0), h - 0.02, h + 0.02, h, 40)
         for algo in ("icpo", "dts", "behavior")
         for kind in ("uniform", "dirichlet", "dts")
     ]
@@ -42,11 +57,11 @@ def test_table_rows_csv_round_trip_and_figures(tmp_path):
         _returns("darkroom_iprl", "train.lam=0.1", "darkroom", "iprl", ("dp2t", "icpo"), 0.0)
         + _returns("darkroom_iprl", "train.lam=5.0", "darkroom", "iprl", ("dp2t", "icpo"), 3.0)
         + _returns("darkroom_tprl", "default", "darkroom", "tprl", ("dp2t", "icrg"), 0.0)
-        + [ResultRow("darkroom_tprl", "default", "darkroom", "tprl", "icrg", "all", "pref_accuracy", 0.83, 0.03, 3,
-                     math.nan, 1.0)]
+        + [ResultRow("darkroom_tprl", "default", "darkroom", "tprl", "icrg", "all", "pref_accuracy",
+                     0.83, 0.8, 0.86, 0.84, 3, math.nan, 1.0)]
         + mw
-        + [ResultRow("metaworld_iprl", "default", "metaworld_reach", "iprl", "sac_scratch", "-", "return", 1022.4, 0.0,
-                     3, math.nan, 827.5)]
+        + [ResultRow("metaworld_iprl", "default", "metaworld_reach", "iprl", "sac_scratch", "-", "return",
+                     1022.4, 1022.4, 1022.4, 1022.4, 3, math.nan, 827.5)]
         + regret_rows("dueling_bandit", "default", "dueling_bandit", "iprl", _bandits())
     )  # fmt: skip
     regret = {r.metric: r for r in rows if r.study == "dueling_bandit" and (r.algo, r.quality) == ("icpo", "dts")}
@@ -67,10 +82,11 @@ def test_table_rows_csv_round_trip_and_figures(tmp_path):
     for a, b in zip(back, rows, strict=True):
         assert a.study == b.study and a.n == b.n and (a.mean == b.mean or (math.isnan(a.mean) and math.isnan(b.mean)))
     assert (
-        "| darkroom_tprl | default | darkroom | tprl | icrg | all | pref_accuracy | 0.83 ± 0.03 | 3 |" in md.read_text()
+        "| darkroom_tprl | default | darkroom | tprl | icrg | all | pref_accuracy | 0.83 [0.8, 0.86] | 0.84 | 3 |"
+        in md.read_text()
     )
 
-    curves = [{(c.algo, c.kind): (c.mean, c.ci95) for c in _bandits()}]
+    curves = [{(c.algo, c.kind): (c.mean, c.ci_low, c.ci_high) for c in _bandits()}]
     titles = {"darkroom_iprl": "DarkRoom I-PRL"}
     made = {p.name for p in figures.figures(rows, titles, curves, tmp_path / "figures", "smoke")}
     # Figure 9 because DarkRoom I-PRL ran two variants; the SAC-from-scratch row (quality "-") is no bar

@@ -211,7 +211,9 @@ def test_every_teacher_grid_point_is_a_valid_config_of_its_study():
 
 def test_a_teacher_grid_gets_its_noise_figure(tmp_path):
     rows = [
-        ResultRow("darkroom_iprl", f"data.teacher={t}", "darkroom", "iprl", a, q, "return", m, 1.0, 60, 30.0, 90.0)
+        ResultRow(
+            "darkroom_iprl", f"data.teacher={t}", "darkroom", "iprl", a, q, "return", m, m - 1, m + 1, m, 60, 30.0, 90.0
+        )
         for t, m in (("stochastic(1)", 80.0), ("mistake(0.2)", 60.0))
         for a in ("dpt", "icpo")
         for q in ("low", "medium", "high")

@@ -24,7 +24,8 @@ from icprl.datasets import imported
 from icprl.pretrain import checkpoint
 from icprl.report import tables
 from icprl.report.records import Evaluation, Job, ResultRow
-from icprl.report.stats import mean_ci95
+from icprl.report.stats import summarize
+from icprl.report.summaries import per_task
 from icprl.runtime import cluster, driver
 from icprl.runtime import output as runtime_log
 from icprl.store import io, storage
@@ -139,8 +140,9 @@ def rows(
     study: str, evals: Mapping[Job, Evaluation], manifest: Mapping[str, Any] | None = None,
     cfg: ExperimentConfig | None = None,
 ) -> list[ResultRow]:  # fmt: skip
-    """Mean ± 95% CI per method and context quality over every selected context of every seed: the
-    return (DarkRoom: the mean of a context's episodes), or for bandits the weak regret at the horizon.
+    """Mean, 95% stratified-bootstrap CI and IQM per method and context quality (seeds x held-out
+    tasks, a task's selected contexts averaged): the return (DarkRoom: the mean of a context's
+    episodes), or for bandits the weak regret at the horizon.
     Beside them, where the study has them: the contexts' own mean return (the behavior line) and, on
     DarkRoom goals, the optimal return of the same contexts' goals."""
     s = studies.get(study)
@@ -153,10 +155,11 @@ def rows(
             keep = [e.group.astype(str) == g for e in mine]
             parts = [e.values[k] for e, k in zip(mine, keep, strict=True)]
             if study == "dueling_bandit":
-                x, metric = np.concatenate([p[:, -1] for p in parts]), f"weak_regret@h{parts[0].shape[-1]}"
+                last, metric = [p[:, -1] for p in parts], f"weak_regret@h{parts[0].shape[-1]}"
             else:
-                x, metric = np.concatenate([p.reshape(len(p), -1).mean(1) for p in parts]), "return"
-            m, ci, _ = mean_ci95(x)
+                last, metric = parts, "return"
+            tasks = [per_task(v, e.task_id[k]) for v, e, k in zip(last, mine, keep, strict=True)]
+            summary = summarize(np.stack(tasks) if len({t.shape for t in tasks}) == 1 else np.concatenate(tasks))
             behavior = optimum = nan
             if all(e.context_return is not None for e in mine):
                 behavior = float(
@@ -166,9 +169,7 @@ def rows(
                 ids = np.concatenate([e.task_id[k] for e, k in zip(mine, keep, strict=True)])
                 goals = np.asarray(manifest["goals"], dtype=np.int64)[ids]
                 optimum = float(np.mean(registry.get(cfg.env.name).optimal_return(goals, cfg.env)))
-            out.append(
-                ResultRow(study, "reevaluated", s.env, s.setting, algo, g, metric, m, ci, len(x), behavior, optimum)
-            )
+            out.append(ResultRow(study, "reevaluated", s.env, s.setting, algo, g, metric, *summary, behavior, optimum))
     return out
 
 

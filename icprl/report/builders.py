@@ -16,7 +16,7 @@ from typing import Any
 from icprl.config import QUALITIES, MetaWorldConfig
 from icprl.report import plots, tables
 from icprl.report.records import Evaluation, Job, ResultRow, RunRecord, StudyReport
-from icprl.report.stats import Summary, mean_ci95
+from icprl.report.stats import Summary, summarize
 from icprl.report.summaries import MetaWorldRow, darkroom_returns, expert_history, per_task
 
 
@@ -56,6 +56,13 @@ def _manifest(c: Common) -> dict[str, tuple[Path, ...]]:
     return {"dataset": (path,)}
 
 
+def _ci(name: str, s: Summary, mean: bool = True) -> dict[str, float]:
+    """A summary's figures as MLflow metrics: ``<name>_mean`` (where ``mean``), ``_ci_low``,
+    ``_ci_high``, ``_iqm``."""
+    out = {f"{name}_ci_low": s.ci_low, f"{name}_ci_high": s.ci_high, f"{name}_iqm": s.iqm}
+    return ({f"{name}_mean": s.mean} if mean else {}) | out
+
+
 def _params(algo: str, seed: int | str) -> dict[str, str]:
     return {"algo": algo, "seed": str(seed)}
 
@@ -86,7 +93,7 @@ def darkroom(
     for (algo, seed, q), (s, ctx_ret) in per_seed.items():
         e = evals[(algo, seed)]
         metrics = {
-            "return_mean": s.mean, "return_ci95": s.ci95, "n_tasks": s.n, "behavior_return_mean": behavior[q].mean,
+            **_ci("return", s), "n_tasks": s.n, "behavior_return_mean": behavior[q].mean,
             "optimal_return_mean": optimum.mean, "context_return_mean": ctx_ret,
             "deploy_episodes_per_s": e.episodes / e.seconds, **e.metrics,
         }  # fmt: skip
@@ -94,7 +101,7 @@ def darkroom(
         runs.append(RunRecord(f"eval-{algo}-{q}-s{seed}", tags, metrics, _params(algo, seed), train_job=(algo, seed)))
     for r in results:
         metrics = {
-            "return_mean": r.summary.mean, "return_ci95": r.summary.ci95, "n_units": r.summary.n,
+            **_ci("return", r.summary), "n_units": r.summary.n,
             "behavior_return_mean": behavior[r.quality].mean, "optimal_return_mean": optimum.mean,
             "context_return_mean": r.context_return, "fraction_of_optimum": r.summary.mean / optimum.mean,
         }  # fmt: skip
@@ -148,12 +155,12 @@ def metaworld(
         assert ev.success is not None
         for q in QUALITIES:
             sel = ev.group == q
-            ret = mean_ci95(per_task(ev.values[sel], ev.task_id[sel]))
-            suc = mean_ci95(per_task(ev.success[sel], ev.task_id[sel]))
+            ret = summarize(per_task(ev.values[sel], ev.task_id[sel]))
+            suc = summarize(per_task(ev.success[sel], ev.task_id[sel]))
             metrics = {
-                "return_mean": ret.mean, "return_ci95": ret.ci95, "success_rate": suc.mean,
-                "success_rate_ci95": suc.ci95, "n_tasks": ret.n, "deploy_episodes_per_s": ev.episodes / ev.seconds,
-                **ev.metrics,
+                **_ci("return", ret), "success_rate": suc.mean,
+                **_ci("success_rate", suc, mean=False), "n_tasks": ret.n,
+                "deploy_episodes_per_s": ev.episodes / ev.seconds, **ev.metrics,
             }  # fmt: skip
             tags = {"kind": "eval", "algo": algo, "quality": q, "seed": str(seed)}
             runs.append(
@@ -161,8 +168,9 @@ def metaworld(
             )
     for r in rows_mw:
         metrics = {
-            "return_mean": r.return_.mean, "return_ci95": r.return_.ci95, "success_rate": r.success.mean,
-            "success_rate_ci95": r.success.ci95, "n_units": r.return_.n, "behavior_return_mean": r.behavior_return,
+            **_ci("return", r.return_), "success_rate": r.success.mean,
+            **_ci("success_rate", r.success, mean=False), "n_units": r.return_.n,
+            "behavior_return_mean": r.behavior_return,
             "context_return_mean": r.context_return, "expert_return_mean": r.expert_return,
             "sac_scratch_return_mean": r.sac_scratch_return,
         }  # fmt: skip

@@ -16,7 +16,7 @@ from icprl.report.stats import Summary
 def _panel(rows: Sequence[ResultRow], title: str, label_of: Any) -> plots.Panel:
     # bars for the methods measured at every quality; the behavior is drawn as a line, and rows like
     # Meta-World's SAC-from-scratch (quality "-") stay in the table only
-    results = {(label_of(r), r.quality): Summary(r.mean, r.ci95, r.n) for r in rows}
+    results = {(label_of(r), r.quality): Summary(r.mean, r.ci_low, r.ci_high, r.iqm, r.n) for r in rows}
     bars = tuple(
         b
         for b in dict.fromkeys(label_of(r) for r in rows)
@@ -31,7 +31,7 @@ def _panel(rows: Sequence[ResultRow], title: str, label_of: Any) -> plots.Panel:
 def figures(
     rows: Sequence[ResultRow],
     titles: Mapping[str, str],
-    curves: Sequence[Mapping[tuple[str, str], tuple[Any, Any]]],
+    curves: Sequence[Mapping[tuple[str, str], tuple[Any, Any, Any]]],
     out: Path,
     preset: str,
 ) -> list[Path]:
@@ -102,14 +102,14 @@ def noise_figures(rows: Sequence[ResultRow], titles: Mapping[str, str], out: Pat
         for q in dict.fromkeys(r.quality for r in chosen if r.quality != "-"):
             algos = [a for a in dict.fromkeys(r.algo for r in chosen) if a != "behavior"]
             series = {
-                a: ([cell[(v, a, q)].mean for v in variants], [cell[(v, a, q)].ci95 for v in variants])
+                a: tuple([getattr(cell[(v, a, q)], f) for v in variants] for f in ("mean", "ci_low", "ci_high"))
                 for a in algos
                 if all((v, a, q) in cell for v in variants)
             }
             behavior = [next((r.behavior for r in chosen if r.variant == v and r.quality == q), float("nan"))
                         for v in variants]  # fmt: skip
             labels = tuple(v.split("=", 1)[1] for v in variants)
-            panels.append(plots.NoisePanel(str(q), labels, series, behavior, f"{metric} (mean, 95% CI)"))
+            panels.append(plots.NoisePanel(str(q), labels, series, behavior, f"{metric} (mean, 95% bootstrap CI)"))
         if panels:
             side = "deployment contexts" if variants[0].startswith("eval.") else "pretraining and deployment"
             title = f"{titles.get(study, study)}: teacher noise at {side} ({preset})"

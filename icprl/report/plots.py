@@ -48,15 +48,21 @@ def returns_by_quality(
     lines: dict[str, float] | None = None,
     optimum_label: str = "optimum",
 ) -> Path:
-    """One panel per quality: a bar per method with its 95% CI, behavior and optimum (and any other
+    """One panel per quality: a bar per method with its 95% bootstrap CI, behavior and optimum (and any other
     reference in ``lines``, label -> value) as horizontal lines."""
     fig, axes = _subplots(1, len(qualities), figsize=(4 * len(qualities), 3.6), sharey=True)
     axes = list(axes) if len(qualities) > 1 else [axes]
     for ax, q in zip(axes, qualities, strict=True):
         _bars(ax, q, algos, results, behavior[q], optimum, lines, optimum_label)
-    axes[0].set_ylabel("return (mean, 95% CI)")
+    axes[0].set_ylabel("return (mean, 95% bootstrap CI)")
     axes[-1].legend(loc="lower right", fontsize=8)
     return _save(fig, title, path)
+
+
+def _yerr(mean: Sequence[float], low: Sequence[float], high: Sequence[float]) -> np.ndarray:
+    """matplotlib's asymmetric error bars ``(2, n)`` from a bootstrap interval."""
+    m = np.asarray(mean, dtype=float)
+    return np.stack([m - np.asarray(low, dtype=float), np.asarray(high, dtype=float) - m])
 
 
 def _bars(
@@ -69,12 +75,12 @@ def _bars(
     lines: dict[str, float] | None = None,
     optimum_label: str = "optimum",
 ) -> None:
-    """One quality's panel: a bar per method with its 95% CI, behavior and optimum as lines."""
+    """One quality's panel: a bar per method with its 95% bootstrap CI, behavior and optimum as lines."""
     xs = range(len(algos))
     means = [results[(a, q)].mean for a in algos]
-    cis = [results[(a, q)].ci95 for a in algos]
+    err = _yerr(means, [results[(a, q)].ci_low for a in algos], [results[(a, q)].ci_high for a in algos])
     palette = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b2", "#937860"]
-    ax.bar(xs, means, yerr=cis, capsize=4, color=[palette[i % len(palette)] for i in xs])
+    ax.bar(xs, means, yerr=err, capsize=4, color=[palette[i % len(palette)] for i in xs])
     ax.axhline(behavior, color="k", ls="--", lw=1.2, label="behavior")
     ax.axhline(optimum, color="gray", ls=":", lw=1.2, label=optimum_label)
     for (label, value), color in zip((lines or {}).items(), ("#8172b2", "#937860", "#da8bc3"), strict=False):
@@ -100,7 +106,7 @@ def quality_grid(path: Path, title: str, qualities: Sequence[str], panels: Seque
     for row, panel in zip(axes, panels, strict=True):
         for ax, q in zip(row, qualities, strict=True):
             _bars(ax, q, panel.algos, panel.results, panel.behavior[q], panel.optimum, None, panel.optimum_label)
-        row[0].set_ylabel(f"{panel.title}\nreturn (mean, 95% CI)")
+        row[0].set_ylabel(f"{panel.title}\nreturn (mean, 95% bootstrap CI)")
         row[-1].legend(loc="lower right", fontsize=8)
     return _save(fig, title, path)
 
@@ -109,25 +115,27 @@ def regret_curves(
     path: Path,
     title: str,
     kinds: Sequence[str],
-    curves: dict[tuple[str, str], tuple[Any, Any]],
+    curves: dict[tuple[str, str], tuple[Any, Any, Any]],
 ) -> Path:
-    """Figure 7 style: one panel per context kind, weak regret by h per method with a 95% CI band."""
+    """Figure 7 style: one panel per context kind, weak regret by h per method (``curves``: mean,
+    CI low, CI high per h) with its 95% bootstrap band where the interval was computed."""
 
     fig, axes = _subplots(1, len(kinds), figsize=(4.5 * len(kinds), 3.6), sharey=True)
     axes = list(axes) if len(kinds) > 1 else [axes]
     styles = {"icpo": "#55a868", "dpt": "#4c72b0", "dts": "#c44e52", "behavior": "k"}
     for ax, kind in zip(axes, kinds, strict=True):
-        for (algo, k), (mean, ci) in sorted(curves.items()):
+        for (algo, k), (mean, low, high) in sorted(curves.items()):
             if k != kind:
                 continue
-            m, c = np.asarray(mean), np.asarray(ci)
+            m, lo, hi = np.asarray(mean), np.asarray(low), np.asarray(high)
             h = np.arange(1, len(m) + 1)
             ls = "--" if algo == "behavior" else "-"
             ax.plot(h, m, ls, color=styles.get(algo), label=LABELS.get(algo, algo.upper()), lw=1.4)
-            ax.fill_between(h, m - c, m + c, color=styles.get(algo), alpha=0.15)
+            at = np.isfinite(lo) & np.isfinite(hi)
+            ax.fill_between(h[at], lo[at], hi[at], color=styles.get(algo), alpha=0.15)
         ax.set_title(f"{kind} context")
         ax.set_xlabel("h (comparisons in context)")
-    axes[0].set_ylabel("weak regret (mean, 95% CI)")
+    axes[0].set_ylabel("weak regret (mean, 95% bootstrap CI)")
     axes[-1].legend(fontsize=8)
     return _save(fig, title, path)
 
@@ -180,20 +188,28 @@ class NoisePanel(NamedTuple):
 
     title: str
     teachers: tuple[str, ...]
-    series: dict[str, tuple[list[float], list[float]]]
-    """method -> (means, 95% CI half-widths), one per teacher."""
+    series: dict[str, tuple[list[float], list[float], list[float]]]
+    """method -> (means, CI lows, CI highs), one per teacher."""
     behavior: list[float]
     ylabel: str
 
 
 def noise_curves(path: Path, title: str, panels: Sequence[NoisePanel]) -> Path:
-    """Return (or weak regret) against the teacher's noise, a line per method with its 95% CI, the
+    """Return (or weak regret) against the teacher's noise, a line per method with its 95% bootstrap CI, the
     behavior's figure dashed: one panel per context quality (bandits: context kind)."""
     fig, axes = _subplots(1, len(panels), figsize=(4.4 * len(panels), 3.8), squeeze=False)
     for ax, p in zip(axes[0], panels, strict=True):
         x = np.arange(len(p.teachers))
-        for algo, (mean, ci) in p.series.items():
-            ax.errorbar(x, mean, yerr=ci, marker="o", capsize=3, lw=1.4, label=LABELS.get(algo, algo.upper()))
+        for algo, (mean, low, high) in p.series.items():
+            ax.errorbar(
+                x,
+                mean,
+                yerr=_yerr(mean, low, high),
+                marker="o",
+                capsize=3,
+                lw=1.4,
+                label=LABELS.get(algo, algo.upper()),
+            )
         if not np.all(np.isnan(p.behavior)):
             ax.plot(x, p.behavior, "k--", lw=1, label="behavior")
         ax.set_xticks(x, p.teachers, rotation=30, ha="right", fontsize=7)

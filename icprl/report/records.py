@@ -84,7 +84,10 @@ class ResultRow:
     quality: str
     metric: str
     mean: float
-    ci95: float
+    ci_low: float
+    """95% stratified-bootstrap interval of the mean (:mod:`icprl.report.stats`)."""
+    ci_high: float
+    iqm: float
     n: int
     behavior: float
     optimum: float

@@ -1,5 +1,6 @@
-"""From evaluations to figures over held-out tasks x pretraining seeds: mean and 95% CI per method
-and context quality (a held-out task of one seed is one unit), beside the references.
+"""From evaluations to figures over held-out tasks x pretraining seeds: mean, 95% stratified-bootstrap
+CI and IQM per method and context quality (:mod:`icprl.report.stats`: seeds are the runs, held-out
+tasks the strata), beside the references.
 
 DarkRoom (:func:`darkroom_returns`), Meta-World (:func:`metaworld_rows`, with success rates, the
 experts and SAC from scratch), bandits (:func:`regret_curves`) and ICRG's reward estimator
@@ -18,7 +19,7 @@ import numpy as np
 
 from icprl.config import QUALITIES, MetaWorldConfig
 from icprl.report.records import Evaluation, Job, ResultRow
-from icprl.report.stats import Summary, mean_ci95
+from icprl.report.stats import Summary, summarize, summarize_curves
 from icprl.report.tables import REGRET_AT
 from icprl.store import storage
 
@@ -37,6 +38,15 @@ class QualityResult:
     quality: str
     summary: Summary
     context_return: float
+
+
+def _runs_by_tasks(per_seed: Sequence[np.ndarray]) -> np.ndarray:
+    """The seeds' per-task figures as rliable's ``(runs, tasks, ...)`` matrix; every seed must have
+    been deployed on the same held-out tasks."""
+    shapes = {x.shape for x in per_seed}
+    if len(shapes) != 1:
+        raise ValueError(f"the seeds were evaluated on different numbers of held-out tasks: {sorted(shapes)}")
+    return np.stack(per_seed)
 
 
 def ordered_qualities(groups: Iterable[Any]) -> tuple[str, ...]:
@@ -60,10 +70,10 @@ def darkroom_returns(
                 m = e.group == q
                 assert e.context_return is not None
                 tasks = per_task(e.values[m], e.task_id[m])
-                per_seed[(algo, seed, q)] = (mean_ci95(tasks), float(e.context_return[m].mean()))
+                per_seed[(algo, seed, q)] = (summarize(tasks), float(e.context_return[m].mean()))
                 units.append(tasks)
                 ctx.append(e.context_return[m].mean())
-            results.append(QualityResult(algo, q, mean_ci95(np.concatenate(units)), float(np.mean(ctx))))
+            results.append(QualityResult(algo, q, summarize(_runs_by_tasks(units)), float(np.mean(ctx))))
     return results, per_seed
 
 
@@ -100,17 +110,17 @@ def metaworld_references(
     out: dict[str, Any] = {"behavior": {}, "behavior_success": {}, "context": {}}
     for q in QUALITIES:
         sel = meta.quality == q
-        out["behavior"][q] = mean_ci95(per_task(meta.behavior_return[sel], meta.task_id[sel]))
-        out["behavior_success"][q] = mean_ci95(per_task(meta.behavior_success[sel], meta.task_id[sel]))
+        out["behavior"][q] = summarize(per_task(meta.behavior_return[sel], meta.task_id[sel]))
+        out["behavior_success"][q] = summarize(per_task(meta.behavior_success[sel], meta.task_id[sel]))
         out["context"][q] = float(meta.context_return[sel].mean())
     by_id = {e["task_id"]: e for e in experts}
-    out["expert"] = mean_ci95(np.array([by_id[t]["converged_return"] for t in test]))
+    out["expert"] = summarize(np.array([by_id[t]["converged_return"] for t in test]))
     from icprl.behavior import sac_experts
 
     budget = m.sac_scratch_episodes * m.horizon
     scratch = [sac_experts.scratch_baseline(expert_history(e["path"]), budget) for e in (by_id[t] for t in test)]
-    out["sac_scratch"] = mean_ci95(np.array([s["return"] for s in scratch]))
-    out["sac_scratch_success"] = mean_ci95(np.array([s["success"] for s in scratch]))
+    out["sac_scratch"] = summarize(np.array([s["return"] for s in scratch]))
+    out["sac_scratch_success"] = summarize(np.array([s["success"] for s in scratch]))
     return out
 
 
@@ -137,7 +147,7 @@ def metaworld_rows(
                 succs.append(per_task(e.success[sel], e.task_id[sel]))
             rows.append(
                 MetaWorldRow(
-                    algo, q, mean_ci95(np.concatenate(rets)), mean_ci95(np.concatenate(succs)),
+                    algo, q, summarize(_runs_by_tasks(rets)), summarize(_runs_by_tasks(succs)),
                     ref["behavior"][q].mean, ref["behavior_success"][q].mean, ref["context"][q],
                     ref["expert"].mean, ref["sac_scratch"].mean,
                 )
@@ -161,22 +171,42 @@ def metaworld_rows(
 # ----------------------------------------------------------------------------------------- bandits
 @dataclass(frozen=True)
 class Curve:
-    """Weak regret at every h of one method on one context kind, over (problem, seed) units."""
+    """Weak regret at every h of one method on one context kind, over seeds x held-out problems:
+    the mean at every h, the 95% stratified-bootstrap interval at :func:`ci_horizons` (NaN between)
+    and the IQM at the tabled horizons (NaN elsewhere)."""
 
     algo: str
     kind: str
     mean: np.ndarray
-    ci95: np.ndarray
+    ci_low: np.ndarray
+    ci_high: np.ndarray
+    iqm: np.ndarray
     n: int
 
 
+def ci_horizons(horizon: int) -> np.ndarray:
+    """The (1-based) h at which a curve's interval is bootstrapped: every h up to 40, then about 40
+    spread evenly, and always the tabled ones (one bootstrap of 200 horizons at once costs 3 s, of 40
+    under one)."""
+    if horizon <= 40:
+        return np.arange(1, horizon + 1)
+    spread = np.unique(np.linspace(1, horizon, 40).round().astype(int))
+    return np.unique(np.concatenate([spread, [h for h in REGRET_AT if h <= horizon], [horizon]]))
+
+
 def regret_curves(per_unit: Mapping[tuple[str, str], list[np.ndarray]]) -> list[Curve]:
-    """Mean and 95% CI at every h over all (problem, seed) units of each (algo, kind)."""
+    """Per (algo, kind): the seeds' ``(problems, H)`` curves as ``(seeds, problems, H)`` (problems
+    are the strata), summarised by :func:`~icprl.report.stats.summarize_curves`."""
+    from rliable import metrics  # here: it imports arch and statsmodels (2 s)
+
     curves = []
     for (algo, kind), parts in per_unit.items():
-        x = np.concatenate(parts)  # (units, H)
-        stats = [mean_ci95(x[:, h]) for h in range(x.shape[1])]
-        curves.append(Curve(algo, kind, np.array([s.mean for s in stats]), np.array([s.ci95 for s in stats]), len(x)))
+        x = _runs_by_tasks(parts)  # (seeds, problems, H)
+        at = ci_horizons(x.shape[2]) - 1
+        mean, low, high = summarize_curves(x, at)
+        iqm = np.full_like(mean, np.nan)
+        iqm[at] = [metrics.aggregate_iqm(x[:, :, h]) for h in at]
+        curves.append(Curve(algo, kind, mean, low, high, iqm, int(x.shape[0] * x.shape[1])))
     return curves
 
 
@@ -193,7 +223,8 @@ def regret_rows(study: str, variant: str, env: str, setting: str, curves: Sequen
             rows.append(
                 ResultRow(
                     study, variant, env, setting, c.algo, c.kind, f"weak_regret@h{h}", float(c.mean[h - 1]),
-                    float(c.ci95[h - 1]), c.n, float(beh[h - 1]) if beh is not None else math.nan, 0.0,
+                    float(c.ci_low[h - 1]), float(c.ci_high[h - 1]), float(c.iqm[h - 1]), c.n,
+                    float(beh[h - 1]) if beh is not None else math.nan, 0.0,
                 )
             )  # fmt: skip
     return rows
@@ -204,8 +235,8 @@ REWARD_METRICS = ("pref_accuracy", "pref_accuracy_all", "reward_pearson", "rewar
 
 
 def reward_summaries(evals: Mapping[Job, Evaluation], seeds: Iterable[int], algos: Sequence[str]) -> dict[str, Summary]:
-    """ICRG's reward-estimator metrics on held-out pairs, mean and 95% CI over seeds (empty without ICRG)."""
+    """ICRG's reward-estimator metrics on held-out pairs, over seeds (empty without ICRG)."""
     if "icrg" not in algos:
         return {}
     seeds = list(seeds)
-    return {k: mean_ci95(np.array([evals[("icrg", s)].metrics[k] for s in seeds])) for k in REWARD_METRICS}
+    return {k: summarize(np.array([evals[("icrg", s)].metrics[k] for s in seeds])) for k in REWARD_METRICS}

@@ -18,15 +18,21 @@ REGRET_AT = (10, 50, 100)
 """Horizons (besides the last) at which the bandit study's weak regret is tabled (the paper's Figure 7)."""
 
 
+def cell(r: ResultRow, digits: int = 3) -> str:
+    """A figure as every table prints it: mean [95% stratified-bootstrap CI], IQM (:mod:`~icprl.report.stats`)."""
+    return f"{r.mean:.{digits}g} [{r.ci_low:.{digits}g}, {r.ci_high:.{digits}g}] iqm {r.iqm:.{digits}g}"
+
+
 def format_markdown(rows: Sequence[ResultRow]) -> str:
     lines = [
-        "| study | variant | env | setting | algo | quality | metric | mean ± 95% CI | n | behavior | optimum |",
-        "|" + "---|" * 11,
+        "| study | variant | env | setting | algo | quality | metric | mean [95% CI] | IQM | n | behavior | optimum |",
+        "|" + "---|" * 12,
     ]
     for r in rows:
         lines.append(
             f"| {r.study} | {r.variant} | {r.env} | {r.setting} | {r.algo} | {r.quality} | {r.metric} "
-            f"| {r.mean:.4g} ± {r.ci95:.3g} | {r.n} | {r.behavior:.4g} | {r.optimum:.4g} |"
+            f"| {r.mean:.4g} [{r.ci_low:.4g}, {r.ci_high:.4g}] | {r.iqm:.4g} | {r.n} | {r.behavior:.4g} "
+            f"| {r.optimum:.4g} |"
         )
     return "\n".join(lines)
 
@@ -34,7 +40,7 @@ def format_markdown(rows: Sequence[ResultRow]) -> str:
 def paper_tables(
     rows: Sequence[ResultRow], titles: Mapping[str, str], run_ids: Mapping[tuple[str, str], str] | None = None
 ) -> str:
-    """Each study run's results in the paper's shape: methods x context quality (mean ± 95% CI),
+    """Each study run's results in the paper's shape: methods x context quality (mean [95% CI], IQM),
     with the behavior and the optimum beside them; bandits: weak regret at each h; T-PRL: the reward
     estimator's figures. ``run_ids`` names each (study, variant)'s MLflow run in its title. The long
     format is ``results.csv``."""
@@ -57,7 +63,7 @@ def paper_tables(
             if r.quality not in QUALITIES and not r.metric.startswith("weak_regret@h"):
                 others.setdefault((r.algo, r.quality), []).append(r)
         for (algo, quality), group in others.items():
-            figures = ", ".join(f"{r.metric} {r.mean:.4g} ± {r.ci95:.3g}" for r in group)
+            figures = ", ".join(f"{r.metric} {cell(r, 4)}" for r in group)
             lines.append(f"{algo} ({'no context' if quality == '-' else quality}): {figures} (n = {group[0].n})")
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
@@ -74,12 +80,12 @@ def _pivot(metric: str, rows: Sequence[ResultRow], cols: Sequence[str], row_of: 
            first: str = "method") -> list[str]:  # fmt: skip
     """A markdown table: a line per ``row_of(r)``, a column per ``cols``; then the behavior's line
     (bandits: its own lines per context) and the optimum's, where they are numbers."""
-    cell = {(row_of(r), col_of(r)): f"{r.mean:.3g} ± {r.ci95:.2g}" for r in rows}
+    cells = {(row_of(r), col_of(r)): cell(r) for r in rows}
     n = max(r.n for r in rows)
     width = len(cols) + first.count("|") + 1
     lines = [f"| {first} | " + " | ".join(cols) + f" |  ({metric}, n = {n})", "|---" * width + "|"]
     for name in dict.fromkeys(row_of(r) for r in rows):
-        lines.append(f"| {name} | " + " | ".join(cell.get((name, c), "-") for c in cols) + " |")
+        lines.append(f"| {name} | " + " | ".join(cells.get((name, c), "-") for c in cols) + " |")
     behavior: dict[str, dict[str, float]] = {}
     for r in rows:  # studies that measure the behavior as a method (Meta-World) have its line already
         if not math.isnan(r.behavior) and r.algo != "behavior" and all(x.algo != "behavior" for x in rows):

@@ -24,7 +24,7 @@ from icprl.pretrain import checkpoint, losses
 from icprl.pretrain.fit import Problem
 from icprl.report import builders
 from icprl.report.records import Evaluation, StudyReport
-from icprl.report.stats import mean_ci95
+from icprl.report.stats import summarize
 from icprl.store import io, schema
 from icprl.studies.base import Context, DataPlan, Say, StudyBase, Trials
 from icprl.tasks import registry, teachers
@@ -175,8 +175,8 @@ class DarkRoomIPRL(StudyBase):
         contexts = loader.load(ctx.dataset, "iprl", "test")[1] if imported.is_imported(ctx.manifest) else None
         behavior, optimum = reference_returns(dict(ctx.manifest), cfg, contexts=contexts)
         c = self.common(ctx)
-        behavior_s = {q: mean_ci95(v) for q, v in behavior.items()}
-        return builders.darkroom(c, ctx.evals, cfg.algos, cfg.seeds, behavior_s, mean_ci95(optimum))
+        behavior_s = {q: summarize(v) for q, v in behavior.items()}
+        return builders.darkroom(c, ctx.evals, cfg.algos, cfg.seeds, behavior_s, summarize(optimum))
 
 
 STUDY = DarkRoomIPRL()

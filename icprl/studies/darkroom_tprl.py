@@ -36,7 +36,7 @@ from icprl.objectives.dpt import dpt_loss
 from icprl.pretrain import checkpoint, icrg
 from icprl.report import bayes_bound, builders, plots
 from icprl.report.records import Evaluation, StudyReport
-from icprl.report.stats import mean_ci95
+from icprl.report.stats import summarize
 from icprl.report.summaries import reward_summaries
 from icprl.store import io, schema
 from icprl.studies.base import Context, DataPlan, Say, TPRLStudyBase, Trials
@@ -190,8 +190,8 @@ class DarkRoomTPRL(TPRLStudyBase):
         metrics = {**{f"{k}_mean": v.mean for k, v in reward_metrics.items()}, "pref_accuracy_bayes": bound}
         c = self.common(ctx, tuple(figures), metrics)
         c = dataclasses.replace(c, extra_rows=builders.reward_rows(c, reward_metrics))
-        behavior_s = {q: mean_ci95(v) for q, v in behavior.items()}
-        return builders.darkroom(c, ctx.evals, t.algos, cfg.seeds, behavior_s, mean_ci95(optimum))
+        behavior_s = {q: summarize(v) for q, v in behavior.items()}
+        return builders.darkroom(c, ctx.evals, t.algos, cfg.seeds, behavior_s, summarize(optimum))
 
 
 STUDY = DarkRoomTPRL()

@@ -196,8 +196,9 @@ class DuelingBandit(StudyBase):
                 )
         for c in curves:
             history = tuple(
-                {"step": h + 1, "weak_regret": float(m), "weak_regret_ci95": float(e)}
-                for h, (m, e) in enumerate(zip(c.mean, c.ci95, strict=True))
+                {"step": h + 1, "weak_regret": float(m)}
+                | ({"weak_regret_ci_low": float(lo), "weak_regret_ci_high": float(hi)} if np.isfinite(lo) else {})
+                for h, (m, lo, hi) in enumerate(zip(c.mean, c.ci_low, c.ci_high, strict=True))
             )
             tags = {"kind": "summary", "algo": c.algo, "context": c.kind, "seed": "all"}
             runs.append(
@@ -205,9 +206,11 @@ class DuelingBandit(StudyBase):
                     f"summary-{c.algo}-{c.kind}", tags, {"n_units": c.n}, {"algo": c.algo, "seed": "all"}, history
                 )
             )
-        long = ["algo,context,h,weak_regret_mean,weak_regret_ci95,n"]
+        long = ["algo,context,h,weak_regret_mean,weak_regret_ci_low,weak_regret_ci_high,n"]  # CI: NaN off ci_horizons
         long += [
-            f"{c.algo},{c.kind},{h + 1},{c.mean[h]!r},{c.ci95[h]!r},{c.n}" for c in curves for h in range(len(c.mean))
+            f"{c.algo},{c.kind},{h + 1},{c.mean[h]!r},{c.ci_low[h]!r},{c.ci_high[h]!r},{c.n}"
+            for c in curves
+            for h in range(len(c.mean))
         ]
         manifest = ctx.out / "manifest.json"
         manifest.write_text(json.dumps(ctx.manifest, indent=2))
@@ -217,7 +220,7 @@ class DuelingBandit(StudyBase):
             {"results.md": tables.paper_tables(rows, {self.name: self.title}) + "\n",
              "results.csv": tables.csv_text(rows), "weak_regret.csv": "\n".join(long) + "\n"},
             (self.figure(ctx, curves),), {"dataset": (manifest,)},
-            curves={(c.algo, c.kind): (c.mean, c.ci95) for c in curves},
+            curves={(c.algo, c.kind): (c.mean, c.ci_low, c.ci_high) for c in curves},
         )  # fmt: skip
 
     def figure(self, ctx: Context, curves: list[Any]) -> Path:
@@ -225,7 +228,7 @@ class DuelingBandit(StudyBase):
             ctx.out / "weak_regret.png",
             f"Dueling bandits ({ctx.cfg.preset})",
             bdata.kinds_of(ctx.dataset),
-            {(c.algo, c.kind): (c.mean, c.ci95) for c in curves},
+            {(c.algo, c.kind): (c.mean, c.ci_low, c.ci_high) for c in curves},
         )
 
 
