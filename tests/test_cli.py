@@ -208,7 +208,8 @@ def test_paper_tables_are_methods_by_quality_and_regret_by_h():
     assert "| dpt | 80 [79.5, 80.5] iqm 80 | 88 [87.5, 88.5] iqm 88 | 89 [88.5, 89.5] iqm 89 |" in text
     assert "| behavior | 18.2 | 36.9 | 75 |" in text and "| optimum | 94.5 | 94.5 | 94.5 |" in text
     assert "| method | context | h10 | h200 |  (weak regret, n = 60)" in text
-    assert "| icpo | dts | 0.34 [-0.16, 0.84] iqm 0.34 | 0.2 [-0.3, 0.7] iqm 0.2 |" in text and "| behavior | dts | 0.44 | 0.3 |" in text
+    assert "| icpo | dts | 0.34 [-0.16, 0.84] iqm 0.34 | 0.2 [-0.3, 0.7] iqm 0.2 |" in text
+    assert "| behavior | dts | 0.44 | 0.3 |" in text
     assert "icrg (all): pref_accuracy 0.86 [0.36, 1.36] iqm 0.86 (n = 60)" in text
 
 
