@@ -94,8 +94,8 @@ def test_summary_is_rliables_stratified_bootstrap_with_the_iqm():
     # a single seed: its tasks are resampled (the interval has width)
     one = summarize(x[:1])
     assert one.ci_low < one.mean < one.ci_high
-    with pytest.raises(ValueError, match="non-finite"):
-        summarize(np.array([1.0, np.nan]))
+    # a figure not measured stays NaN (its mean would be), with no interval
+    assert all(math.isnan(v) for v in summarize(np.array([1.0, np.nan]))[:4])
 
 
 def test_curve_summary_bootstraps_only_the_asked_horizons():

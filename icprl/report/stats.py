@@ -61,8 +61,6 @@ def _as_runs_by_tasks(scores: np.ndarray, what: str) -> np.ndarray:
         raise ValueError(f"{what}: scores must be (runs, tasks, ...) with at least one score, got shape {x.shape}")
     if x.shape[0] == 1:  # one run: its tasks are the independent units
         x = x.reshape(x.shape[1], 1, *x.shape[2:])
-    if not np.isfinite(x).all():
-        raise ValueError(f"{what}: {int((~np.isfinite(x)).sum())} non-finite scores of {x.size}")
     return x
 
 
@@ -70,6 +68,8 @@ def summarize(scores: np.ndarray) -> Summary:
     """Mean, 95% stratified-bootstrap CI of the mean, IQM and count of ``scores`` ``(runs, tasks)``
     (or 1-D independent units)."""
     x = _as_runs_by_tasks(scores, "summarize")
+    if not np.isfinite(x).all():  # a figure not measured (a brought dataset has no true rewards): NaN, as its mean
+        return Summary(*(float("nan"),) * 4, int(x.size))
     from rliable import library, metrics  # here: rliable imports arch and statsmodels (2 s); workers never need it
 
     mean, iqm = float(x.mean()), float(metrics.aggregate_iqm(x))
@@ -92,6 +92,8 @@ def summarize_curves(scores: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np
         raise ValueError(f"summarize_curves: scores must be (runs, tasks, H), got shape {x.shape}")
     mean = x.mean(axis=(0, 1))
     low, high = np.full_like(mean, np.nan), np.full_like(mean, np.nan)
+    if not np.isfinite(x).all():
+        return mean, low, high
     if x.shape[0] == 1:  # one problem of one run
         low[at], high[at] = mean[at], mean[at]
         return mean, low, high
