@@ -26,6 +26,7 @@ MLflow to upload; those are not stores.)"""
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1500)  # two sweeps (fresh, then --resume); 600 s ran out on a slow machine, 2026-12-17
 def test_full_sweep_smoke(tmp_path):
     """The README's main command as a new user runs it: from a fresh copy of the repo, no flag but
     ``--preset smoke``; then the same command with ``--resume`` reuses every trial."""
