@@ -161,11 +161,11 @@ class PairPolicy(nn.Module):
         visible = full_visible(query_obs.shape[1], tokens.shape[1], tokens.device)
         return self._out(self.net(tokens, self.codec.state(query_obs), visible))
 
-    def encode_context(self, tokens: torch.Tensor):
-        return self.net.encode_context(tokens)
+    def encode_context(self, tokens: torch.Tensor, keep: torch.Tensor | None = None):
+        return self.net.encode_context(tokens, keep)
 
-    def logits_cached(self, cache, query_obs: torch.Tensor) -> torch.Tensor:
-        return self._out(self.net.query_cached(cache, self.codec.state(query_obs)))
+    def logits_cached(self, cache, query_obs: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+        return self._out(self.net.query_cached(cache, self.codec.state(query_obs), keep))
 
     mean_cached = logits_cached
 
@@ -192,10 +192,10 @@ class DeployablePair(nn.Module):
     ) -> torch.Tensor:
         return self.core(tokens, query_obs)
 
-    def encode_context(self, tokens):
-        return self.core.encode_context(tokens)
+    def encode_context(self, tokens, keep=None):  # keep: the DarkRoom loop's skipped-pair mask (None here)
+        return self.core.encode_context(tokens, keep)
 
-    def logits_cached(self, cache, query_obs):
-        return self.core.logits_cached(cache, query_obs)
+    def logits_cached(self, cache, query_obs, keep=None):
+        return self.core.logits_cached(cache, query_obs, keep)
 
     mean_cached = logits_cached
