@@ -44,7 +44,8 @@ def test_full_sweep_smoke(tmp_path):
 
     # a console a person can read: each trial's start and end, the tables, the MLflow command
     lines = out.splitlines()
-    assert len(lines) < 120, f"{len(lines)} lines:\n{out}"
+    beats = [ln for ln in lines if re.search(r"\] trials \d+/12 done, running: ", ln)]  # one per 2 min: machine-paced
+    assert len(lines) - len(beats) < 120 and len(beats) <= 6, f"{len(lines)} lines:\n{out}"
     assert sum("trial started: " in ln for ln in lines) == 12 and sum("trial finished: " in ln for ln in lines) == 12
     assert "estimated time: about" in out and "PlacementGroupCleaner" not in out and "TrainController" not in out
     assert f"See the runs: mlflow ui --backend-store-uri {uri}" in out

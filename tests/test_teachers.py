@@ -230,16 +230,21 @@ def test_a_teacher_grid_runs_through_the_sweep(tmp_path):
     pretraining and deployment pairs, DPT's fits (reward contexts) are shared across the variants, every
     run is tagged with its teachers and each study gets its noise figure."""
     repo = Path(__file__).resolve().parents[1]
+    spaces = []
+    for study, algos in (("darkroom_iprl", ["dpt", "icpo"]), ("dueling_bandit", ["icpo"])):  # fewer fits: CI time
+        space = json.loads((SPACES / f"{study}.json").read_text())
+        space["ablations"]["teacher_skip"]["algo"] = algos
+        (tmp_path / f"{study}.json").write_text(json.dumps(space))
+        spaces += ["--space", str(tmp_path / f"{study}.json")]
     cmd = [
         sys.executable, str(repo / "jobs/full_sweep.py"), "--preset", "smoke",
-        "--studies", "darkroom_iprl,dueling_bandit", "--ablation", "teacher_skip",
-        "--space", str(SPACES / "darkroom_iprl.json"), "--space", str(SPACES / "dueling_bandit.json"),
+        "--studies", "darkroom_iprl,dueling_bandit", "--ablation", "teacher_skip", *spaces,
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=tmp_path, env=job_env(short_tmp("icprl-teach-")), capture_output=True,
                           text=True, timeout=900)  # fmt: skip
     out = proc.stdout
     assert proc.returncode == 0, out[-3000:] + proc.stderr[-3000:]
-    assert sum("trial started: " in ln for ln in out.splitlines()) == 9  # DarkRoom 3 + 2 (DPT shared), bandits 2 + 2
+    assert sum("trial started: " in ln for ln in out.splitlines()) == 5  # DarkRoom 2 + 1 (DPT shared), bandits 1 + 1
     assert "darkroom_iprl[data.teacher=skip(0.1)]: deployed 1 fit(s) of variant data.teacher=stochastic(1)" in out
     for d in (tmp_path / "icprl_store" / "datasets").iterdir():
         m = json.loads((d / "manifest.json").read_text())

@@ -367,7 +367,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         Path(args.out).write_text(json.dumps(res, indent=2))
         return res
     if args.device_check:
-        rows = device_check(args.device_check, 3 if args.tiny else 50, 4 if args.tiny else 100)
+        rows = (  # tiny: the code path only (batch 2; bf16 is emulated, ~25x slower, on CPUs without it)
+            device_check(args.device_check, 2, 4, batch=2, warmup=1) if args.tiny else device_check(args.device_check)
+        )
         Path(args.out).write_text(json.dumps({"device_check": rows}, indent=2))
         print(format_report({"device_check": rows}))
         return {"device_check": rows}

@@ -22,7 +22,7 @@ from icprl.datasets import build, loader
 from icprl.deploy.darkroom import deploy_offline
 from icprl.models.policy import DiscretePolicy
 from icprl.pretrain import checkpoint, losses
-from icprl.pretrain.fit import peak_rss_mb
+from icprl.pretrain.fit import native_bf16, peak_rss_mb
 from icprl.runtime import cluster
 from icprl.runtime.fit import fit_policy
 from icprl.store import io, storage
@@ -79,15 +79,20 @@ def bench_memory(contexts: tuple[int, ...], steps: int) -> list[dict[str, Any]]:
     return out
 
 
-def device_check(device: str, steps: int = 50, contexts_per_task: int = 100) -> list[dict[str, Any]]:
+def device_check(
+    device: str, steps: int = 50, contexts_per_task: int = 100, batch: int | None = None, warmup: int = 3
+) -> list[dict[str, Any]]:
     """The paper-size DarkRoom model (appendix G: 6 x 256 x 8) fitted in this process (no Ray) for
-    ``steps`` ICPO steps at the paper's batch, then deployed on one context per held-out goal and
-    quality, on ``device`` in fp32 and under bf16 autocast: mean step time (after 3 warm-up steps),
-    deployment time and peak memory (``torch.cuda.max_memory_allocated`` on CUDA, RSS elsewhere)."""
+    ``steps`` ICPO steps at the paper's batch (or ``batch``), then deployed on one context per held-out
+    goal and quality, on ``device`` in fp32 and under bf16 autocast: mean step time (after ``warmup``
+    steps), deployment time and peak memory (``torch.cuda.max_memory_allocated`` on CUDA, RSS elsewhere).
+    On a CPU without native bf16 (no AVX512-BF16 / AMX: ``native_bf16``) autocast emulates it: one
+    paper-batch bf16 step took 77 s against fp32's 2.7 s on a 2-core AVX2 EPYC, 2026-12-17."""
     pap = preset("paper")
     cfg = dataclasses.replace(
         pap, env=dataclasses.replace(pap.env, n_tasks=12, n_test_tasks=2),
         data=dataclasses.replace(pap.data, contexts_per_task=contexts_per_task, eval_contexts_per_task=1),
+        train=dataclasses.replace(pap.train, batch_size=batch or pap.train.batch_size),
     )  # fmt: skip
     dev = torch.device(device)
     out = []
@@ -105,7 +110,7 @@ def device_check(device: str, steps: int = 50, contexts_per_task: int = 100) -> 
             if dev.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(dev)
             times, losses_seen = [], []
-            for step in range(steps + 3):
+            for step in range(steps + warmup):
                 idx = torch.randint(len(train), (cfg.train.batch_size,), generator=gen)
                 b = loader.to_device(loader.select_rows(train, idx), dev)
                 if dev.type == "cuda":
@@ -118,7 +123,7 @@ def device_check(device: str, steps: int = 50, contexts_per_task: int = 100) -> 
                 opt.step()
                 if dev.type == "cuda":
                     torch.cuda.synchronize(dev)
-                if step >= 3:
+                if step >= warmup:
                     times.append(time.perf_counter() - t0)
                 losses_seen.append(loss.item())
             t0 = time.perf_counter()
@@ -129,7 +134,8 @@ def device_check(device: str, steps: int = 50, contexts_per_task: int = 100) -> 
             out.append(
                 {
                     "device": str(dev), "name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",
-                    "precision": precision, "steps": steps, "batch": cfg.train.batch_size,
+                    "precision": precision, "native_bf16": native_bf16(dev), "steps": steps,
+                    "batch": cfg.train.batch_size,
                     "step_ms": 1000 * float(np.mean(times)), "deploy_seconds": deploy_s,
                     "episodes": int(np.asarray(returns).size), "peak_memory_mb": peak,
                     "first_loss": losses_seen[0], "last_loss": losses_seen[-1],

@@ -108,7 +108,9 @@ class TrainConfig:
     """``bf16``: each step's forward pass and loss (and validation's) under ``torch.autocast`` in
     bfloat16; weights, gradients and the optimizer stay fp32, so do checkpoints and deployment.
     Measured on one core with AMX-BF16 (``python -m icprl.app.bench``, our DarkRoom model, batch 32):
-    x0.5 at 4 x 32 (the laptop size), x0.97 at 4 x 64, x1.19 at 4 x 128, x1.3-1.6 at 6 x 256 (paper)."""
+    x0.5 at 4 x 32 (the laptop size), x0.97 at 4 x 64, x1.19 at 4 x 128, x1.3-1.6 at 6 x 256 (paper).
+    On a CPU without AVX512-BF16 or AMX autocast emulates bf16: x0.035 at the paper size on a 2-core AVX2
+    EPYC (77 s a step against 2.7 s), so a fit warns there (``icprl.pretrain.fit.native_bf16``)."""
 
 
 @dataclass(frozen=True)

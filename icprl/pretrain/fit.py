@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import resource
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -44,9 +46,30 @@ TIMING_KEYS = ("seconds", "steps_seconds_total", "val_seconds_total")
 """The final report's timing figures of a fit (its whole time in the worker, its steps', its validations')."""
 
 
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return frozenset(next((ln.split(":", 1)[1].split() for ln in f if ln.startswith("flags")), []))
+    except OSError:  # not Linux: unknown, assumed native
+        return frozenset({"avx512_bf16"})
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 natively: CUDA, or a CPU with AVX512-BF16 or AMX-BF16. Elsewhere
+    autocast emulates it (the paper-size step 29x slower than fp32 on a 2-core AVX2 EPYC, 2026-12-17)."""
+    return device.type != "cpu" or bool({"avx512_bf16", "amx_bf16"} & _cpu_flags())
+
+
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager[Any]:
     """The forward pass's precision (``TrainConfig.precision``): bf16 autocast on ``device``, or fp32."""
     if precision == "bf16":
+        if not native_bf16(device):
+            warnings.warn(
+                "train.precision=bf16 on a CPU without AVX512-BF16 or AMX: bfloat16 is emulated, "
+                "many times slower than fp32 (measured 29x at the paper size); use train.precision=fp32",
+                RuntimeWarning, stacklevel=2,
+            )  # fmt: skip
         return torch.autocast(device.type, dtype=torch.bfloat16)
     if precision != "fp32":
         raise ValueError(f"train.precision must be fp32 or bf16, got {precision!r}")

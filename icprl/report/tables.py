@@ -19,7 +19,10 @@ REGRET_AT = (10, 50, 100)
 
 
 def cell(r: ResultRow, digits: int = 3) -> str:
-    """A figure as every table prints it: mean [95% stratified-bootstrap CI], IQM (:mod:`~icprl.report.stats`)."""
+    """A figure as every table prints it: mean [95% stratified-bootstrap CI], IQM (:mod:`~icprl.report.stats`);
+    a single score (n = 1) has no interval and no IQM apart from itself, so it prints alone."""
+    if r.n < 2:
+        return f"{r.mean:.{digits}g}"
     return f"{r.mean:.{digits}g} [{r.ci_low:.{digits}g}, {r.ci_high:.{digits}g}] iqm {r.iqm:.{digits}g}"
 
 
