@@ -25,7 +25,7 @@ from icprl.pretrain import checkpoint
 from icprl.report import tables
 from icprl.report.records import Evaluation, Job, ResultRow
 from icprl.report.stats import summarize
-from icprl.report.summaries import per_task
+from icprl.report.summaries import per_task, runs_by_tasks
 from icprl.runtime import cluster, driver
 from icprl.runtime import output as runtime_log
 from icprl.store import io, storage
@@ -159,7 +159,7 @@ def rows(
             else:
                 last, metric = parts, "return"
             tasks = [per_task(v, e.task_id[k]) for v, e, k in zip(last, mine, keep, strict=True)]
-            summary = summarize(np.stack(tasks) if len({t.shape for t in tasks}) == 1 else np.concatenate(tasks))
+            summary = summarize(runs_by_tasks(tasks))
             behavior = optimum = nan
             if all(e.context_return is not None for e in mine):
                 behavior = float(

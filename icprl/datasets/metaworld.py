@@ -324,16 +324,24 @@ def plan(m: MetaWorldConfig, experts: dict[int, str], pretrain_teacher: str = te
     for t in splits["test"]:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
             shards.append(MWShard("test", t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, 2, t, qi), dep.name))
-    expert_hashes = [storage.name(experts[t]) for t in range(len(tasks))]
     data_part = {k: v for k, v in to_dict(m).items() if k in DATA_FIELDS}
-    key = {"schema_version": schema.SCHEMA_VERSION, "table": TABLE, "experts": expert_hashes}
-    teach = () if pre.is_default else ({"teacher": pre.name},)
-    fit_digest = config_hash(data_part, key, *teach)
-    digest = config_hash(data_part, key, *teach, *teachers.deploy_key(pre, dep))
+    fit_digest, digest = digests(data_part, TABLE, experts, len(tasks), pre, dep)
     return MWPlan(
         digest, m, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name), teachers.record(pre, dep, None),
         fit_digest,
     )  # fmt: skip
+
+
+def digests(
+    data: Any, table: str, experts: Mapping[int, str], n_tasks: int, pre: teachers.Teacher, dep: teachers.Teacher
+) -> tuple[str, str]:
+    """A Meta-World dataset's two digests: what its fits depend on (its data settings, the experts by
+    content hash and the pretraining teacher where not the default), and the whole dataset's (that and
+    the deployment teacher where it differs)."""
+    hashes = [storage.name(experts[t]) for t in range(n_tasks)]
+    key = {"schema_version": schema.SCHEMA_VERSION, "table": table, "experts": hashes}
+    teach = () if pre.is_default else ({"teacher": pre.name},)
+    return config_hash(data, key, *teach), config_hash(data, key, *teach, *teachers.deploy_key(pre, dep))
 
 
 def load(path: str | Path, split: str) -> tuple[MWBatch, MWMeta]:

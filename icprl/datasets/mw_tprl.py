@@ -21,10 +21,11 @@ import pyarrow as pa
 import torch
 
 from icprl.behavior.sac_experts import Expert
-from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, MWTPRLConfig, config_hash, to_dict
+from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, MWTPRLConfig, to_dict
+from icprl.datasets import metaworld as mwdata
 from icprl.datasets.metaworld import PRETRAIN, ExpertPlan, manifest_of, pretrain_chunks, tasks_and_split, trajectories
 from icprl.datasets.pairs import PairBatch, same_task_partners
-from icprl.store import columns, io, schema, storage
+from icprl.store import columns, io, schema
 from icprl.tasks import metaworld_reach as mw
 from icprl.tasks import teachers
 
@@ -173,11 +174,7 @@ def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
         "metaworld": {k: v for k, v in to_dict(m).items() if k in MW_DATA_FIELDS},
         "metaworld_tprl": {k: v for k, v in to_dict(t).items() if k in TPRL_DATA_FIELDS},
     }
-    expert_hashes = [storage.name(experts[i]) for i in range(len(tasks))]
-    key = {"schema_version": schema.SCHEMA_VERSION, "table": TABLE, "experts": expert_hashes}
-    teach = () if pre.is_default else ({"teacher": pre.name},)
-    fit_digest = config_hash(data, key, *teach)
-    digest = config_hash(data, key, *teach, *teachers.deploy_key(pre, dep))
+    fit_digest, digest = mwdata.digests(data, TABLE, experts, len(tasks), pre, dep)
     return Plan(
         digest, cfg, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name), teachers.record(pre, dep, None),
         fit_digest,

@@ -16,7 +16,7 @@ mean of the middle 50 % of all scores) is the robust companion rliable recommend
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import NamedTuple
 
@@ -64,22 +64,28 @@ def _as_runs_by_tasks(scores: np.ndarray, what: str) -> np.ndarray:
     return x
 
 
+def _interval(x: np.ndarray, statistic: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """rliable's 95% stratified-bootstrap percentile interval of ``statistic`` over ``x`` (runs, tasks, ...):
+    ``(2, k)``, the lower ends then the upper, with the seeded draw of :func:`_numpy_seed`."""
+    from rliable import library
+
+    with _numpy_seed(BOOTSTRAP_SEED):
+        _, ci = library.get_interval_estimates({"x": x}, statistic, reps=BOOTSTRAP_REPS, random_state=None)
+    return np.asarray(ci["x"])
+
+
 def summarize(scores: np.ndarray) -> Summary:
     """Mean, 95% stratified-bootstrap CI of the mean, IQM and count of ``scores`` ``(runs, tasks)``
     (or 1-D independent units)."""
     x = _as_runs_by_tasks(scores, "summarize")
     if not np.isfinite(x).all():  # a figure not measured (a brought dataset has no true rewards): NaN, as its mean
         return Summary(*(float("nan"),) * 4, int(x.size))
-    from rliable import library, metrics  # here: rliable imports arch and statsmodels (2 s); workers never need it
+    from rliable import metrics  # here: rliable imports arch and statsmodels (2 s); workers never need it
 
     mean, iqm = float(x.mean()), float(metrics.aggregate_iqm(x))
     if x.shape[0] == 1:  # a single score: nothing to resample
         return Summary(mean, mean, mean, iqm, int(x.size))
-    with _numpy_seed(BOOTSTRAP_SEED):
-        _, ci = library.get_interval_estimates(
-            {"x": x}, lambda s: np.array([s.mean()]), reps=BOOTSTRAP_REPS, random_state=None
-        )
-    low, high = (float(v) for v in ci["x"][:, 0])
+    low, high = (float(v) for v in _interval(x, lambda s: np.array([s.mean()]))[:, 0])
     return Summary(mean, low, high, iqm, int(x.size))
 
 
@@ -97,11 +103,6 @@ def summarize_curves(scores: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np
     if x.shape[0] == 1:  # one problem of one run
         low[at], high[at] = mean[at], mean[at]
         return mean, low, high
-    from rliable import library
-
-    with _numpy_seed(BOOTSTRAP_SEED):
-        _, ci = library.get_interval_estimates(
-            {"x": x[:, :, at]}, lambda s: s.mean(axis=(0, 1)), reps=BOOTSTRAP_REPS, random_state=None
-        )
-    low[at], high[at] = ci["x"][0], ci["x"][1]
+    ci = _interval(x[:, :, at], lambda s: s.mean(axis=(0, 1)))
+    low[at], high[at] = ci[0], ci[1]
     return mean, low, high

@@ -40,7 +40,7 @@ class QualityResult:
     context_return: float
 
 
-def _runs_by_tasks(per_seed: Sequence[np.ndarray]) -> np.ndarray:
+def runs_by_tasks(per_seed: Sequence[np.ndarray]) -> np.ndarray:
     """The seeds' per-task figures as rliable's ``(runs, tasks, ...)`` matrix; every seed must have
     been deployed on the same held-out tasks."""
     shapes = {x.shape for x in per_seed}
@@ -73,7 +73,7 @@ def darkroom_returns(
                 per_seed[(algo, seed, q)] = (summarize(tasks), float(e.context_return[m].mean()))
                 units.append(tasks)
                 ctx.append(e.context_return[m].mean())
-            results.append(QualityResult(algo, q, summarize(_runs_by_tasks(units)), float(np.mean(ctx))))
+            results.append(QualityResult(algo, q, summarize(runs_by_tasks(units)), float(np.mean(ctx))))
     return results, per_seed
 
 
@@ -147,7 +147,7 @@ def metaworld_rows(
                 succs.append(per_task(e.success[sel], e.task_id[sel]))
             rows.append(
                 MetaWorldRow(
-                    algo, q, summarize(_runs_by_tasks(rets)), summarize(_runs_by_tasks(succs)),
+                    algo, q, summarize(runs_by_tasks(rets)), summarize(runs_by_tasks(succs)),
                     ref["behavior"][q].mean, ref["behavior_success"][q].mean, ref["context"][q],
                     ref["expert"].mean, ref["sac_scratch"].mean,
                 )
@@ -201,7 +201,7 @@ def regret_curves(per_unit: Mapping[tuple[str, str], list[np.ndarray]]) -> list[
 
     curves = []
     for (algo, kind), parts in per_unit.items():
-        x = _runs_by_tasks(parts)  # (seeds, problems, H)
+        x = runs_by_tasks(parts)  # (seeds, problems, H)
         at = ci_horizons(x.shape[2]) - 1
         mean, low, high = summarize_curves(x, at)
         iqm = np.full_like(mean, np.nan)
