@@ -31,6 +31,7 @@ def test_every_shipped_space_expands_against_the_config():
     files = sorted(f for f in (ROOT / "tune_spaces").glob("*.json") if not f.name.startswith("search_"))
     assert {spaces.load(f)["study"] for f in files} == {
         "darkroom_iprl",
+        "darkroom_iprl_online",
         "darkroom_tprl",
         "dueling_bandit",
         "metaworld_iprl",

@@ -159,7 +159,15 @@ class Plan:
 
     @property
     def n_trials(self) -> int:
-        return sum(len(v.cfg.seeds) * len(_algos(v)) for v in self.variants)
+        """The fits the sweep trains: variants that share their fits (:func:`fit_key`) count them once."""
+        return len({(fit_key(v), a, s) for v in self.variants for a in _algos(v) for s in v.cfg.seeds})
+
+
+def fit_key(v: Variant) -> tuple[str, str, str]:
+    """What names a variant's fits (as the driver's ``share_fits`` sees them): its study's env and setting
+    (darkroom_iprl_online's fits are darkroom_iprl's) and its config less the deployment-only settings."""
+    info = studies.get(v.study)
+    return (info.env, info.setting, config_hash(fit_config(v.cfg)))
 
 
 def _algos(v: Variant) -> tuple[str, ...]:
@@ -334,16 +342,18 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
         teachers.pair(cfg.data.teacher, cfg.eval.teacher, info.setting, getattr(info, "teacher_scale", False))
     except teachers.TeacherError as e:
         return f"{e} ({study})"
-    return None
+    own = getattr(info, "check_config", None)  # a study's own sections (darkroom_iprl_online's online.*)
+    return own(cfg) if own is not None else None
 
 
 def costs(plan: Plan) -> list[estimate.StudyCost]:
-    """Each variant's cost; a variant whose fits an earlier one makes (they differ only in ``eval.teacher``:
-    the driver's ``share_fits``) costs its deployments only."""
+    """Each variant's cost; a variant whose fits an earlier one makes (they differ only in ``eval.teacher``
+    or ``online``, or are another study's of the same env and setting: the driver's ``share_fits``) costs
+    its deployments only."""
     out, seen = [], set()
     for v in plan.variants:
         c = studies.get(v.study).cost(v.cfg)
-        key = (v.study, config_hash(fit_config(v.cfg)))
+        key = fit_key(v)
         if key in seen:
             c = dataclasses.replace(
                 c, trials=(), report_seconds=c.report_seconds + sum(t.eval_seconds for t in c.trials)

@@ -15,6 +15,7 @@ from icprl.config.schema import (
     MetaWorldConfig,
     ModelConfig,
     MWTPRLConfig,
+    OnlineConfig,
     Quality,
     SACConfig,
     TPRLConfig,
@@ -25,7 +26,7 @@ from icprl.config.serde import config_hash, field_at, fit_config, flatten, from_
 
 __all__ = [
     "ALGOS", "QUALITIES", "Algo", "BanditConfig", "DataConfig", "EnvConfig", "EvalConfig", "ExperimentConfig",
-    "MWTPRLConfig", "MetaWorldConfig", "ModelConfig", "Quality", "SACConfig", "TPRLConfig", "TrackingConfig",
-    "TrainConfig", "config_hash",
+    "MWTPRLConfig", "MetaWorldConfig", "ModelConfig", "OnlineConfig", "Quality", "SACConfig", "TPRLConfig",
+    "TrackingConfig", "TrainConfig", "config_hash",
     "field_at", "fit_config", "flatten", "from_dict", "override", "preset", "to_dict",
 ]  # fmt: skip

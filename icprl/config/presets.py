@@ -13,6 +13,7 @@ from icprl.config.schema import (
     MetaWorldConfig,
     ModelConfig,
     MWTPRLConfig,
+    OnlineConfig,
     SACConfig,
     TPRLConfig,
     TrainConfig,
@@ -28,6 +29,7 @@ def preset(name: str) -> ExperimentConfig:
             model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
             train=TrainConfig(batch_size=16, max_steps=30, eval_every=15, patience=2),
             eval=EvalConfig(episodes_per_context=1),
+            online=OnlineConfig(episodes=2, runs_per_goal=1),
             bandit=BanditConfig(
                 n_train=300,
                 n_val=30,

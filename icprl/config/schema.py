@@ -125,6 +125,24 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class OnlineConfig:
+    """Online deployment of the DarkRoom I-PRL fits (study ``darkroom_iprl_online``, #20;
+    :mod:`icprl.deploy.online`): the context starts empty and fills with the agent's own steps."""
+
+    episodes: int = 20
+    """K: episodes per held-out goal, the context carried over (a window of the last ``env.horizon`` steps)."""
+    query: str = "sample2"
+    """Which pair the agent asks about: sample2, top2, policy_vs_uniform, context_bootstrap."""
+    queries_per_episode: int = -1
+    """Queries in each episode (its first steps); -1: every step. Without one the agent acts greedily
+    and adds nothing to its context."""
+    query_budget: int = -1
+    """Queries over all K episodes; -1: no limit beyond ``queries_per_episode``."""
+    runs_per_goal: int = 2
+    """Independent online deployments per held-out goal (their own start states and teacher draws)."""
+
+
+@dataclass(frozen=True)
 class BanditConfig:
     """The dueling-bandit study (appendix K.1): problems, data, and its own model and training."""
 
@@ -319,6 +337,7 @@ class ExperimentConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     bandit: BanditConfig = field(default_factory=BanditConfig)
     metaworld: MetaWorldConfig = field(default_factory=MetaWorldConfig)

@@ -54,10 +54,13 @@ def config_hash(*parts: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def fit_config(cfg: Any) -> Any:
-    """``cfg`` as its fits see it: ``eval.teacher`` reset (fits are named by this, so variants that differ
-    only in who labels the deployment contexts share their fits)."""
-    return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, teacher=""))
+def fit_config(cfg: Any) -> dict[str, Any]:
+    """``cfg`` as its fits see it, for :func:`config_hash`: ``eval.teacher`` reset and the ``online``
+    section left out (fits are named by this, so variants that differ only in who labels the deployment
+    contexts, or in how they deploy online, share their fits; names made before the section existed stay)."""
+    out = to_dict(dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, teacher="")))
+    out.pop("online", None)
+    return out
 
 
 _CONFIG_CLASSES: dict[str, type] = {

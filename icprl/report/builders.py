@@ -13,11 +13,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from icprl.config import QUALITIES, MetaWorldConfig
 from icprl.report import plots, tables
 from icprl.report.records import Evaluation, Job, ResultRow, RunRecord, StudyReport
-from icprl.report.stats import Summary, summarize
-from icprl.report.summaries import MetaWorldRow, darkroom_returns, expert_history, per_task
+from icprl.report.stats import Summary, summarize, summarize_curves
+from icprl.report.summaries import MetaWorldRow, darkroom_returns, expert_history, per_task, runs_by_tasks
 
 
 @dataclass(frozen=True)
@@ -119,6 +121,59 @@ def darkroom(
     metrics = {f"return_mean.{r.algo}.{r.quality}": r.summary.mean for r in results}
     return StudyReport(
         c.study, c.env, c.setting, c.run_name, c.dataset_hash, rows, c.checkpoints, tuple(runs),
+        _results_tables(c, rows), (figure, *c.figures), _manifest(c), {**metrics, **c.metrics},
+    )  # fmt: skip
+
+
+def online_episodes(k: int) -> tuple[int, ...]:
+    """The episodes an online table shows (1-based): the first, a quarter, half way and the last."""
+    return tuple(sorted({1, max(1, k // 4), max(1, k // 2), k}))
+
+
+def darkroom_online(
+    c: Common,
+    evals: Mapping[Job, Evaluation],
+    algos: Sequence[str],
+    seeds: Sequence[int],
+    optimum: Summary,
+    online: Any,
+) -> StudyReport:
+    """DarkRoom online (:mod:`icprl.studies.darkroom_iprl_online`): per method the return of the
+    evaluation episode after each steered one (``eval``) and of the steered one (``steered``), over
+    held-out goals x seeds at a few episodes (rows) and at every episode (the figure's bands)."""
+    rows, runs, curves = [], [], {}
+    k_all = online.episodes
+    for algo in algos:
+        for kind in ("eval", "steered"):
+            per_seed = []
+            for seed in seeds:
+                e = evals[(algo, seed)]
+                v = e.values if kind == "eval" else np.asarray(e.points["steered"])
+                per_seed.append(np.stack([per_task(v[:, j], e.task_id) for j in range(k_all)], -1))  # (goals, K)
+            x = runs_by_tasks(per_seed)  # (seeds, goals, K)
+            curves[(algo, kind)] = summarize_curves(x, np.arange(k_all))
+            for k in online_episodes(k_all):
+                s = summarize(x[:, :, k - 1])
+                rows.append(ResultRow(c.study, c.variant, c.env, c.setting, algo, kind, f"return@ep{k}", *s,
+                                      math.nan, optimum.mean))  # fmt: skip
+        for seed in seeds:
+            e = evals[(algo, seed)]
+            last = summarize(per_task(e.values[:, -1], e.task_id))
+            metrics = {
+                **_ci(f"return_ep{k_all}", last), "optimal_return_mean": optimum.mean, **e.metrics,
+                "deploy_episodes_per_s": e.episodes / e.seconds,
+            }  # fmt: skip
+            tags = {"kind": "eval", "algo": algo, "quality": "online", "seed": str(seed), "query": online.query}
+            runs.append(
+                RunRecord(f"eval-{algo}-online-s{seed}", tags, metrics, _params(algo, seed), train_job=(algo, seed))
+            )
+    figure = plots.online_curves(
+        c.out / "online_returns.png", f"DarkRoom I-PRL online ({c.preset}, query {online.query})", curves,
+        optimum.mean,
+    )  # fmt: skip
+    metrics = {f"return_ep{k_all}_mean.{r.algo}.{r.quality}": r.mean for r in rows if r.metric == f"return@ep{k_all}"}
+    return StudyReport(
+        c.study, c.env, c.setting, c.run_name, c.dataset_hash, tuple(rows), c.checkpoints, tuple(runs),
         _results_tables(c, rows), (figure, *c.figures), _manifest(c), {**metrics, **c.metrics},
     )  # fmt: skip
 

@@ -140,6 +140,29 @@ def regret_curves(
     return _save(fig, title, path)
 
 
+def online_curves(path: Path, title: str, curves: dict[tuple[str, str], tuple[Any, Any, Any]], optimum: float) -> Path:
+    """Online deployment: return per episode per method (``curves[(algo, "eval" | "steered")]``: mean,
+    CI low, CI high per episode) with its 95% bootstrap band; the evaluation episodes (greedy, no query)
+    left, the steered ones right, the optimum dashed."""
+    kinds = ("eval", "steered")
+    fig, axes = _subplots(1, 2, figsize=(9.0, 3.6), sharey=True)
+    styles = {"icpo": "#55a868", "dpt": "#4c72b0", "dp2t": "#dd8452"}
+    for ax, kind in zip(axes, kinds, strict=True):
+        for (algo, k), (mean, low, high) in sorted(curves.items()):
+            if k != kind:
+                continue
+            m = np.asarray(mean)
+            ep = np.arange(1, len(m) + 1)
+            ax.plot(ep, m, "-o", ms=3, color=styles.get(algo), label=LABELS.get(algo, algo.upper()), lw=1.4)
+            ax.fill_between(ep, np.asarray(low), np.asarray(high), color=styles.get(algo), alpha=0.15)
+        ax.axhline(optimum, ls="--", color="k", lw=1, label="optimum")
+        ax.set_title("evaluation episodes (greedy, no query)" if kind == "eval" else "steered episodes")
+        ax.set_xlabel("episode")
+    axes[0].set_ylabel("return (mean, 95% bootstrap CI)")
+    axes[-1].legend(fontsize=8)
+    return _save(fig, title, path)
+
+
 def reward_estimates(path: Path, title: str, per_seed: dict[int, dict[str, float]]) -> Path:
     """Figure 8 style: the reward estimator's mean output on goal steps vs other steps of held-out
     behavior trajectories, and its preference accuracy and reward correlation, per seed."""

@@ -61,9 +61,14 @@ def paper_tables(
             hs = list(dict.fromkeys(r.metric.removeprefix("weak_regret@") for r in regret))
             lines += _pivot("weak regret", regret, hs, lambda r: f"{r.algo} | {r.quality}",
                             lambda r: r.metric.removeprefix("weak_regret@"), first="method | context")  # fmt: skip
+        online = [r for r in rs if r.metric.startswith("return@ep")]
+        if online:
+            eps = list(dict.fromkeys(r.metric.removeprefix("return@") for r in online))
+            lines += _pivot("return", online, eps, lambda r: f"{r.algo} | {r.quality}",
+                            lambda r: r.metric.removeprefix("return@"), first="method | kind")  # fmt: skip
         others: dict[tuple[str, str], list[ResultRow]] = {}  # SAC from scratch; the reward estimator's figures
         for r in rs:
-            if r.quality not in QUALITIES and not r.metric.startswith("weak_regret@h"):
+            if r.quality not in QUALITIES and not r.metric.startswith(("weak_regret@h", "return@ep")):
                 others.setdefault((r.algo, r.quality), []).append(r)
         for (algo, quality), group in others.items():
             figures = ", ".join(f"{r.metric} {cell(r, 4)}" for r in group)

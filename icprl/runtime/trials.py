@@ -14,7 +14,7 @@ import ray
 from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
-from icprl.config import ExperimentConfig, from_dict
+from icprl.config import ExperimentConfig, config_hash, from_dict
 from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
@@ -54,6 +54,14 @@ def read_trial(store: str | Path, run_name: str) -> dict[str, Any] | None:
         return None
     # a record of an older icprl (its evaluation a plain dict) is run again
     return rec if isinstance(rec, dict) and isinstance(rec.get("eval"), Evaluation) else None
+
+
+def deployment_key(study: str, dataset: str, cfg_dict: Mapping[str, Any]) -> str:
+    """What a trial's evaluation depends on beyond its fit: the study that deploys it, the dataset it
+    deploys on and the whole config. Variants that share a fit (same run name: they differ in
+    ``eval.teacher`` or in the ``online`` section, or are ``darkroom_iprl`` and ``darkroom_iprl_online``)
+    differ here, so a ``--resume`` reuses another variant's fit but never its evaluation."""
+    return config_hash(study, dataset, dict(cfg_dict))
 
 
 def _write_trial(store: str | Path, run_name: str, record: dict[str, Any]) -> None:
@@ -153,7 +161,10 @@ def _trial(
     finally:
         evaluation.use_actor(None)
     timing = TrialTiming(fit_seconds, time.perf_counter() - t0, *(worker[k] for k in TIMING_KEYS))
-    record = {"job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": evaluation.evaluated_on(), "timing": timing}
+    record = {
+        "job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": evaluation.evaluated_on(), "timing": timing,
+        "deployed_as": deployment_key(study, spec.dataset, spec.cfg_dict),
+    }  # fmt: skip
     _write_trial(cfg.storage, name, record)
     tune.report({"evaluated": 1, **ev.scalars()})
 
@@ -205,7 +216,7 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
         for job in b.jobs:
             name = b.names[job]
             rec = read_trial(store, name) if b.resume else None
-            if rec is not None:
+            if rec is not None and rec.get("deployed_as") == deployment_key(b.study.name, str(b.dataset), b.cfg_dict):
                 checkpoints[job], evals[job] = rec["checkpoint"], rec["eval"]
                 timings[job] = TrialTiming(None, 0.0)  # not run in this sweep
                 reused.append(f"{job[0]} seed {job[1]}")

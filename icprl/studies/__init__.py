@@ -5,11 +5,19 @@ entry below (``docs/architecture.md``). The runtime drives every study through t
 
 from __future__ import annotations
 
-from icprl.studies import darkroom_iprl, darkroom_tprl, dueling_bandit, metaworld_iprl, metaworld_tprl
+from icprl.studies import (
+    darkroom_iprl,
+    darkroom_iprl_online,
+    darkroom_tprl,
+    dueling_bandit,
+    metaworld_iprl,
+    metaworld_tprl,
+)  # fmt: skip
 from icprl.studies.base import Study
 
 REGISTRY: dict[str, Study] = {
-    m.STUDY.name: m.STUDY for m in (darkroom_iprl, darkroom_tprl, dueling_bandit, metaworld_iprl, metaworld_tprl)
+    m.STUDY.name: m.STUDY
+    for m in (darkroom_iprl, darkroom_tprl, dueling_bandit, metaworld_iprl, metaworld_tprl, darkroom_iprl_online)
 }
 NAMES = tuple(REGISTRY)
 

@@ -1,0 +1,122 @@
+"""Online DarkRoom deployment (#20): the context it builds, each query strategy's pair, the budget."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from icprl.config import ModelConfig
+from icprl.deploy.online import STRATEGIES, Budget, deploy_online, propose
+from icprl.models.policy import DiscretePolicy, PolicySpec
+from icprl.tasks import teachers
+
+RIGHT, UP = 0, 2  # DarkRoom actions: (+1, 0) and (0, +1)
+
+
+def fixed_policy(kind: str = "iprl", bias=(2.0, 0.0, 1.0, 0.0, 0.0), horizon: int = 3) -> DiscretePolicy:
+    """A real policy whose logits are ``bias`` whatever it sees: its action head's weights are zero."""
+    torch.manual_seed(0)
+    p = DiscretePolicy(PolicySpec(kind, 3, 5, horizon), ModelConfig(n_layer=1, n_head=1, n_embd=8))
+    with torch.no_grad():
+        p.head.weight.zero_()
+        p.head.bias.copy_(torch.tensor(bias))
+    return p
+
+
+def test_one_task_two_episodes_build_the_hand_built_context():
+    """Goal (2, 0) on a 3 x 3 grid from the origin, H = 3, top2 asks (right, up) at every step; a noiseless
+    teacher prefers right twice (up moves away), then right again at the goal (it stays, up leaves): each
+    episode returns 2, and the window (H = 3 steps) holds the second episode's steps."""
+    exact = teachers.parse("stochastic(inf)")
+    res = deploy_online(fixed_policy(), np.array([[2, 0]]), 2, "origin", "top2", Budget(), exact, seed=0)
+    ctx = res.context
+    assert ctx.obs[0].tolist() == [[0, 0], [1, 0], [2, 0]]
+    assert ctx.next_obs[0].tolist() == [[1, 0], [2, 0], [2, 0]]
+    assert ctx.action_a[0].tolist() == [RIGHT] * 3 and ctx.action_b[0].tolist() == [UP] * 3
+    assert ctx.label[0].tolist() == [1.0, 1.0, 1.0]
+    assert res.steered.tolist() == [[2.0, 2.0]] and res.evaluation.tolist() == [[2.0, 2.0]]
+    assert res.queries.tolist() == [3, 6]
+
+
+def test_the_budget_is_respected_and_unasked_steps_add_nothing():
+    exact = teachers.parse("stochastic(inf)")
+    goals = np.array([[2, 0], [0, 2]])
+    one = deploy_online(fixed_policy(), goals, 2, "origin", "top2", Budget(per_episode=1), exact)
+    assert one.queries.tolist() == [1, 2] and one.context.obs.shape[:2] == (2, 2)
+    assert one.context.obs[:, :, :].tolist() == [[[0, 0], [0, 0]], [[0, 0], [0, 0]]]  # each episode's first step
+    total = deploy_online(fixed_policy(), goals, 3, "origin", "top2", Budget(per_episode=2, total=3), exact)
+    assert total.queries.tolist() == [2, 3, 3] and total.context.obs.shape[1] == 3
+    none = deploy_online(fixed_policy(), goals, 2, "origin", "top2", Budget(total=0), exact)
+    assert none.queries.tolist() == [0, 0] and none.context.obs.shape[1] == 0
+    assert none.steered[0].tolist() == [2.0, 2.0] and none.steered[1].tolist() == [0.0, 0.0]  # greedy: right
+    with pytest.raises(ValueError, match="per_episode"):
+        Budget(per_episode=-1)
+
+
+def test_the_window_slides_over_the_last_max_context_steps():
+    """Three episodes of H = 3 with a 3-step window: the context is the last episode's steps only."""
+    res = deploy_online(fixed_policy(), np.array([[2, 0]]), 3, "origin", "sample2", Budget(), seed=1)
+    assert res.context.obs.shape[1] == 3 and res.context.obs[0, 0].tolist() == [0, 0]
+    assert res.queries.tolist() == [3, 6, 9]
+
+
+def test_a_dpt_policy_sees_its_own_rewards_and_asks_nothing():
+    res = deploy_online(fixed_policy("dpt", bias=(50.0, 0, 0, 0, 0)), np.array([[2, 0]]), 2, "origin", seed=0)
+    assert res.context.reward[0].tolist() == [0.0, 1.0, 1.0] and res.context.action[0].tolist() == [RIGHT] * 3
+    assert res.queries.tolist() == [0, 0] and res.context.label is None
+
+
+def test_each_strategy_proposes_its_pair_on_hand_set_logits():
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.log(torch.tensor([[0.5, 0.3, 0.1, 0.06, 0.04]])).repeat(20_000, 1)
+    a, b = propose(logits[:1], "top2", gen)
+    assert (a.item(), b.item()) == (0, 1)
+    a, b = propose(logits, "sample2", gen)
+    assert bool((a != b).all())
+    assert abs((a == 0).float().mean().item() - 0.5) < 0.02  # the first draw is the policy's
+    assert abs(((a == 0) & (b == 1)).float().mean().item() - 0.5 * 0.3 / 0.5) < 0.02  # the second without a
+    a, b = propose(logits, "policy_vs_uniform", gen)
+    assert bool((a != b).all()) and abs((a == 1).float().mean().item() - 0.3) < 0.02
+    assert abs(((a == 0) & (b == 4)).float().mean().item() - 0.5 / 4) < 0.02  # the other one uniform
+    boot = torch.zeros(8, 1, 5)
+    boot[:5, 0, 3], boot[5:, 0, 1], boot[:, 0, 2] = 3.0, 3.0, 1.0  # 5 halves say 3, 3 say 1
+    assert [x.item() for x in propose(logits[:1], "context_bootstrap", gen, boot)] == [3, 1]
+    boot[5:, 0, 1], boot[5:, 0, 3] = 0.0, 3.0  # all agree on 3: the runner-up by mean probability
+    assert [x.item() for x in propose(logits[:1], "context_bootstrap", gen, boot)] == [3, 2]
+    with pytest.raises(ValueError, match="query strategy 'best2'"):
+        propose(logits, "best2", gen)
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_every_strategy_runs_batched_with_a_noisy_teacher(strategy):
+    goals = np.array([[2, 0], [0, 2], [1, 1], [2, 2]])
+    res = deploy_online(fixed_policy(horizon=4), goals, 3, "random", strategy, Budget(per_episode=3), seed=2)
+    assert res.steered.shape == res.evaluation.shape == (4, 3) and res.queries.tolist() == [3, 6, 9]
+    assert np.isfinite(res.evaluation).all() and res.context.obs.shape[:2] == (4, 4)
+    again = deploy_online(fixed_policy(horizon=4), goals, 3, "random", strategy, Budget(per_episode=3), seed=2)
+    assert np.array_equal(res.steered, again.steered) and torch.equal(res.context.label, again.context.label)
+
+
+def test_the_online_settings_are_checked_by_field_and_leave_the_fits_names_alone():
+    import dataclasses
+
+    from icprl import studies
+    from icprl.config import config_hash, fit_config, preset, to_dict
+    from icprl.runtime.trials import deployment_key
+
+    cfg = preset("smoke")
+    study = studies.get("darkroom_iprl_online")
+    assert study.check_config(cfg) is None
+    bad = dataclasses.replace(cfg, online=dataclasses.replace(cfg.online, query="best2"))
+    assert "online.query = 'best2'" in study.check_config(bad)
+    assert "online.query_budget = -3" in study.check_config(
+        dataclasses.replace(cfg, online=dataclasses.replace(cfg.online, query_budget=-3))
+    )
+    # the fits are darkroom_iprl's, whatever the online settings; their evaluations are not
+    top2 = dataclasses.replace(cfg, online=dataclasses.replace(cfg.online, query="top2"))
+    assert config_hash(fit_config(top2)) == config_hash(fit_config(cfg))
+    assert study.trials(top2, None).names == studies.get("darkroom_iprl").trials(cfg, None).names
+    keys = {deployment_key(s, "ds", to_dict(c)) for s, c in (("darkroom_iprl", cfg), ("darkroom_iprl_online", cfg),
+                                                              ("darkroom_iprl_online", top2))}  # fmt: skip
+    assert len(keys) == 3
