@@ -120,3 +120,6 @@ def test_the_online_settings_are_checked_by_field_and_leave_the_fits_names_alone
     keys = {deployment_key(s, "ds", to_dict(c)) for s, c in (("darkroom_iprl", cfg), ("darkroom_iprl_online", cfg),
                                                               ("darkroom_iprl_online", top2))}  # fmt: skip
     assert len(keys) == 3
+    icpo_only = dataclasses.replace(cfg, algos=("icpo",), seeds=(0, 1))  # what else the sweep runs: same key
+    same = deployment_key("darkroom_iprl", "ds", to_dict(icpo_only))
+    assert same == deployment_key("darkroom_iprl", "ds", to_dict(cfg))

@@ -60,8 +60,13 @@ def deployment_key(study: str, dataset: str, cfg_dict: Mapping[str, Any]) -> str
     """What a trial's evaluation depends on beyond its fit: the study that deploys it, the dataset it
     deploys on and the whole config. Variants that share a fit (same run name: they differ in
     ``eval.teacher`` or in the ``online`` section, or are ``darkroom_iprl`` and ``darkroom_iprl_online``)
-    differ here, so a ``--resume`` reuses another variant's fit but never its evaluation."""
-    return config_hash(study, dataset, dict(cfg_dict))
+    differ here, so a ``--resume`` reuses another variant's fit but never its evaluation. Which other
+    algorithms and seeds the sweep runs (``algos`` at any level, ``seeds``) and where it logs (``tracking``)
+    do not change one fit's evaluation, so they are left out."""
+    drop = {"algos", "seeds", "tracking"}
+    cfg = {k: ({n: x for n, x in v.items() if n != "algos"} if isinstance(v, Mapping) else v)
+           for k, v in cfg_dict.items() if k not in drop}  # fmt: skip
+    return config_hash(study, dataset, cfg)
 
 
 def _write_trial(store: str | Path, run_name: str, record: dict[str, Any]) -> None:

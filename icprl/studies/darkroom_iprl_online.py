@@ -59,8 +59,10 @@ class DarkRoomIPRLOnline(DarkRoomIPRL):
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         base = super().cost(cfg)
-        o = cfg.online  # each step encodes its window again: about 8x an offline step (2 episodes per k)
-        seconds = 3 + cfg.env.n_test_tasks * o.runs_per_goal * o.episodes * 2 / 50
+        o = cfg.online  # each step encodes its window again; laptop (20 goals x 2 runs x 20 x 2 episodes): 91 s
+        seconds = 3 + cfg.env.n_test_tasks * o.runs_per_goal * o.episodes * 2 / 18
+        if o.query == "context_bootstrap":  # 8 more encodings a queried step
+            seconds *= 5
         trials = tuple(dataclasses.replace(t, eval_seconds=seconds) for t in base.trials)
         return dataclasses.replace(base, trials=trials)
 
