@@ -263,7 +263,8 @@ def test_full_sweep_smoke(tmp_path):
         cwd=repo, env=env, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert ev.returncode == 0, ev.stdout[-3000:] + ev.stderr[-3000:]
-    assert "| method | low | medium | high |  (return, n = 16)" in ev.stdout and "| icpo | - | - | " in ev.stdout
+    # n = the 8 validation goals x 1 seed (the one statistic's units are tasks; 16 was its 2 high contexts each)
+    assert "| method | low | medium | high |  (return, n = 8)" in ev.stdout and "| icpo | - | - | " in ev.stdout
     (nested,) = [
         r for r in client.search_runs([exp.experiment_id], "tags.reevaluation = 'true'")
         if r.data.tags["mlflow.parentRunId"] == study_id
