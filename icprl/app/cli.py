@@ -26,6 +26,7 @@ from icprl.config import (
     field_at,
     fit_config,
     locations,
+    one_fit,
     override,
     preset,
     presets,
@@ -160,14 +161,15 @@ class Plan:
     @property
     def n_trials(self) -> int:
         """The fits the sweep trains: variants that share their fits (:func:`fit_key`) count them once."""
-        return len({(fit_key(v), a, s) for v in self.variants for a in _algos(v) for s in v.cfg.seeds})
+        return len({(fit_key(v, a), s) for v in self.variants for a in _algos(v) for s in v.cfg.seeds})
 
 
-def fit_key(v: Variant) -> tuple[str, str, str]:
-    """What names a variant's fits (as the driver's ``share_fits`` sees them): its study's env and setting
-    (darkroom_iprl_online's fits are darkroom_iprl's) and its config less the deployment-only settings."""
+def fit_key(v: Variant, algo: str) -> tuple[str, str, str, str]:
+    """What names a variant's fits of ``algo`` (as the driver's ``share_fits`` sees them): its study's env
+    and setting (darkroom_iprl_online's fits are darkroom_iprl's), the algorithm and its config less the
+    deployment-only settings, the other algorithms and the seeds."""
     info = studies.get(v.study)
-    return (info.env, info.setting, config_hash(fit_config(v.cfg)))
+    return (info.env, info.setting, algo, config_hash(fit_config(one_fit(v.cfg, info.algo_field, algo))))
 
 
 def _algos(v: Variant) -> tuple[str, ...]:
@@ -349,17 +351,15 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
 def costs(plan: Plan) -> list[estimate.StudyCost]:
     """Each variant's cost; a variant whose fits an earlier one makes (they differ only in ``eval.teacher``
     or ``online``, or are another study's of the same env and setting: the driver's ``share_fits``) costs
-    its deployments only."""
+    its deployments only, fit by fit (an ``algo: [icpo]`` ablation shares the default's ICPO fits)."""
     out, seen = [], set()
     for v in plan.variants:
         c = studies.get(v.study).cost(v.cfg)
-        key = fit_key(v)
-        if key in seen:
-            c = dataclasses.replace(
-                c, trials=(), report_seconds=c.report_seconds + sum(t.eval_seconds for t in c.trials)
-            )
-        seen.add(key)
-        out.append(c)
+        keys = [(fit_key(v, t.algo), t.seed) for t in c.trials]
+        mine = tuple(t for t, k in zip(c.trials, keys, strict=True) if k not in seen)
+        shared = sum(t.eval_seconds for t, k in zip(c.trials, keys, strict=True) if k in seen)
+        out.append(dataclasses.replace(c, trials=mine, report_seconds=c.report_seconds + shared))
+        seen.update(keys)
     return out
 
 

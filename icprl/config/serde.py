@@ -63,6 +63,14 @@ def fit_config(cfg: Any) -> dict[str, Any]:
     return out
 
 
+def one_fit(cfg: ExperimentConfig, algo_field: str, algo: str) -> ExperimentConfig:
+    """``cfg`` as the fit of one algorithm sees it, for naming that fit: the algorithm list (at the
+    dotted ``algo_field``) cut to ``algo`` and the seed list emptied (a fit's name carries its seed). A
+    variant that trains fewer algorithms or seeds (``--ablation`` with ``algo: [icpo]``) so names, and
+    shares, the same fits."""
+    return override(cfg, {algo_field: [algo], "seeds": []})
+
+
 _CONFIG_CLASSES: dict[str, type] = {
     name: c for name, c in vars(schema).items() if isinstance(c, type) and dataclasses.is_dataclass(c)
 }

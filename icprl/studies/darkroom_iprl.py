@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import QUALITIES, ExperimentConfig, ModelConfig, config_hash, fit_config, from_dict, to_dict
+from icprl.config import QUALITIES, ExperimentConfig, ModelConfig, config_hash, fit_config, from_dict, one_fit, to_dict
 from icprl.datasets import build, imported, loader
 from icprl.deploy.darkroom import deploy_offline, reference_returns
 from icprl.models.policy import DiscretePolicy, PolicySpec
@@ -100,10 +100,13 @@ class DarkRoomIPRL(StudyBase):
         return DataPlan(plan.digest, tables, functools.partial(build.run_spec, plan), plan.manifest, plan)
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
-        # fits do not depend on eval.teacher, nor DPT's (reward contexts) on data.teacher: variants share them
-        tag = config_hash(fit_config(cfg))
+        # fits do not depend on eval.teacher, nor DPT's (reward contexts) on data.teacher, nor on the other
+        # algorithms and seeds of the sweep: variants share them
         clean = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, teacher=teachers.DEFAULT))
-        tags = {a: config_hash(fit_config(clean)) if CONTEXT_TABLE.get(a) == "dpt" else tag for a in cfg.algos}
+        tags = {
+            a: config_hash(fit_config(one_fit(clean if CONTEXT_TABLE.get(a) == "dpt" else cfg, self.algo_field, a)))
+            for a in cfg.algos
+        }
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tags[a]}" for a in cfg.algos for s in cfg.seeds}
         return Trials(cfg.train, names)
 

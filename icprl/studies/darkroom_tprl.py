@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import QUALITIES, ExperimentConfig, config_hash, from_dict, to_dict
+from icprl.config import QUALITIES, ExperimentConfig, config_hash, from_dict, one_fit, to_dict
 from icprl.datasets import build, imported
 from icprl.datasets import tprl as tdata
 from icprl.datasets.loader import ContextBatch
@@ -105,8 +105,8 @@ class DarkRoomTPRL(TPRLStudyBase):
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
         t = cfg.tprl
-        tag = config_hash(cfg.env, cfg.data, t, list(cfg.seeds))
-        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in t.algos for s in cfg.seeds}
+        tags = {a: config_hash(c.env, c.data, c.tprl) for a in t.algos for c in (one_fit(cfg, self.algo_field, a),)}
+        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tags[a]}" for a in t.algos for s in cfg.seeds}
         return Trials(t.train, names)
 
     def layout(self, cfg: ExperimentConfig, folder: Path) -> imported.Layout:

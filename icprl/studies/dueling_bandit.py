@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import ExperimentConfig, ModelConfig, config_hash, from_dict, to_dict
+from icprl.config import ExperimentConfig, ModelConfig, config_hash, from_dict, one_fit, to_dict
 from icprl.datasets import bandit as bdata
 from icprl.datasets import imported
 from icprl.deploy.bandit import behavior_regret, dts_regret, policy_regret
@@ -92,8 +92,9 @@ class DuelingBandit(StudyBase):
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
         bc = cfg.bandit
         teacher = parse(cfg.data.teacher)  # the pretraining labels (fits do not depend on eval.teacher)
-        tag = config_hash(bc, list(cfg.seeds), *(() if teacher.is_default else (teacher.name,)))
-        return Trials(bc.train, {(a, s): f"{self.env}-{a}-s{s}-{tag}" for a in bc.algos for s in cfg.seeds})
+        noisy = () if teacher.is_default else (teacher.name,)
+        tags = {a: config_hash(one_fit(cfg, self.algo_field, a).bandit, *noisy) for a in bc.algos}
+        return Trials(bc.train, {(a, s): f"{self.env}-{a}-s{s}-{tags[a]}" for a in bc.algos for s in cfg.seeds})
 
     problem = staticmethod(problem)
 

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict
+from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
 from icprl.deploy.metaworld import deploy_offline
 from icprl.models.gaussian import GaussianPolicy
@@ -99,8 +99,8 @@ class MetaWorldIPRL(StudyBase):
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
         m = cfg.metaworld
-        tag = config_hash(m, list(cfg.seeds), plan.fit_key)
-        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in m.algos for s in cfg.seeds}
+        tags = {a: config_hash(one_fit(cfg, self.algo_field, a).metaworld, plan.fit_key) for a in m.algos}
+        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tags[a]}" for a in m.algos for s in cfg.seeds}
         return Trials(m.train, names)
 
     problem = staticmethod(problem)

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict
+from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets import mw_tprl as mtdata
 from icprl.datasets.pairs import PairBatch
@@ -107,8 +107,10 @@ class MetaWorldTPRL(TPRLStudyBase):
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
         m, t = cfg.metaworld, cfg.metaworld_tprl
-        tag = config_hash(t, m.policy_obs, list(cfg.seeds), plan.fit_key)
-        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tag}" for a in t.algos for s in cfg.seeds}
+        tags = {
+            a: config_hash(one_fit(cfg, self.algo_field, a).metaworld_tprl, m.policy_obs, plan.fit_key) for a in t.algos
+        }
+        names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tags[a]}" for a in t.algos for s in cfg.seeds}
         return Trials(t.train, names)
 
     def domain_of(self, cfg: ExperimentConfig, dataset: Path) -> icrg.Domain:
