@@ -123,3 +123,48 @@ def test_the_online_settings_are_checked_by_field_and_leave_the_fits_names_alone
     icpo_only = dataclasses.replace(cfg, algos=("icpo",), seeds=(0, 1))  # what else the sweep runs: same key
     same = deployment_key("darkroom_iprl", "ds", to_dict(icpo_only))
     assert same == deployment_key("darkroom_iprl", "ds", to_dict(cfg))
+
+
+def test_an_ablation_of_fewer_algorithms_or_seeds_shares_the_default_fits(tmp_path):
+    import json
+
+    from icprl import studies
+    from icprl.app import cli
+    from icprl.config import override, preset
+
+    study, cfg = studies.get("darkroom_iprl"), override(preset("smoke"), {"seeds": [0, 1]})
+    names = study.trials(cfg, None).names
+    fewer = study.trials(override(cfg, {"algos": ["icpo"], "seeds": [1]}), None).names
+    assert fewer == {("icpo", 1): names[("icpo", 1)]}
+    lam = study.trials(override(cfg, {"algos": ["icpo"], "train.lam": 0.5}), None).names
+    assert lam[("icpo", 0)] != names[("icpo", 0)]  # what the fit learns from still names it
+    # the plan counts them once, and the cost model charges the ablation its deployments only
+    space = tmp_path / "space.json"
+    grid = {"q": {"algo": ["icpo"], "online.query": ["sample2", "top2"]}}
+    axes = {"algo": ["dpt", "dp2t", "icpo"], "seed": "preset"}
+    space.write_text(json.dumps({"study": "darkroom_iprl_online", "axes": axes, "ablations": grid}))
+    both = "darkroom_iprl,darkroom_iprl_online"
+    plan = cli.build(["--preset", "smoke", "--seeds", "2", "--studies", both, "--space", str(space), "--ablation", "q"])
+    assert [v.cfg.algos for v in plan.variants] == [("dpt", "dp2t", "icpo"), ("icpo",), ("icpo",)]
+    assert plan.n_trials == 6 and [len(c.trials) for c in cli.costs(plan)] == [6, 0, 0]
+
+
+def test_eval_split_validation_is_a_deployment_setting_the_studies_check():
+    import dataclasses
+
+    from icprl import studies
+    from icprl.app import cli
+    from icprl.config import override, preset, to_dict
+    from icprl.runtime.trials import deployment_key
+
+    plan = cli.build(["--preset", "smoke", "--studies", "darkroom_iprl_online", "--eval-split", "validation"])
+    cfg = plan.variants[0].cfg
+    assert cfg.eval.split == "val" and cli.check(cfg, "darkroom_iprl_online") is None
+    test = preset("smoke")
+    study = studies.get("darkroom_iprl_online")
+    assert study.trials(cfg, None).names == study.trials(test, None).names  # the same fits
+    assert deployment_key(study.name, "ds", to_dict(cfg)) != deployment_key(study.name, "ds", to_dict(test))
+    err = cli.check(dataclasses.replace(test, eval=dataclasses.replace(test.eval, split="val")), "dueling_bandit")
+    assert err.startswith("eval.split = 'val': dueling_bandit deploys on 'test' only")
+    with pytest.raises(ValueError, match="eval.split"):
+        override(test, {"eval.split": 3})

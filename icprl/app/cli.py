@@ -127,6 +127,13 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
         help="pretrain and deploy on your own preference data: a folder of Parquet files in the study's schema "
         "(docs/datasets.md; darkroom_iprl, darkroom_tprl, dueling_bandit), with one --studies",
     )
+    ap.add_argument(
+        "--eval-split",
+        default=None,
+        choices=("test", "validation"),
+        help="deploy and report on the held-out tasks (default) or the validation ones, to choose settings "
+        "(eval.split; darkroom_iprl, darkroom_iprl_online)",
+    )
     ap.add_argument("--resume", action="store_true", help="reuse the trials and fits a killed run finished")
     ap.add_argument("--dry-run", action="store_true", help="print the plan and the estimated time, start nothing")
     ap.add_argument(
@@ -169,7 +176,7 @@ def fit_key(v: Variant, algo: str) -> tuple[str, str, str, str]:
     and setting (darkroom_iprl_online's fits are darkroom_iprl's), the algorithm and its config less the
     deployment-only settings, the other algorithms and the seeds."""
     info = studies.get(v.study)
-    return (info.env, info.setting, algo, config_hash(fit_config(one_fit(v.cfg, info.algo_field, algo))))
+    return (info.env, info.setting, algo, config_hash(fit_config(one_fit(v.cfg, info.algo_field, algo), info.sections)))
 
 
 def _algos(v: Variant) -> tuple[str, ...]:
@@ -221,6 +228,8 @@ def build(argv: list[str] | None = None, doc: str | None = None) -> Plan:
         cfg = dataclasses.replace(cfg, seeds=tuple(range(args.seeds)))
     if args.device:  # every study's TrainConfig
         cfg = override(cfg, {f"{s.train_field}.device": args.device for s in studies.REGISTRY.values()})
+    if args.eval_split:
+        cfg = override(cfg, {"eval.split": {"validation": "val"}.get(args.eval_split, args.eval_split)})
     full = None
     if args.check:
         if args.space:
@@ -344,6 +353,12 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
         teachers.pair(cfg.data.teacher, cfg.eval.teacher, info.setting, getattr(info, "teacher_scale", False))
     except teachers.TeacherError as e:
         return f"{e} ({study})"
+    splits = getattr(info, "eval_splits", ("test",))
+    if cfg.eval.split not in splits:
+        return (
+            f"eval.split = {cfg.eval.split!r}: {study} deploys on {' or '.join(map(repr, splits))} only "
+            "(validation for the others: jobs/evaluate.py --split validation)"
+        )
     own = getattr(info, "check_config", None)  # a study's own sections (darkroom_iprl_online's online.*)
     return own(cfg) if own is not None else None
 

@@ -122,6 +122,10 @@ class EvalConfig:
     teacher: str = ""
     """Who labels the deployment contexts of every study (as ``data.teacher``); empty: ``data.teacher``.
     Fits do not depend on it: a sweep varying only this deploys the same fits on other contexts."""
+    split: Literal["test", "val"] = "test"
+    """Which tasks every deployment and table of the sweep uses: ``test``, the held-out tasks, or ``val``,
+    the validation tasks, for choosing settings without touching the held-out ones (``--eval-split
+    validation``; the studies that support it list ``val`` in their ``eval_splits``). Fits do not depend on it."""
 
 
 @dataclass(frozen=True)

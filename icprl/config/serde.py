@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Sequence
 from typing import Any, TypeVar
 
 from icprl.config import schema
@@ -54,13 +55,19 @@ def config_hash(*parts: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def fit_config(cfg: Any) -> dict[str, Any]:
-    """``cfg`` as its fits see it, for :func:`config_hash`: ``eval.teacher`` reset and the ``online``
-    section left out (fits are named by this, so variants that differ only in who labels the deployment
-    contexts, or in how they deploy online, share their fits; names made before the section existed stay)."""
-    out = to_dict(dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, teacher="")))
-    out.pop("online", None)
-    return out
+NOT_FITTED = ("preset", "eval", "online", "tracking", "storage")
+"""Sections no fit reads: the deployment settings (``eval.*``, ``online.*``), where results go, and the
+preset's name (its fields are hashed as they are)."""
+
+
+def fit_config(cfg: ExperimentConfig, sections: Sequence[str] | None = None) -> dict[str, Any]:
+    """``cfg`` as its fits see it, for :func:`config_hash`: the ``sections`` a study reads (default: all),
+    less :data:`NOT_FITTED`. Fits are named by this, so variants that differ only in how or where they
+    deploy (``eval.teacher``, ``eval.split``, ``online.query``), or in where they store their results, share
+    their fits, and a study's fits do not change with another study's sections."""
+    out = to_dict(cfg)
+    keep = set(out) if sections is None else set(sections)
+    return {k: v for k, v in out.items() if k in keep and k not in NOT_FITTED}
 
 
 def one_fit(cfg: ExperimentConfig, algo_field: str, algo: str) -> ExperimentConfig:

@@ -69,20 +69,24 @@ def deploy_offline(
 
 
 def reference_returns(
-    manifest: dict[str, Any], cfg: ExperimentConfig, episodes_per_task: int = 200, contexts: Any = None
+    manifest: dict[str, Any],
+    cfg: ExperimentConfig,
+    episodes_per_task: int = 200,
+    contexts: Any = None,
+    split: str = "test",
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Per held-out goal: the calibrated behavior mixture's mean return at each quality
-    ``(n_tasks,)`` and the optimal return ``(n_tasks,)``.
+    """Per goal of ``split`` (the held-out ones by default): the calibrated behavior mixture's mean
+    return at each quality ``(n_tasks,)`` and the optimal return ``(n_tasks,)``.
 
     A brought dataset (``--dataset``) has no calibrated mixture to roll out: its behavior line is the
     held-out ``contexts``' own returns (their ``task_id``, ``quality`` and ``context_return``), per quality."""
-    goals = np.asarray(manifest["goals"], dtype=np.int64)[manifest["splits"]["test"]]
+    goals = np.asarray(manifest["goals"], dtype=np.int64)[manifest["splits"][split]]
     optimum = np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env))
     if imported.is_imported(manifest):
         if contexts is None:
             raise ValueError("a brought dataset's behavior line is its held-out contexts' returns: pass contexts")
         m = contexts
-        return imported.context_behavior(m.task_id, m.quality, m.context_return, manifest["splits"]["test"]), optimum
+        return imported.context_behavior(m.task_id, m.quality, m.context_return, manifest["splits"][split]), optimum
     behavior: dict[str, np.ndarray] = {}
     for q in QUALITIES:
         p = manifest["calibration"][q]["p"]

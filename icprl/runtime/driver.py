@@ -212,7 +212,7 @@ def redeploy_shared(
         for job, (lead, lead_job) in mine.items():
             ckpt = outcomes[lead].checkpoints[lead_job]
             refs[(i, job)] = evaluation.evaluate(
-                runs[i].study.evaluate, runs[i].cfg, ckpt, prepared[i].data.dataset, job[1]
+                runs[i].study.evaluate, runs[i].cfg, ckpt, prepared[i].data.dataset, job[1], runs[i].cfg.eval.split
             )
     out = [Outcome(dict(o.checkpoints), dict(o.evals), dict(o.timings)) for o in outcomes]
     for (i, job), ref in refs.items():

@@ -166,6 +166,8 @@ class StudyBase:
     title: str
     env: str
     setting: str
+    eval_splits: tuple[str, ...] = ("test",)
+    """The splits its deployments and report support (``eval.split``; ``val``: validation tasks)."""
     teacher_scale = False
     """Whether the study measures the utility scale ``equal`` / ``skip`` teachers need (:mod:`icprl.tasks.teachers`)."""
 
@@ -214,8 +216,9 @@ class StudyBase:
         """What the shared report builders need of this study and its run (the study run is named
         ``<env>-<setting>-<preset>``), with the study's own figures and run metrics."""
         cfg = ctx.cfg
+        title = self.title + (" (validation tasks)" if cfg.eval.split == "val" else "")
         return builders.Common(
-            self.name, self.title, self.env, self.setting, ctx.variant, cfg.preset,
+            self.name, title, self.env, self.setting, ctx.variant, cfg.preset,
             f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest,
             ctx.checkpoints, ctx.out, figures, metrics or {},
         )  # fmt: skip

@@ -64,6 +64,7 @@ def load_policy(ckpt_dir: str | Path) -> tuple[DiscretePolicy, dict[str, Any]]:
 class DarkRoomIPRL(StudyBase):
     name, title, env, setting = "darkroom_iprl", "DarkRoom I-PRL", "darkroom", "iprl"
     algo_field, train_field = "algos", "train"
+    eval_splits = ("test", "val")
     teacher_scale = True
     sections = ("env", "data", "model", "train", "eval", "algos")
 
@@ -100,11 +101,13 @@ class DarkRoomIPRL(StudyBase):
         return DataPlan(plan.digest, tables, functools.partial(build.run_spec, plan), plan.manifest, plan)
 
     def trials(self, cfg: ExperimentConfig, plan: DataPlan) -> Trials:
-        # fits do not depend on eval.teacher, nor DPT's (reward contexts) on data.teacher, nor on the other
+        # fits do not depend on the eval section, nor DPT's (reward contexts) on data.teacher, nor on the other
         # algorithms and seeds of the sweep: variants share them
         clean = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, teacher=teachers.DEFAULT))
         tags = {
-            a: config_hash(fit_config(one_fit(clean if CONTEXT_TABLE.get(a) == "dpt" else cfg, self.algo_field, a)))
+            a: config_hash(
+                fit_config(one_fit(clean if CONTEXT_TABLE.get(a) == "dpt" else cfg, self.algo_field, a), self.sections)
+            )
             for a in cfg.algos
         }
         names = {(a, s): f"{self.env}-{self.setting}-{a}-s{s}-{tags[a]}" for a in cfg.algos for s in cfg.seeds}
@@ -158,7 +161,8 @@ class DarkRoomIPRL(StudyBase):
     def evaluate(
         self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
     ) -> Evaluation:
-        """Deploy one checkpoint on every held-out context of its table; true returns per context."""
+        """Deploy one checkpoint on every context of its table on ``split`` (the held-out tasks, or the
+        validation ones); true returns per context."""
         policy, ckpt = load_policy(ckpt_dir)
         batch, meta = loader.load(dataset, CONTEXT_TABLE[ckpt["algo"]], split)
         goals = np.asarray(io.read_manifest(dataset)["goals"], dtype=np.int64)[meta.task_id]
@@ -174,9 +178,10 @@ class DarkRoomIPRL(StudyBase):
 
     def report(self, ctx: Context) -> StudyReport:
         cfg = ctx.cfg
-        # a brought dataset's behavior line is its held-out contexts' own returns
-        contexts = loader.load(ctx.dataset, "iprl", "test")[1] if imported.is_imported(ctx.manifest) else None
-        behavior, optimum = reference_returns(dict(ctx.manifest), cfg, contexts=contexts)
+        # a brought dataset's behavior line is its deployment contexts' own returns
+        split = cfg.eval.split
+        contexts = loader.load(ctx.dataset, "iprl", split)[1] if imported.is_imported(ctx.manifest) else None
+        behavior, optimum = reference_returns(dict(ctx.manifest), cfg, contexts=contexts, split=split)
         c = self.common(ctx)
         behavior_s = {q: summarize(v) for q, v in behavior.items()}
         return builders.darkroom(c, ctx.evals, cfg.algos, cfg.seeds, behavior_s, summarize(optimum))

@@ -92,7 +92,7 @@ class DarkRoomIPRLOnline(DarkRoomIPRL):
 
     def report(self, ctx: Context) -> StudyReport:
         cfg = ctx.cfg
-        goals = np.asarray(ctx.manifest["goals"], dtype=np.int64)[ctx.manifest["splits"]["test"]]
+        goals = np.asarray(ctx.manifest["goals"], dtype=np.int64)[ctx.manifest["splits"][cfg.eval.split]]
         optimum = summarize(np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env)))
         return builders.darkroom_online(self.common(ctx), ctx.evals, cfg.algos, cfg.seeds, optimum, cfg.online)
 

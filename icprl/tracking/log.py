@@ -25,10 +25,11 @@ from icprl.tracking.mlflow_store import Tracker
 
 def teacher_tags(cfg: Any) -> dict[str, str]:
     """``teacher`` (who labelled the pretraining pairs) and ``eval_teacher`` (the deployment contexts), as
-    canonical teacher specs (:mod:`icprl.tasks.teachers`)."""
+    canonical teacher specs (:mod:`icprl.tasks.teachers`), and ``eval_split`` (``test``: the held-out
+    tasks; ``val``: the validation ones)."""
     pre = teachers.parse(cfg.data.teacher, "data.teacher")
     dep = teachers.parse(cfg.eval.teacher, "eval.teacher") if cfg.eval.teacher else pre
-    return {"teacher": pre.name, "eval_teacher": dep.name}
+    return {"teacher": pre.name, "eval_teacher": dep.name, "eval_split": cfg.eval.split}
 
 
 def log_report(
