@@ -168,3 +168,34 @@ def test_eval_split_validation_is_a_deployment_setting_the_studies_check():
     assert err.startswith("eval.split = 'val': dueling_bandit deploys on 'test' only")
     with pytest.raises(ValueError, match="eval.split"):
         override(test, {"eval.split": 3})
+
+
+def test_bandit_online_builds_its_own_context_of_the_pairs_it_chose():
+    from icprl.deploy.bandit import dts_online_regret, online_regret
+    from icprl.models.bandit import BanditPolicy
+    from icprl.models.transformer import full_visible
+    from icprl.tasks import dueling_bandit as db
+
+    torch.manual_seed(0)
+    policy = BanditPolicy(4, 6, ModelConfig(n_layer=1, n_head=1, n_embd=8)).eval()
+    rng = np.random.default_rng(0)
+    thetas, phi = rng.normal(size=(3, 2)), rng.normal(size=(4, 2))
+    r = db.arm_rewards(thetas, phi)
+    best = teachers.parse("stochastic(inf)")
+    res = online_regret(policy, thetas, phi, "top2", best, seed=1)
+    assert res.regret.shape == res.first.shape == (3, 6)
+    rows = np.arange(3)[:, None]
+    np.testing.assert_array_equal(res.label, teachers.clean_labels(r[rows, res.first], r[rows, res.second]))
+    np.testing.assert_allclose(res.regret, db.weak_regret(r, res.first, res.second))
+    f, s, y = (torch.as_tensor(x) for x in (res.first, res.second, res.label))
+    for h in range(6):  # each pair is the top two of T(a | the pairs chosen before it)
+        with torch.no_grad():
+            logits = policy(policy.context_tokens(f[:, :h], s[:, :h], y[:, :h]), full_visible(1, h))[:, 0]
+        top = torch.topk(logits, 2, -1).indices.numpy()
+        np.testing.assert_array_equal(np.stack([res.first[:, h], res.second[:, h]], 1), top)
+    for strategy in STRATEGIES:
+        again = online_regret(policy, thetas, phi, strategy, teachers.PAPER, seed=2)
+        assert (again.first != again.second).all()
+        np.testing.assert_array_equal(again.first, online_regret(policy, thetas, phi, strategy, seed=2).first)
+    dts = dts_online_regret(thetas, phi, 0.51, 0, best, horizon=6)
+    assert dts.shape == (3, 6) and (dts >= 0).all()

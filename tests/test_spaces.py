@@ -34,6 +34,7 @@ def test_every_shipped_space_expands_against_the_config():
         "darkroom_iprl_online",
         "darkroom_tprl",
         "dueling_bandit",
+        "dueling_bandit_online",
         "metaworld_iprl",
         "metaworld_tprl",
     }

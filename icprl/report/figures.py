@@ -56,14 +56,17 @@ def figures(
         ]
         if panels:
             made.append(plots.quality_grid(out / name, f"{title} ({preset})", QUALITIES, panels))
-    if curves:
-        first_curves = curves[0]
+    if curves:  # a panel per context kind of every bandit study (offline kinds, online), its first variant's
+        merged: dict[tuple[str, str], Any] = {}
+        for c in curves:
+            for key, curve in c.items():
+                merged.setdefault(key, curve)
         made.append(
             plots.regret_curves(
                 out / "fig7_bandits.png",
                 f"Dueling bandits: weak regret ({preset})",
-                tuple(dict.fromkeys(kind for _, kind in first_curves)),
-                dict(first_curves),
+                tuple(dict.fromkeys(kind for _, kind in merged)),
+                merged,
             )
         )
     ablation = []

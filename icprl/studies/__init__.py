@@ -10,6 +10,7 @@ from icprl.studies import (
     darkroom_iprl_online,
     darkroom_tprl,
     dueling_bandit,
+    dueling_bandit_online,
     metaworld_iprl,
     metaworld_tprl,
 )  # fmt: skip
@@ -17,7 +18,15 @@ from icprl.studies.base import Study
 
 REGISTRY: dict[str, Study] = {
     m.STUDY.name: m.STUDY
-    for m in (darkroom_iprl, darkroom_tprl, dueling_bandit, metaworld_iprl, metaworld_tprl, darkroom_iprl_online)
+    for m in (
+        darkroom_iprl,
+        darkroom_tprl,
+        dueling_bandit,
+        metaworld_iprl,
+        metaworld_tprl,
+        darkroom_iprl_online,
+        dueling_bandit_online,
+    )
 }
 NAMES = tuple(REGISTRY)
 

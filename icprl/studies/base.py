@@ -210,15 +210,18 @@ class StudyBase:
 
         return DataPlan(b.digest, shards, imported.shard_table, manifest, b)
 
+    def shown_title(self, cfg: ExperimentConfig) -> str:
+        """The title its tables and figures carry: which tasks they are on, where not the held-out ones."""
+        return self.title + (" (validation tasks)" if cfg.eval.split == "val" else "")
+
     def common(
         self, ctx: Context, figures: tuple[Path, ...] = (), metrics: Mapping[str, float] | None = None
     ) -> builders.Common:
         """What the shared report builders need of this study and its run (the study run is named
         ``<env>-<setting>-<preset>``), with the study's own figures and run metrics."""
         cfg = ctx.cfg
-        title = self.title + (" (validation tasks)" if cfg.eval.split == "val" else "")
         return builders.Common(
-            self.name, title, self.env, self.setting, ctx.variant, cfg.preset,
+            self.name, self.shown_title(cfg), self.env, self.setting, ctx.variant, cfg.preset,
             f"{self.env}-{self.setting}-{cfg.preset}", ctx.manifest["hash"], ctx.manifest,
             ctx.checkpoints, ctx.out, figures, metrics or {},
         )  # fmt: skip

@@ -49,6 +49,14 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
     return Problem(STUDY.name, core, spec, train_data, val_data, loss, bc.train)
 
 
+def load_policy(ckpt_dir: str) -> BanditPolicy:
+    """A dueling-bandit fit's policy, in eval mode."""
+    ckpt = checkpoint.read(ckpt_dir, "dueling_bandit")
+    policy = BanditPolicy(**ckpt["spec"], cfg=from_dict(ModelConfig, ckpt["config"]["bandit"]["model"]))
+    policy.load_state_dict(ckpt["state_dict"])
+    return policy.eval()
+
+
 def evaluate_dts(dataset: str, alpha: float, seed: int) -> dict[str, np.ndarray]:
     """DTS's weak-regret curves ``(B, H)`` on each held-out context kind."""
     out = {}
@@ -146,10 +154,7 @@ class DuelingBandit(StudyBase):
     ) -> Evaluation:
         """Weak-regret curves ``(B, H)`` of one pretrained policy on each held-out context kind, stacked
         (``group`` is the kind, ``task_id`` the problem)."""
-        ckpt = checkpoint.read(ckpt_dir, self.name)
-        policy = BanditPolicy(**ckpt["spec"], cfg=from_dict(ModelConfig, ckpt["config"]["bandit"]["model"]))
-        policy.load_state_dict(ckpt["state_dict"])
-        policy.eval()
+        policy = load_policy(ckpt_dir)
         t0 = time.perf_counter()
         curves, problems, kinds = [], [], []
         for kind in bdata.kinds_of(dataset) if split == "test" else (None,):  # pretraining splits: every row
@@ -165,9 +170,21 @@ class DuelingBandit(StudyBase):
     def baselines(self, cfg: ExperimentConfig, dataset: str) -> tuple[Baseline, ...]:
         return tuple(Baseline(("dts", s), evaluate_dts, (dataset, cfg.bandit.dts_alpha, s)) for s in cfg.seeds)
 
+    def kinds(self, ctx: Context) -> tuple[str, ...]:
+        """The table's and figure's columns: the held-out context kinds."""
+        return bdata.kinds_of(ctx.dataset)
+
+    def behavior(self, ctx: Context) -> dict[str, np.ndarray]:
+        """Per kind, the weak regret ``(B, H)`` of the comparisons that made the held-out contexts."""
+        out = {}
+        for kind in self.kinds(ctx):
+            b, thetas, phi = bdata.load(ctx.dataset, "test", kind)
+            out[kind] = behavior_regret(b, thetas, phi)
+        return out
+
     def report(self, ctx: Context) -> StudyReport:
         cfg = ctx.cfg
-        kinds = bdata.kinds_of(ctx.dataset)
+        kinds = self.kinds(ctx)
         per_seed: dict[tuple[str, int], dict[str, np.ndarray]] = {
             job: {kind: ev.values[ev.group == kind] for kind in kinds} for job, ev in ctx.evals.items()
         }
@@ -176,9 +193,8 @@ class DuelingBandit(StudyBase):
         for (algo, _), res in per_seed.items():
             for kind, reg in res.items():
                 per_unit.setdefault((algo, kind), []).append(reg)
-        for kind in kinds:
-            b, thetas, phi = bdata.load(ctx.dataset, "test", kind)
-            per_unit[("behavior", kind)] = [behavior_regret(b, thetas, phi)]
+        for kind, reg in self.behavior(ctx).items():
+            per_unit[("behavior", kind)] = [reg]
         curves = regret_curves(per_unit)
         rows = regret_rows(self.name, ctx.variant, self.env, self.setting, curves)
         runs = []
@@ -218,7 +234,7 @@ class DuelingBandit(StudyBase):
         return StudyReport(
             self.name, self.env, self.setting, f"{self.env}-{cfg.preset}", storage.name(ctx.dataset), tuple(rows),
             ctx.checkpoints, tuple(runs),
-            {"results.md": tables.paper_tables(rows, {self.name: self.title}) + "\n",
+            {"results.md": tables.paper_tables(rows, {self.name: self.shown_title(ctx.cfg)}) + "\n",
              "results.csv": tables.csv_text(rows), "weak_regret.csv": "\n".join(long) + "\n"},
             (self.figure(ctx, curves),), {"dataset": (manifest,)},
             curves={(c.algo, c.kind): (c.mean, c.ci_low, c.ci_high) for c in curves},
@@ -227,8 +243,8 @@ class DuelingBandit(StudyBase):
     def figure(self, ctx: Context, curves: list[Any]) -> Path:
         return plots.regret_curves(
             ctx.out / "weak_regret.png",
-            f"Dueling bandits ({ctx.cfg.preset})",
-            bdata.kinds_of(ctx.dataset),
+            f"{self.shown_title(ctx.cfg)} ({ctx.cfg.preset})",
+            self.kinds(ctx),
             {(c.algo, c.kind): (c.mean, c.ci_low, c.ci_high) for c in curves},
         )
 
