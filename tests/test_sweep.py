@@ -92,6 +92,12 @@ def test_table_rows_csv_round_trip_and_figures(tmp_path):
     # Figure 9 because DarkRoom I-PRL ran two variants; the SAC-from-scratch row (quality "-") is no bar
     assert made == {"fig2_iprl.png", "fig3_tprl.png", "fig7_bandits.png", "fig9_ablation.png"}
     assert all((tmp_path / "figures" / m).stat().st_size > 10_000 for m in made)
+    # online variants: return against the queries each asked (a budget grid spreads them along x)
+    k = np.arange(1, 6)
+    asked = [("darkroom_iprl_online", {(f"online.queries_per_episode={q}", "icpo"): (q * k, 10 * k, 9 * k, 11 * k)})
+             for q in (5, 100)]  # fmt: skip
+    again = figures.figures(rows, titles, curves, tmp_path / "again", "smoke", asked)
+    assert (tmp_path / "again" / "fig_online_queries.png") in again
 
 
 def test_resumed_sweep_closes_the_killed_run(tmp_path):

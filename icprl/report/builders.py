@@ -171,10 +171,13 @@ def darkroom_online(
         c.out / "online_returns.png", f"DarkRoom I-PRL online ({c.preset}, query {online.query})", curves,
         optimum.mean,
     )  # fmt: skip
+    asked = {a: np.asarray(evals[(a, seeds[0])].points.get("queries", np.zeros((1, k_all))))[0] for a in algos}
+    query_curves = {(c.variant, a): (asked[a], *curves[(a, "eval")]) for a in algos if asked[a].any()}
     metrics = {f"return_ep{k_all}_mean.{r.algo}.{r.quality}": r.mean for r in rows if r.metric == f"return@ep{k_all}"}
     return StudyReport(
         c.study, c.env, c.setting, c.run_name, c.dataset_hash, tuple(rows), c.checkpoints, tuple(runs),
         _results_tables(c, rows), (figure, *c.figures), _manifest(c), {**metrics, **c.metrics},
+        query_curves=query_curves,
     )  # fmt: skip
 
 

@@ -1,5 +1,6 @@
 """The sweep's paper-style figures from its long-format rows: Figure 2 (I-PRL returns by quality),
-Figure 3 (T-PRL), Figure 7 (bandit regret) and Figure 9 (a study's grid variants)."""
+Figure 3 (T-PRL), Figure 7 (bandit regret), Figure 9 (a study's grid variants), the teacher-noise
+figures and the online return-against-queries figure."""
 
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ def figures(
     curves: Sequence[Mapping[tuple[str, str], tuple[Any, Any, Any]]],
     out: Path,
     preset: str,
+    query_curves: Sequence[tuple[str, Mapping[tuple[str, str], Any]]] = (),
 ) -> list[Path]:
     """Figure 2 (I-PRL returns by quality, a row per environment), Figure 3 (T-PRL), Figure 7 (bandit
     regret) and Figure 9 (a row per study whose grid has several variants: ICPO by variant); each
@@ -80,6 +82,12 @@ def figures(
     if ablation:
         made.append(plots.quality_grid(out / "fig9_ablation.png", f"Ablations ({preset})", QUALITIES, ablation))
     made += noise_figures(rows, titles, out, preset)
+    if query_curves:  # online studies: every variant's (strategy, budget) return against its queries
+        panels: dict[str, dict[tuple[str, str], Any]] = {}
+        for study, lines in query_curves:
+            panels.setdefault(titles.get(study, study), {}).update(lines)
+        title = f"Online: return against queries ({preset})"
+        made.append(plots.query_curves(out / "fig_online_queries.png", title, panels))
     return made
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -239,4 +239,24 @@ def noise_curves(path: Path, title: str, panels: Sequence[NoisePanel]) -> Path:
         ax.set_title(p.title)
         ax.set_ylabel(p.ylabel)
     axes[0][-1].legend(fontsize=7)
+    return _save(fig, title, path)
+
+
+def query_curves(
+    path: Path, title: str, panels: Mapping[str, Mapping[tuple[str, str], tuple[Any, Any, Any, Any]]]
+) -> Path:
+    """Online deployment: the evaluation episodes' return against the queries asked so far, a panel per
+    study, a line per (variant, method) with its 95% bootstrap band (``(queries, mean, low, high)``
+    per episode)."""
+    fig, axes = _subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), squeeze=False)
+    for ax, (name, lines) in zip(axes[0], panels.items(), strict=True):
+        for (variant, algo), (asked, mean, low, high) in lines.items():
+            x = np.asarray(asked)
+            label = f"{LABELS.get(algo, algo.upper())}, {variant}"
+            (line,) = ax.plot(x, np.asarray(mean), "-o", ms=3, lw=1.4, label=label)
+            ax.fill_between(x, np.asarray(low), np.asarray(high), color=line.get_color(), alpha=0.12)
+        ax.set_title(name)
+        ax.set_xlabel("queries asked (per run, cumulative)")
+        ax.set_ylabel("return of the evaluation episode")
+        ax.legend(fontsize=7)
     return _save(fig, title, path)

@@ -134,3 +134,8 @@ class StudyReport:
     """The study run's own metrics."""
     curves: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """(algo, context) -> per-step mean and 95% CI (the bandit regret figure)."""
+    query_curves: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = field(
+        default_factory=dict
+    )
+    """Online studies: (variant, algo) -> queries asked by the end of each episode and the evaluation
+    episodes' return there, mean and 95% CI (the sweep's return-against-queries figure)."""

@@ -87,7 +87,8 @@ class DarkRoomIPRLOnline(DarkRoomIPRL):
         asked = float(res.queries[-1]) if policy.spec.context_kind == "iprl" else 0.0
         return Evaluation(
             res.evaluation, ids, np.full(len(ids), GROUP), time.perf_counter() - t0, res.evaluation.size * 2,
-            metrics={"queries_per_run": asked}, points={"steered": res.steered},
+            metrics={"queries_per_run": asked},
+            points={"steered": res.steered, "queries": np.broadcast_to(res.queries * (asked > 0), res.steered.shape)},
         )  # fmt: skip
 
     def report(self, ctx: Context) -> StudyReport:

@@ -205,7 +205,10 @@ def close_sweep(
     try:
         if rows:
             curves = [r.curves for r in reports if r.curves]
-            files = tables.write_tables(rows, out) + figures.figures(rows, titles, curves, out / "figures", preset)
+            asked = [(r.study, r.query_curves) for r in reports if r.query_curves]
+            files = tables.write_tables(rows, out) + figures.figures(
+                rows, titles, curves, out / "figures", preset, asked
+            )
             for f in files:
                 tr.artifact(run_id, f, "figures" if f.parent.name == "figures" else None)
         for f in extra_files:
