@@ -154,8 +154,10 @@ def rows(
         for g in sorted(groups, key=lambda q: (QUALITIES.index(q) if q in QUALITIES else len(QUALITIES), q)):
             keep = [e.group.astype(str) == g for e in mine]
             parts = [e.values[k] for e, k in zip(mine, keep, strict=True)]
-            if study == "dueling_bandit":
+            if s.env == "dueling_bandit":  # offline or online: the weak regret at the horizon
                 last, metric = [p[:, -1] for p in parts], f"weak_regret@h{parts[0].shape[-1]}"
+            elif g == "online":  # DarkRoom online: the last evaluation episode's return
+                last, metric = [p[:, -1] for p in parts], f"return@ep{parts[0].shape[-1]}"
             else:
                 last, metric = parts, "return"
             tasks = [per_task(v, e.task_id[k]) for v, e, k in zip(last, mine, keep, strict=True)]
