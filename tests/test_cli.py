@@ -117,7 +117,7 @@ def test_set_parses_to_the_field_type_and_reaches_every_variant(in_tmp):
 def test_dry_run_prints_the_plan_and_starts_nothing(job, in_tmp, capsys):
     assert job.main(["--preset", "smoke", "--dry-run", "--set", "train.max_steps=40"]) == 0
     out = capsys.readouterr().out
-    assert "Plan: preset smoke, 7 study run(s), 12 trials" in out  # the online studies deploy the offline ones' fits
+    assert "Plan: preset smoke, 8 study run(s), 12 trials" in out  # the online studies deploy the offline ones' fits
     assert f"storage: {in_tmp / 'icprl_store'}" in out and f"sqlite:///{in_tmp / 'mlflow.db'}" in out
     assert "settings: train.max_steps=40" in out and "estimated time: about" in out
     assert not ray.is_initialized() and not list(in_tmp.iterdir())

@@ -199,3 +199,39 @@ def test_bandit_online_builds_its_own_context_of_the_pairs_it_chose():
         np.testing.assert_array_equal(again.first, online_regret(policy, thetas, phi, strategy, seed=2).first)
     dts = dts_online_regret(thetas, phi, 0.51, 0, best, horizon=6)
     assert dts.shape == (3, 6) and (dts >= 0).all()
+
+
+def _tprl_models(algo: str, size: int = 3, horizon: int = 10) -> dict:
+    from icprl.models.tprl import DeployablePair, GridCodec, PairPolicy, RewardEstimator
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(n_layer=1, n_head=1, n_embd=8)
+    if algo == "dp2t":
+        return {"policy": DeployablePair(PairPolicy(GridCodec(size, 5), horizon, cfg)).eval()}
+    dit = DiscretePolicy(PolicySpec("dpt", size, 5, horizon), cfg)
+    return {"reward": RewardEstimator(GridCodec(size, 5), horizon, cfg).eval(), "policy": dit.eval()}
+
+
+@pytest.mark.parametrize("algo", ["dp2t", "icrg"])
+def test_tprl_online_labels_its_own_two_episodes_and_conditions_on_them(algo):
+    from icprl.deploy.online_tprl import deploy_online_tprl
+
+    goals = np.array([[2, 2], [0, 1], [1, 0], [2, 0]])
+    best = teachers.parse("stochastic(inf)")
+    res = deploy_online_tprl(algo, _tprl_models(algo), goals, 4, 10, 3, "random", best, seed=3)
+    assert res.steered.shape == res.evaluation.shape == (4, 4) and list(res.queries) == [0, 1, 1, 2]
+    ctx = res.context  # made of episodes 3 and 4: the pair (DP²T), the preferred one with R_psi's rewards (ICRG)
+
+    def returns(next_obs: torch.Tensor) -> np.ndarray:
+        return (next_obs.numpy() == goals[:, None, :]).all(-1).sum(1)
+
+    if algo == "dp2t":
+        np.testing.assert_array_equal(returns(ctx.next_obs_1), res.steered[:, 2])
+        np.testing.assert_array_equal(returns(ctx.next_obs_2), res.steered[:, 3])
+        differ = res.steered[:, 2] != res.steered[:, 3]
+        np.testing.assert_array_equal(ctx.label.numpy()[differ], (res.steered[:, 2] > res.steered[:, 3])[differ])
+    else:
+        np.testing.assert_array_equal(returns(ctx.next_obs), res.steered[:, 2:].max(1))
+        assert ctx.reward.shape == (4, 10) and torch.isfinite(ctx.reward).all()
+    again = deploy_online_tprl(algo, _tprl_models(algo), goals, 4, 10, 3, "random", best, seed=3)
+    np.testing.assert_array_equal(again.evaluation, res.evaluation)

@@ -45,7 +45,7 @@ def test_full_sweep_smoke(tmp_path):
     # a console a person can read: each trial's start and end, the tables, the MLflow command
     lines = out.splitlines()
     beats = [ln for ln in lines if re.search(r"\] trials \d+/12 done, running: ", ln)]  # one per 2 min: machine-paced
-    assert len(lines) - len(beats) < 150 and len(beats) <= 6, f"{len(lines)} lines:\n{out}"
+    assert len(lines) - len(beats) < 170 and len(beats) <= 6, f"{len(lines)} lines:\n{out}"
     assert sum("trial started: " in ln for ln in lines) == 12 and sum("trial finished: " in ln for ln in lines) == 12
     assert "estimated time: about" in out and "PlacementGroupCleaner" not in out and "TrainController" not in out
     assert f"See the runs: mlflow ui --backend-store-uri {uri}" in out
@@ -56,6 +56,7 @@ def test_full_sweep_smoke(tmp_path):
     assert "| method | kind | ep1 | ep2 |  (return, n = 20)" in out and "| icpo | eval | " in out  # online, K = 2
     assert "darkroom_iprl_online: deployed 3 fit(s) of variant default" in out  # darkroom_iprl's, not retrained
     assert "dueling_bandit_online: deployed 2 fit(s) of variant default" in out and "| icpo | online | " in out
+    assert "darkroom_tprl_online: deployed 2 fit(s) of variant default" in out and "| icrg | eval | " in out
     (log,) = re.findall(r"Ray's own output: (\S+)", out)
     ray_log = Path(log).read_text()  # the rest went to the log file under the store
     assert Path(log).is_relative_to(store) and "Reporting training result" in ray_log
@@ -110,6 +111,7 @@ def test_full_sweep_smoke(tmp_path):
         ("metaworld_tprl", "pref_accuracy"),
         ("darkroom_iprl_online", "return@ep2"),
         ("dueling_bandit_online", "weak_regret@h200"),
+        ("darkroom_tprl_online", "return@ep2"),
     }
     icpo_high = next(r for r in rows if (r.study, r.algo, r.quality) == ("darkroom_iprl", "icpo", "high"))
     assert icpo_high.n == 20 and icpo_high.optimum > icpo_high.behavior > 0

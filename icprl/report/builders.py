@@ -136,13 +136,15 @@ def darkroom_online(
     algos: Sequence[str],
     seeds: Sequence[int],
     optimum: Summary,
-    online: Any,
+    episodes: int,
+    query: str,
 ) -> StudyReport:
-    """DarkRoom online (:mod:`icprl.studies.darkroom_iprl_online`): per method the return of the
-    evaluation episode after each steered one (``eval``) and of the steered one (``steered``), over
-    held-out goals x seeds at a few episodes (rows) and at every episode (the figure's bands)."""
+    """DarkRoom online (:mod:`icprl.studies.darkroom_iprl_online`, ``darkroom_tprl_online``): per method
+    the return of the evaluation episode after each steered one (``eval``) and of the steered one
+    (``steered``), over held-out goals x seeds at a few episodes (rows) and at every episode (the figure's
+    bands). ``query`` names what the agent asks (its MLflow tag)."""
     rows, runs, curves = [], [], {}
-    k_all = online.episodes
+    k_all = episodes
     for algo in algos:
         for kind in ("eval", "steered"):
             per_seed = []
@@ -163,12 +165,12 @@ def darkroom_online(
                 **_ci(f"return_ep{k_all}", last), "optimal_return_mean": optimum.mean, **e.metrics,
                 "deploy_episodes_per_s": e.episodes / e.seconds,
             }  # fmt: skip
-            tags = {"kind": "eval", "algo": algo, "quality": "online", "seed": str(seed), "query": online.query}
+            tags = {"kind": "eval", "algo": algo, "quality": "online", "seed": str(seed), "query": query}
             runs.append(
                 RunRecord(f"eval-{algo}-online-s{seed}", tags, metrics, _params(algo, seed), train_job=(algo, seed))
             )
     figure = plots.online_curves(
-        c.out / "online_returns.png", f"DarkRoom I-PRL online ({c.preset}, query {online.query})", curves,
+        c.out / "online_returns.png", f"{c.title} ({c.preset}, query {query})", curves,
         optimum.mean,
     )  # fmt: skip
     asked = {a: np.asarray(evals[(a, seeds[0])].points.get("queries", np.zeros((1, k_all))))[0] for a in algos}

@@ -9,6 +9,7 @@ from icprl.studies import (
     darkroom_iprl,
     darkroom_iprl_online,
     darkroom_tprl,
+    darkroom_tprl_online,
     dueling_bandit,
     dueling_bandit_online,
     metaworld_iprl,
@@ -25,6 +26,7 @@ REGISTRY: dict[str, Study] = {
         metaworld_iprl,
         metaworld_tprl,
         darkroom_iprl_online,
+        darkroom_tprl_online,
         dueling_bandit_online,
     )
 }

@@ -95,7 +95,8 @@ class DarkRoomIPRLOnline(DarkRoomIPRL):
         cfg = ctx.cfg
         goals = np.asarray(ctx.manifest["goals"], dtype=np.int64)[ctx.manifest["splits"][cfg.eval.split]]
         optimum = summarize(np.asarray(registry.get(cfg.env.name).optimal_return(goals, cfg.env)))
-        return builders.darkroom_online(self.common(ctx), ctx.evals, cfg.algos, cfg.seeds, optimum, cfg.online)
+        o = cfg.online
+        return builders.darkroom_online(self.common(ctx), ctx.evals, cfg.algos, cfg.seeds, optimum, o.episodes, o.query)
 
 
 STUDY = DarkRoomIPRLOnline()

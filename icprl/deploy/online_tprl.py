@@ -1,0 +1,134 @@
+"""Online T-PRL deployment on DarkRoom (#20): the agent's own episodes, compared in pairs, become its context.
+
+The agent plays episodes on each goal; after every second one the teacher says which of the two was
+better (a :mod:`~icprl.tasks.teachers` labeller on their returns, ``myopic`` on its weighted sums),
+and that labelled pair becomes the context (the T-PRL models condition on one pair, so the newest pair
+replaces the one before). ICRG (Algorithm 2, online): R_psi, conditioned on the pair, labels the
+preferred trajectory's steps with rewards (the gauge the DIT policy was trained with), and the DIT
+policy acts on that reward-labelled trajectory. DP²T conditions on the pair itself. Before the first
+label the context is empty.
+
+The episodes the agent steers sample their actions (two greedy episodes on one context would often
+be one trajectory twice, and their comparison says nothing); after every episode a greedy evaluation
+episode acts on the context as it stands, as in :mod:`icprl.deploy.online`. Batched over goals, each
+context encoded once per episode (the KV cache of the offline deployment).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from icprl.datasets.loader import ContextBatch
+from icprl.datasets.pairs import PairBatch, Traj
+from icprl.deploy.online import OnlineResult
+from icprl.models.reward_labels import label_rewards
+from icprl.models.transformer import full_visible
+from icprl.tasks import darkroom as dr
+from icprl.tasks import teachers
+
+
+class Episode(NamedTuple):
+    """One episode per row: cells ``(N, H, 2)`` float, actions ``(N, H)`` long, next cells, rewards ``(N, H)``."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    next_obs: torch.Tensor
+    rewards: np.ndarray
+
+    @property
+    def traj(self) -> Traj:
+        return Traj(self.obs, self.action, self.next_obs)
+
+
+def pair_of(first: Episode, second: Episode, label: np.ndarray) -> PairBatch:
+    """The labelled pair as the T-PRL models read it (``label`` 1: ``first`` preferred). The third
+    trajectory and the query fields are unused here; the reward fields stay zero (no model reads them)."""
+    n, h = first.action.shape
+    zeros = torch.zeros(n, h)
+    empty = torch.zeros(n, 0, 2)
+    return PairBatch(
+        first.obs, first.action, first.next_obs, second.obs, second.action, second.next_obs,
+        first.obs, first.action, first.next_obs, torch.as_tensor(label, dtype=torch.float32),
+        empty, torch.zeros(n, 0, dtype=torch.long), zeros, zeros, zeros,
+    )  # fmt: skip
+
+
+def empty_context(kind: str, n: int) -> Any:
+    """A context of no steps: DP²T's pair of empty trajectories, or DIT's empty reward-labelled one."""
+    cells, acts = torch.zeros(n, 0, 2), torch.zeros(n, 0, dtype=torch.long)
+    if kind == "dp2t":
+        return pair_of(Episode(cells, acts, cells, np.zeros((n, 0))), Episode(cells, acts, cells, np.zeros((n, 0))),
+                       np.ones(n))  # fmt: skip
+    return ContextBatch(cells, cells, cells, acts, action=acts, reward=torch.zeros(n, 0))
+
+
+@torch.no_grad()
+def rollout(
+    policy: nn.Module, context: Any, goals: np.ndarray, horizon: int, size: int, start: str, greedy: bool,
+    rng: np.random.Generator, gen: torch.Generator,
+) -> Episode:  # fmt: skip
+    """One episode per goal acting on ``context`` (encoded once; an empty one is the query token alone)."""
+    n = len(goals)
+    tokens = policy.context_tokens(context)
+    cache = policy.encode_context(tokens) if tokens.shape[1] else None
+    env = dr.VecDarkRoom(goals, size)
+    env.reset(dr.start_states(n, size, start, rng))
+    obs, acts, rewards = np.zeros((n, horizon, 2), np.float32), np.zeros((n, horizon), np.int64), np.zeros((n, horizon))
+    for h in range(horizon):
+        s = env.states
+        q = torch.as_tensor(s, dtype=torch.float32)[:, None, :]
+        if cache is None:
+            logits = policy(tokens, q, full_visible(1, 0))[:, 0].float()
+        else:
+            logits = policy.logits_cached(cache, q)[:, 0].float()
+        a = logits.argmax(-1) if greedy else torch.multinomial(torch.softmax(logits, -1), 1, generator=gen)[:, 0]
+        obs[:, h], acts[:, h] = s, a.numpy()
+        rewards[:, h] = env.step(a.numpy())
+    nxt = np.concatenate([obs[:, 1:], env.states[:, None].astype(np.float32)], 1)
+    return Episode(torch.from_numpy(obs), torch.from_numpy(acts), torch.from_numpy(nxt), rewards)
+
+
+def next_context(algo: str, models: dict[str, nn.Module], pair: PairBatch, gauge: str) -> Any:
+    """What the policy conditions on after ``pair`` was labelled: the pair (DP²T), or the preferred
+    trajectory with R_psi's rewards given the pair (ICRG)."""
+    if algo == "dp2t":
+        return pair
+    best, _ = pair.ordered_rows(slice(None))
+    (rhat,) = label_rewards(models["reward"], pair, (best,), gauge)  # type: ignore[arg-type]
+    n = len(pair)
+    return ContextBatch(best.obs, best.next_obs, torch.zeros(n, 0, 2), torch.zeros(n, 0, dtype=torch.long),
+                        action=best.action, reward=rhat)  # fmt: skip
+
+
+def deploy_online_tprl(
+    algo: str, models: dict[str, nn.Module], goals: np.ndarray, episodes: int, horizon: int, size: int, start: str,
+    teacher: teachers.Teacher = teachers.PAPER, seed: int = 0, temperature: float = 1.0, gauge: str = "pair",
+) -> OnlineResult:  # fmt: skip
+    """Deploy a T-PRL fit (``dp2t``: ``models["policy"]``; ``icrg``: ``reward`` and ``policy``) online on
+    every goal of ``goals`` ``(N, 2)`` for ``episodes`` episodes (module doc): one query per two episodes."""
+    if episodes < 1:
+        raise ValueError(f"online deployment needs at least 1 episode, got {episodes}")
+    policy = models["policy"].eval()
+    n = len(goals)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    context = empty_context(algo, n)
+    steered, evaluation = np.zeros((n, episodes)), np.zeros((n, episodes))
+    asked, used, pending = np.zeros(episodes, np.int64), 0, None
+    for k in range(episodes):
+        ep = rollout(policy, context, goals, horizon, size, start, False, rng, gen)
+        steered[:, k] = ep.rewards.sum(1)
+        if pending is None:
+            pending = ep
+        else:
+            u1, u2 = teacher.utility(pending.rewards), teacher.utility(ep.rewards)
+            y = teachers.labels(teacher, u1, u2, rng, temperature)
+            context = next_context(algo, models, pair_of(pending, ep, y), gauge)
+            pending, used = None, used + 1
+        asked[k] = used
+        evaluation[:, k] = rollout(policy, context, goals, horizon, size, start, True, rng, gen).rewards.sum(1)
+    return OnlineResult(steered, evaluation, asked, context)
