@@ -33,6 +33,7 @@ def test_every_shipped_space_expands_against_the_config():
         "darkroom_iprl",
         "darkroom_iprl_online",
         "darkroom_tprl",
+        "darkroom_tprl_online",
         "dueling_bandit",
         "dueling_bandit_online",
         "metaworld_iprl",
