@@ -20,7 +20,7 @@ the estimate is meant as an upper-end figure of the right order, not a promise.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from icprl.config import ModelConfig, TrainConfig
 
@@ -120,6 +120,10 @@ class StudyCost:
     trials: tuple[TrialCost, ...]
     report_seconds: float = 5.0
     """Its summaries and MLflow logging, after the trials."""
+
+    def deploying_for(self, seconds: float) -> StudyCost:
+        """The same study whose every fit deploys for ``seconds`` (the online studies' own deployments)."""
+        return replace(self, trials=tuple(replace(t, eval_seconds=seconds) for t in self.trials))
 
 
 def sweep_seconds(costs: list[StudyCost], cpus: int, fit_cpus: float, cached_experts: set[str]) -> dict[str, float]:

@@ -7,7 +7,6 @@ evaluation episode after each steered one and of the steered episodes themselves
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -45,6 +44,12 @@ def check(cfg: ExperimentConfig) -> None:
             raise ValueError(f"online.{name} = {getattr(o, name)}: a number of queries >= 0, or -1 for no limit")
 
 
+def online_goals(manifest: dict, split: str, runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """The goal ids of ``split``, each ``runs`` times (one online run per row), and their goals ``(N, 2)``."""
+    ids = np.repeat(np.asarray(manifest["splits"][split], dtype=np.int64), runs)
+    return ids, np.asarray(manifest["goals"], dtype=np.int64)[ids]
+
+
 class DarkRoomIPRLOnline(DarkRoomIPRL):
     name, title = "darkroom_iprl_online", "DarkRoom I-PRL online"
     sections = (*DarkRoomIPRL.sections, "online")
@@ -63,8 +68,7 @@ class DarkRoomIPRLOnline(DarkRoomIPRL):
         seconds = 3 + cfg.env.n_test_tasks * o.runs_per_goal * o.episodes * 2 / 18
         if o.query == "context_bootstrap":  # 8 more encodings a queried step
             seconds *= 5
-        trials = tuple(dataclasses.replace(t, eval_seconds=seconds) for t in base.trials)
-        return dataclasses.replace(base, trials=trials)
+        return base.deploying_for(seconds)
 
     def evaluate(
         self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
@@ -74,8 +78,7 @@ class DarkRoomIPRLOnline(DarkRoomIPRL):
         check(cfg)
         policy, _ = load_policy(ckpt_dir)
         manifest = io.read_manifest(dataset)
-        ids = np.repeat(np.asarray(manifest["splits"][split], dtype=np.int64), cfg.online.runs_per_goal)
-        goals = np.asarray(manifest["goals"], dtype=np.int64)[ids]
+        ids, goals = online_goals(manifest, split, cfg.online.runs_per_goal)
         _, dep = teachers.pair(cfg.data.teacher, cfg.eval.teacher, self.setting, True)
         scale = (manifest.get("teachers") or {}).get("scale")
         t0 = time.perf_counter()

@@ -7,7 +7,6 @@ greedy evaluation episode after each steered one and of the steered ones."""
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -21,6 +20,7 @@ from icprl.report.records import Evaluation, StudyReport
 from icprl.report.stats import summarize
 from icprl.store import io
 from icprl.studies.base import Context
+from icprl.studies.darkroom_iprl_online import online_goals
 from icprl.studies.darkroom_tprl import DarkRoomTPRL, domain
 from icprl.tasks import registry, teachers
 
@@ -47,8 +47,7 @@ class DarkRoomTPRLOnline(DarkRoomTPRL):
         base = super().cost(cfg)
         o = cfg.online  # a steered and a greedy episode per episode, each context encoded once
         seconds = 3 + cfg.env.n_test_tasks * o.runs_per_goal * o.episodes * 2 * cfg.env.horizon / 20_000
-        trials = tuple(dataclasses.replace(t, eval_seconds=seconds) for t in base.trials)
-        return dataclasses.replace(base, trials=trials)
+        return base.deploying_for(seconds)
 
     def evaluate(
         self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
@@ -58,9 +57,7 @@ class DarkRoomTPRLOnline(DarkRoomTPRL):
         ckpt = checkpoint.read(ckpt_dir, "darkroom_tprl")
         fit_cfg = from_dict(ExperimentConfig, ckpt["config"])
         models = icrg.load_models(domain(fit_cfg), ckpt)
-        manifest = io.read_manifest(dataset)
-        ids = np.repeat(np.asarray(manifest["splits"][split], dtype=np.int64), cfg.online.runs_per_goal)
-        goals = np.asarray(manifest["goals"], dtype=np.int64)[ids]
+        ids, goals = online_goals(io.read_manifest(dataset), split, cfg.online.runs_per_goal)
         _, dep = teachers.pair(cfg.data.teacher, cfg.eval.teacher, self.setting)
         t0 = time.perf_counter()
         res = deploy_online_tprl(

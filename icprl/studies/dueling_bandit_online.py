@@ -63,9 +63,8 @@ class DuelingBanditOnline(DuelingBandit):
         base = super().cost(cfg)
         bc = cfg.bandit  # one forward over every problem per step (x 9 for context_bootstrap); DTS as offline
         seconds = 3 + bc.horizon * bc.n_test / 4000 * (9 if cfg.online.query == "context_bootstrap" else 1)
-        trials = tuple(dataclasses.replace(t, eval_seconds=seconds) for t in base.trials)
         dts = len(cfg.seeds) * bc.n_test * bc.horizon / 20_000  # one online DTS run per seed
-        return dataclasses.replace(base, trials=trials, report_seconds=5 + dts)
+        return dataclasses.replace(base.deploying_for(seconds), report_seconds=5 + dts)
 
     def evaluate(
         self, cfg: ExperimentConfig, ckpt_dir: str, dataset: str, seed: int, split: str = "test"
