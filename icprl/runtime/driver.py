@@ -211,9 +211,9 @@ def redeploy_shared(
     for i, mine in enumerate(shared):
         for job, (lead, lead_job) in mine.items():
             ckpt = outcomes[lead].checkpoints[lead_job]
-            refs[(i, job)] = evaluation.evaluate(
-                runs[i].study.evaluate, runs[i].cfg, ckpt, prepared[i].data.dataset, job[1], runs[i].cfg.eval.split
-            )
+            cfg = runs[i].cfg
+            args = (cfg, ckpt, prepared[i].data.dataset, job[1], *evaluation.split_args(cfg.eval.split))
+            refs[(i, job)] = evaluation.evaluate(runs[i].study.evaluate, *args)
     out = [Outcome(dict(o.checkpoints), dict(o.evals), dict(o.timings)) for o in outcomes]
     for (i, job), ref in refs.items():
         lead, lead_job = shared[i][job]

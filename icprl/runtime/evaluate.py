@@ -67,6 +67,12 @@ def use_actor(name: str | None) -> None:
     _eval_actor = name
 
 
+def split_args(split: str) -> tuple[str, ...]:
+    """The ``split`` argument of a study's ``evaluate``, left out for the held-out tasks (its default), so
+    a study whose ``evaluate`` takes no split (it deploys on the held-out tasks only) runs unchanged."""
+    return () if split == "test" else (split,)
+
+
 def evaluated_on() -> str | None:
     """Where :func:`evaluate` last sent work (for the trial's record)."""
     return _evaluated_on

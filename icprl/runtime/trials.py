@@ -162,7 +162,8 @@ def _trial(
     evaluation.use_actor(config["job"].get("evaluator"))
     t0 = time.perf_counter()
     try:
-        ev = ray.get(evaluation.evaluate(spec.study.evaluate, cfg, ckpt, spec.dataset, job[1], cfg.eval.split))
+        args = (cfg, ckpt, spec.dataset, job[1], *evaluation.split_args(cfg.eval.split))
+        ev = ray.get(evaluation.evaluate(spec.study.evaluate, *args))
     finally:
         evaluation.use_actor(None)
     timing = TrialTiming(fit_seconds, time.perf_counter() - t0, *(worker[k] for k in TIMING_KEYS))
