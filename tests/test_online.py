@@ -218,7 +218,7 @@ def test_tprl_online_labels_its_own_two_episodes_and_conditions_on_them(algo):
 
     goals = np.array([[2, 2], [0, 1], [1, 0], [2, 0]])
     best = teachers.parse("stochastic(inf)")
-    res = deploy_online_tprl(algo, _tprl_models(algo), goals, 4, 10, 3, "random", best, seed=3)
+    res = deploy_online_tprl(algo, _tprl_models(algo), goals, 4, "random", best, seed=3)
     assert res.steered.shape == res.evaluation.shape == (4, 4) and list(res.queries) == [0, 1, 1, 2]
     ctx = res.context  # made of episodes 3 and 4: the pair (DP²T), the preferred one with R_psi's rewards (ICRG)
 
@@ -233,5 +233,5 @@ def test_tprl_online_labels_its_own_two_episodes_and_conditions_on_them(algo):
     else:
         np.testing.assert_array_equal(returns(ctx.next_obs), res.steered[:, 2:].max(1))
         assert ctx.reward.shape == (4, 10) and torch.isfinite(ctx.reward).all()
-    again = deploy_online_tprl(algo, _tprl_models(algo), goals, 4, 10, 3, "random", best, seed=3)
+    again = deploy_online_tprl(algo, _tprl_models(algo), goals, 4, "random", best, seed=3)
     np.testing.assert_array_equal(again.evaluation, res.evaluation)

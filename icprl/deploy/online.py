@@ -19,7 +19,7 @@ the context length is the same across rows (a skipped pair's step is masked, as 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -192,26 +192,44 @@ def deploy_online(
             steered[:, k] += r
             s = nxt
         asked[k] = used
-        evaluation[:, k] = _greedy_episode(policy, window.batch(dev), goals, start, rng, dev)
+        evaluation[:, k] = rollout(policy, window.batch(dev), goals, start, True, rng, device=dev).rewards.sum(1)
     return OnlineResult(steered, evaluation, asked, window.batch(dev))
 
 
-def _greedy_episode(
-    policy: DiscretePolicy, ctx: ContextBatch, goals: np.ndarray, start: str, rng: np.random.Generator,
-    device: torch.device,
-) -> np.ndarray:  # fmt: skip
-    """One greedy episode per row on a fixed context (encoded once, as offline); true returns ``(N,)``."""
+class Episode(NamedTuple):
+    """One episode per row: cells ``(N, H, 2)`` float, actions ``(N, H)`` long, next cells, rewards ``(N, H)``."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    next_obs: torch.Tensor
+    rewards: np.ndarray
+
+
+@torch.no_grad()
+def rollout(
+    policy: Any, context: Any, goals: np.ndarray, start: str, greedy: bool, rng: np.random.Generator,
+    gen: torch.Generator | None = None, device: torch.device | str = "cpu",
+) -> Episode:  # fmt: skip
+    """One episode per goal acting on a fixed ``context`` (encoded once, as offline; an empty one is the
+    query token alone; skipped pairs left out), greedy or sampling from ``gen``: the online loops'
+    evaluation episodes and T-PRL's steered ones."""
     size, horizon = policy.spec.grid_size, policy.spec.horizon
-    tokens, keep = policy.context_tokens(ctx), kept_steps(ctx.label)
+    n, dev = len(goals), torch.device(device)
+    tokens = policy.context_tokens(context)
+    keep = kept_steps(context.label) if isinstance(context, ContextBatch) else None  # a T-PRL pair: no step mask
     cache = policy.encode_context(tokens, keep) if tokens.shape[1] else None
-    s = dr.start_states(len(goals), size, start, rng)
-    ret = np.zeros(len(goals))
-    for _ in range(horizon):
-        if cache is None:  # an empty context (no query asked yet): the query token alone
-            logits = _logits(policy, ctx, s, device)
+    env = dr.VecDarkRoom(goals, size)
+    env.reset(dr.start_states(n, size, start, rng))
+    obs, acts, rewards = np.zeros((n, horizon, 2), np.float32), np.zeros((n, horizon), np.int64), np.zeros((n, horizon))
+    for h in range(horizon):
+        s = env.states
+        q = torch.as_tensor(s, dtype=torch.float32, device=dev)[:, None, :]
+        if cache is None:
+            logits = policy(tokens, q, full_visible(1, 0, dev))[:, 0].float().cpu()
         else:
-            q = torch.as_tensor(s, dtype=torch.float32, device=device)[:, None, :]
             logits = policy.logits_cached(cache, q, keep)[:, 0].float().cpu()
-        s = dr.step_states(s, logits.argmax(-1).numpy(), size)
-        ret += dr.rewards(s, goals)
-    return ret
+        a = logits.argmax(-1) if greedy else torch.multinomial(torch.softmax(logits, -1), 1, generator=gen)[:, 0]
+        obs[:, h], acts[:, h] = s, a.numpy()
+        rewards[:, h] = env.step(a.numpy())
+    nxt = np.concatenate([obs[:, 1:], env.states[:, None].astype(np.float32)], 1)
+    return Episode(torch.from_numpy(obs), torch.from_numpy(acts), torch.from_numpy(nxt), rewards)

@@ -16,32 +16,17 @@ context encoded once per episode (the KV cache of the offline deployment).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
 from icprl.datasets.loader import ContextBatch
-from icprl.datasets.pairs import PairBatch, Traj
-from icprl.deploy.online import OnlineResult
+from icprl.datasets.pairs import PairBatch
+from icprl.deploy.online import Episode, OnlineResult, rollout
 from icprl.models.reward_labels import label_rewards
-from icprl.models.transformer import full_visible
-from icprl.tasks import darkroom as dr
 from icprl.tasks import teachers
-
-
-class Episode(NamedTuple):
-    """One episode per row: cells ``(N, H, 2)`` float, actions ``(N, H)`` long, next cells, rewards ``(N, H)``."""
-
-    obs: torch.Tensor
-    action: torch.Tensor
-    next_obs: torch.Tensor
-    rewards: np.ndarray
-
-    @property
-    def traj(self) -> Traj:
-        return Traj(self.obs, self.action, self.next_obs)
 
 
 def pair_of(first: Episode, second: Episode, label: np.ndarray) -> PairBatch:
@@ -66,32 +51,6 @@ def empty_context(kind: str, n: int) -> Any:
     return ContextBatch(cells, cells, cells, acts, action=acts, reward=torch.zeros(n, 0))
 
 
-@torch.no_grad()
-def rollout(
-    policy: nn.Module, context: Any, goals: np.ndarray, horizon: int, size: int, start: str, greedy: bool,
-    rng: np.random.Generator, gen: torch.Generator,
-) -> Episode:  # fmt: skip
-    """One episode per goal acting on ``context`` (encoded once; an empty one is the query token alone)."""
-    n = len(goals)
-    tokens = policy.context_tokens(context)
-    cache = policy.encode_context(tokens) if tokens.shape[1] else None
-    env = dr.VecDarkRoom(goals, size)
-    env.reset(dr.start_states(n, size, start, rng))
-    obs, acts, rewards = np.zeros((n, horizon, 2), np.float32), np.zeros((n, horizon), np.int64), np.zeros((n, horizon))
-    for h in range(horizon):
-        s = env.states
-        q = torch.as_tensor(s, dtype=torch.float32)[:, None, :]
-        if cache is None:
-            logits = policy(tokens, q, full_visible(1, 0))[:, 0].float()
-        else:
-            logits = policy.logits_cached(cache, q)[:, 0].float()
-        a = logits.argmax(-1) if greedy else torch.multinomial(torch.softmax(logits, -1), 1, generator=gen)[:, 0]
-        obs[:, h], acts[:, h] = s, a.numpy()
-        rewards[:, h] = env.step(a.numpy())
-    nxt = np.concatenate([obs[:, 1:], env.states[:, None].astype(np.float32)], 1)
-    return Episode(torch.from_numpy(obs), torch.from_numpy(acts), torch.from_numpy(nxt), rewards)
-
-
 def next_context(algo: str, models: dict[str, nn.Module], pair: PairBatch, gauge: str) -> Any:
     """What the policy conditions on after ``pair`` was labelled: the pair (DP²T), or the preferred
     trajectory with R_psi's rewards given the pair (ICRG)."""
@@ -105,7 +64,7 @@ def next_context(algo: str, models: dict[str, nn.Module], pair: PairBatch, gauge
 
 
 def deploy_online_tprl(
-    algo: str, models: dict[str, nn.Module], goals: np.ndarray, episodes: int, horizon: int, size: int, start: str,
+    algo: str, models: dict[str, nn.Module], goals: np.ndarray, episodes: int, start: str,
     teacher: teachers.Teacher = teachers.PAPER, seed: int = 0, temperature: float = 1.0, gauge: str = "pair",
 ) -> OnlineResult:  # fmt: skip
     """Deploy a T-PRL fit (``dp2t``: ``models["policy"]``; ``icrg``: ``reward`` and ``policy``) online on
@@ -120,7 +79,7 @@ def deploy_online_tprl(
     steered, evaluation = np.zeros((n, episodes)), np.zeros((n, episodes))
     asked, used, pending = np.zeros(episodes, np.int64), 0, None
     for k in range(episodes):
-        ep = rollout(policy, context, goals, horizon, size, start, False, rng, gen)
+        ep = rollout(policy, context, goals, start, False, rng, gen)
         steered[:, k] = ep.rewards.sum(1)
         if pending is None:
             pending = ep
@@ -130,5 +89,5 @@ def deploy_online_tprl(
             context = next_context(algo, models, pair_of(pending, ep, y), gauge)
             pending, used = None, used + 1
         asked[k] = used
-        evaluation[:, k] = rollout(policy, context, goals, horizon, size, start, True, rng, gen).rewards.sum(1)
+        evaluation[:, k] = rollout(policy, context, goals, start, True, rng).rewards.sum(1)
     return OnlineResult(steered, evaluation, asked, context)

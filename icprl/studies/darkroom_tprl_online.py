@@ -61,7 +61,7 @@ class DarkRoomTPRLOnline(DarkRoomTPRL):
         _, dep = teachers.pair(cfg.data.teacher, cfg.eval.teacher, self.setting)
         t0 = time.perf_counter()
         res = deploy_online_tprl(
-            ckpt["algo"], models, goals, cfg.online.episodes, cfg.env.horizon, cfg.env.size, cfg.env.start, dep,
+            ckpt["algo"], models, goals, cfg.online.episodes, cfg.env.start, dep,
             seed=50_000 + seed, temperature=cfg.tprl.bt_temperature, gauge=fit_cfg.tprl.reward_gauge,
         )  # fmt: skip
         return Evaluation(
