@@ -21,7 +21,7 @@ import sys
 
 import numpy as np
 
-from icprl.app import cli
+from icprl.app import flags
 from icprl.behavior import sac_experts
 from icprl.config import locations, preset
 from icprl.datasets import metaworld as mwdata
@@ -37,9 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--storage", default="icprl_store", help="the sweep's storage (default ./icprl_store, as the sweep's)"
     )
-    ap.add_argument("--episodes", type=cli.positive, default=10)
+    ap.add_argument("--episodes", type=flags.positive, default=10)
     ap.add_argument("--address", default=None)
-    ap.add_argument("--num-cpus", type=cli.positive, default=None)
+    ap.add_argument("--num-cpus", type=flags.positive, default=None)
     args = ap.parse_args(argv)
     m = preset(args.preset).metaworld
     vecs = mw.task_vectors(m.env_name, m.n_tasks, m.split_seed)

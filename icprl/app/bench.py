@@ -14,23 +14,19 @@ import dataclasses
 import functools
 import json
 import platform
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import metaworld  # noqa: F401  (registers Meta-World/*)
 import numpy as np
 import ray
 import torch
-from mlflow.tracking import MlflowClient
-from stable_baselines3 import SAC
 
 from icprl.app.bench_memory import bench_memory, device_check
+from icprl.app.bench_sweep import bench_sac, e2e_from_mlflow, profile_sweep
 from icprl.config import ModelConfig, TrainConfig, preset
 from icprl.datasets import build
 from icprl.datasets.loader import ContextBatch
@@ -268,75 +264,6 @@ def bench_deploy(n_tasks: int, contexts: int, episodes: int) -> dict[str, Any]:
         "one_episode_at_a_time_episodes_per_s": 1 / per_episode,
         "speedup_vs_one_episode": per_episode * total / t_batched,
     }
-
-
-# ------------------------------------------------------------------------------------------- SAC
-def _sac_steps(steps: int, seed: int) -> float:
-    torch.set_num_threads(1)
-    env = gym.make("Meta-World/MT1", env_name="reach-v3", seed=seed, max_episode_steps=150)
-    model = SAC("MlpPolicy", env, seed=seed, learning_starts=100, device="cpu", verbose=0)
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=steps)
-    return steps / (time.perf_counter() - t0)
-
-
-def bench_sac(steps: int) -> dict[str, Any]:
-
-    cluster.init_ray(num_cpus=2)
-    task = ray.remote(num_cpus=1)(_sac_steps)
-    one = ray.get(task.remote(steps, 0))
-    two = ray.get([task.remote(steps, 1), task.remote(steps, 2)])
-    ray.shutdown()
-    return {
-        "steps": steps,
-        "one_actor_steps_per_s": one,
-        "two_actors_steps_per_s_each": float(np.mean(two)),
-        "two_actors_total_steps_per_s": float(np.sum(two)),
-    }
-
-
-# ----------------------------------------------------------------------------------- end to end
-def e2e_from_mlflow(uri: str) -> list[dict[str, Any]]:
-    """Wall time of every finished study parent run in an MLflow store (``kind=study``)."""
-    client = MlflowClient(tracking_uri=uri)
-    rows = []
-    for exp in client.search_experiments():
-        for r in client.search_runs([exp.experiment_id], "tags.kind = 'study'", max_results=100):
-            if r.info.end_time and r.data.tags.get("preset"):
-                rows.append(
-                    {
-                        "experiment": exp.name,
-                        "preset": r.data.tags["preset"],
-                        "run_id": r.info.run_id,
-                        "driver_logging_seconds": (r.info.end_time - r.info.start_time) / 1000,
-                        "study_seconds": r.data.metrics.get("study_seconds", float("nan")),
-                    }
-                )
-    return rows
-
-
-# ------------------------------------------------------------------------------------ the sweep
-def profile_sweep(flags: list[str]) -> dict[str, Any]:
-    """Run ``jobs/full_sweep.py FLAGS`` (its console passes through) and return its profile (profile.md)."""
-    job = Path(__file__).resolve().parents[2] / "jobs" / "full_sweep.py"
-    if not job.is_file():
-        raise SystemExit(f"--profile-sweep runs jobs/full_sweep.py of a checkout of icprl; there is none at {job}")
-    from icprl.app import cli
-
-    try:
-        logs = cli.log_dir(cli.build(flags).cfg, "x").parent  # the folder the sweep's own log folder goes in
-    except cli.UsageError as e:
-        raise SystemExit(f"--profile-sweep: {e}") from e
-    t0 = time.time()
-    code = subprocess.call([sys.executable, str(job), *flags])
-    found = sorted(
-        (p for p in logs.glob("sweep-*/profile.md") if p.stat().st_mtime >= t0), key=lambda p: p.stat().st_mtime
-    )
-    if code != 0 or not found:
-        raise SystemExit(f"the sweep ended with exit code {code}{'' if found else ' and wrote no profile.md'}")
-    text = found[-1].read_text()
-    print(f"\nprofile of `python jobs/full_sweep.py {' '.join(flags)}` ({found[-1]}):\n\n{text}")
-    return {"flags": flags, "file": str(found[-1]), "markdown": text}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
