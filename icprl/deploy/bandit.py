@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from icprl.behavior.dts import DoubleThompsonSampling
+from icprl.datasets import bandit as bandit_data
 from icprl.datasets.loader import kept_steps
 from icprl.deploy.online import BOOTSTRAP_MASKS, propose
 from icprl.models.bandit import BanditPolicy
@@ -101,15 +102,8 @@ def dts_online_regret(
     thetas: np.ndarray, phi: np.ndarray, alpha: float, seed: int, teacher: teachers.Teacher = teachers.PAPER,
     scale: teachers.Scale | None = None, horizon: int = 200,
 ) -> np.ndarray:  # fmt: skip
-    """Weak regret ``(B, H)`` of DTS choosing its own pairs online from the same teacher's labels."""
+    """Weak regret ``(B, H)`` of DTS choosing its own pairs online from the same teacher's labels (the
+    loop that makes the offline study's ``dts`` contexts, run on the deployment problems)."""
     r = db.arm_rewards(thetas, phi)
-    first = np.empty((len(r), horizon), np.int64)
-    second = np.empty_like(first)
-    rng = np.random.default_rng(seed)
-    for i in range(len(r)):
-        dts = DoubleThompsonSampling(phi.shape[0], alpha, seed=seed * 1_000_003 + i)
-        for h in range(horizon):
-            a, b = dts.select_pair()
-            dts.update(a, b, float(db.duel(r[i : i + 1], np.array([a]), np.array([b]), rng, teacher, scale)[0]))
-            first[i, h], second[i, h] = a, b
+    first, second, _ = bandit_data.dts_contexts(r, horizon, alpha, np.random.default_rng(seed), teacher, scale)
     return db.weak_regret(r, first, second)
