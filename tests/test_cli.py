@@ -75,6 +75,11 @@ BAD = {
         ["--studies", "darkroom_iprl", "--set", "eval.teacher=myopic(0.9)"],
         "eval.teacher: myopic(0.9) weighs a trajectory's steps; it applies to T-PRL studies only",
     ),
+    "online-share-range": (["--set", "data.online_share=1.5"], "data.online_share = 1.5: a share of the pretraining"),
+    "online-share-study": (
+        ["--studies", "darkroom_iprl,darkroom_tprl", "--set", "data.online_share=0.5"],
+        "data.online_share = 0.5: darkroom_tprl does not read it",
+    ),
 }
 
 

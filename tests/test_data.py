@@ -141,3 +141,37 @@ def test_ray_data_path_matches_local_path(tmp_path, smoke_cfg, smoke_dataset, lo
     assert io.content_hash(out) == io.content_hash(smoke_dataset)
     assert ray_data.build_at(plan, tmp_path) == out  # reused, not rebuilt
     assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_online_share_contexts_look_like_an_online_window(tmp_path, smoke_cfg):
+    """``data.online_share``: that share of each pretraining task's contexts pairs two mixture draws and
+    crosses a reset; the rest, the held-out contexts and (at 0) the dataset's name are eq. 2's."""
+    data = dataclasses.replace(smoke_cfg.data, online_share=0.5)
+    plan = build.plan(smoke_cfg.env, data)
+    assert plan.digest != build.plan(smoke_cfg.env, smoke_cfg.data).digest
+    assert build.plan(smoke_cfg.env, dataclasses.replace(data, online_share=0.0)).digest == (
+        build.plan(smoke_cfg.env, smoke_cfg.data).digest
+    )  # at its default the setting names nothing differently: old stores keep their datasets and fits
+    path = build.write_local(plan, tmp_path)
+    assert io.read_manifest(path)["data"]["online_share"] == 0.5
+    tab = io.read_table(path, "iprl", "train")
+    h, size = smoke_cfg.env.horizon, smoke_cfg.env.size
+    obs, nxt = schema.column_numpy(tab, "obs").astype(int), schema.column_numpy(tab, "next_obs").astype(int)
+    a, b, y = (schema.column_numpy(tab, c) for c in ("action_a", "action_b", "label"))
+    ctx = np.asarray(tab.column("context_idx").to_pylist())
+    on = ctx < round(0.5 * smoke_cfg.data.contexts_per_task)
+    assert 0 < on.sum() < len(on)
+    # every step still follows the preferred action, online contexts included
+    stepped = dr.step_states(obs.reshape(-1, 2), np.where(y == 1, a, b).reshape(-1).astype(int), size)
+    np.testing.assert_array_equal(stepped.reshape(nxt.shape), nxt)
+    # eq. 2's contexts are one episode; most online ones jump once, at the reset, where s' is not the next s
+    jumps = (obs[:, 1:] != nxt[:, :-1]).any(-1).sum(1)
+    assert (jumps[~on] == 0).all() and set(jumps[on]) <= {0, 1} and (jumps[on] == 1).mean() > 0.5
+    # the second action of an online pair is a mixture draw: it is optimal as often as the first
+    goals = np.repeat(schema.column_numpy(tab, "task").astype(int), h, 0)
+    best = dr.optimal_action(obs.reshape(-1, 2), goals).reshape(obs.shape[:2])
+    fa, fb = (a == best)[on].mean(), (b == best)[on].mean()
+    assert abs(fa - fb) < 0.05 and (b == best)[~on].mean() < fa - 0.1
+    test = io.read_table(path, "iprl", "test")  # held-out contexts: always eq. 2's
+    to, tn = schema.column_numpy(test, "obs").astype(int), schema.column_numpy(test, "next_obs").astype(int)
+    np.testing.assert_array_equal(to[:, 1:], tn[:, :-1])

@@ -138,6 +138,16 @@ def test_an_ablation_of_fewer_algorithms_or_seeds_shares_the_default_fits(tmp_pa
     assert fewer == {("icpo", 1): names[("icpo", 1)]}
     lam = study.trials(override(cfg, {"algos": ["icpo"], "train.lam": 0.5}), None).names
     assert lam[("icpo", 0)] != names[("icpo", 0)]  # what the fit learns from still names it
+    share = study.trials(override(cfg, {"algos": ["icpo"], "data.online_share": 0.5}), None).names
+    assert share[("icpo", 0)] != names[("icpo", 0)]
+    # a setting added later (data.online_share) names nothing at its default: an old record's config, which
+    # lacks it, has today's deployment key, so --resume still reuses the record
+    from icprl.config import to_dict
+    from icprl.runtime.trials import deployment_key
+
+    old = to_dict(cfg)
+    del old["data"]["online_share"]
+    assert deployment_key("darkroom_iprl", "ds", old) == deployment_key("darkroom_iprl", "ds", to_dict(cfg))
     # the plan counts them once, and the cost model charges the ablation its deployments only
     space = tmp_path / "space.json"
     grid = {"q": {"algo": ["icpo"], "online.query": ["sample2", "top2"]}}

@@ -241,6 +241,14 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
             )
     if cfg.env.n_test_tasks >= cfg.env.n_tasks:
         return f"env.n_test_tasks = {cfg.env.n_test_tasks}: must be below env.n_tasks = {cfg.env.n_tasks}"
+    share = cfg.data.online_share
+    if not 0.0 <= share <= 1.0:
+        return f"data.online_share = {share}: a share of the pretraining contexts, from 0 to 1"
+    if share and not getattr(info, "online_contexts", False):
+        return (
+            f"data.online_share = {share}: {study} does not read it (only DarkRoom I-PRL's pretraining contexts "
+            "are made online-like: darkroom_iprl, darkroom_iprl_online; choose those with --studies)"
+        )
     try:
         teachers.pair(cfg.data.teacher, cfg.eval.teacher, info.setting, getattr(info, "teacher_scale", False))
     except teachers.TeacherError as e:

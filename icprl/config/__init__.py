@@ -22,11 +22,21 @@ from icprl.config.schema import (
     TrackingConfig,
     TrainConfig,
 )
-from icprl.config.serde import config_hash, field_at, fit_config, flatten, from_dict, one_fit, override, to_dict
+from icprl.config.serde import (
+    config_hash,
+    field_at,
+    fit_config,
+    flatten,
+    from_dict,
+    hash_view,
+    one_fit,
+    override,
+    to_dict,
+)
 
 __all__ = [
     "ALGOS", "QUALITIES", "Algo", "BanditConfig", "DataConfig", "EnvConfig", "EvalConfig", "ExperimentConfig",
     "MWTPRLConfig", "MetaWorldConfig", "ModelConfig", "OnlineConfig", "Quality", "SACConfig", "TPRLConfig",
     "TrackingConfig", "TrainConfig", "config_hash",
-    "field_at", "fit_config", "flatten", "from_dict", "one_fit", "override", "preset", "to_dict",
+    "field_at", "fit_config", "flatten", "from_dict", "hash_view", "one_fit", "override", "preset", "to_dict",
 ]  # fmt: skip

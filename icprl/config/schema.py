@@ -15,6 +15,10 @@ Quality = Literal["low", "medium", "high"]
 QUALITIES: tuple[Quality, ...] = ("low", "medium", "high")
 Algo = Literal["dpt", "dp2t", "icpo"]
 ALGOS: tuple[Algo, ...] = ("dpt", "dp2t", "icpo")
+NEUTRAL = "hash_neutral_at_default"
+"""Field metadata of a setting added after stores were named by the config's hashes: at its default it
+is left out of them (:func:`icprl.config.serde.hash_view`), so adding it renames no dataset and no fit
+(its value is still recorded everywhere else: manifests, checkpoints, MLflow params)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,12 @@ class DataConfig:
     """Episodes simulated per bisection step when calibrating the mixing probability p."""
     n_shards: int = 4
     """Units of parallel work (Ray Data blocks) the generation is split into."""
+    online_share: float = field(default=0.0, metadata={NEUTRAL: True})
+    """DarkRoom I-PRL: the share of each pretraining task's contexts made the way an online deployment makes
+    its own (``online.query = sample2``): both actions of a pair drawn from the behavior mixture, the preferred
+    one taken, and the context ``horizon`` steps of two consecutive episodes, so it crosses an episode's
+    reset as the online window does. The rest are eq. 2's (a mixture action against a uniform one, one
+    episode). Held-out contexts are always eq. 2's. At 0 (the paper) it names no store differently."""
 
 
 @dataclass(frozen=True)

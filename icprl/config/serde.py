@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from typing import Any, TypeVar
 
 from icprl.config import schema
-from icprl.config.schema import ExperimentConfig
+from icprl.config.schema import NEUTRAL, ExperimentConfig
 
 T = TypeVar("T")
 
@@ -49,9 +49,27 @@ def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
     return out
 
 
+def hash_view(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` (a :func:`to_dict` of a ``cls``) less its :data:`NEUTRAL` fields that are at their default,
+    at every level: what every hash of a config reads."""
+    out = dict(data)
+    for f in dataclasses.fields(cls):
+        if f.name not in out:
+            continue
+        if f.metadata.get(NEUTRAL) and out[f.name] == f.default:
+            del out[f.name]
+            continue
+        ftype = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        if ftype in _CONFIG_CLASSES and isinstance(out[f.name], dict):
+            out[f.name] = hash_view(_CONFIG_CLASSES[ftype], out[f.name])
+    return out
+
+
 def config_hash(*parts: Any) -> str:
-    """Short content hash of config dataclasses (canonical JSON), used to name datasets."""
-    blob = json.dumps([to_dict(p) if dataclasses.is_dataclass(p) else p for p in parts], sort_keys=True)
+    """Short content hash of config dataclasses (canonical JSON, :func:`hash_view`), used to name datasets
+    and fits."""
+    views = [hash_view(type(p), to_dict(p)) if dataclasses.is_dataclass(p) else p for p in parts]
+    blob = json.dumps(views, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -65,7 +83,7 @@ def fit_config(cfg: ExperimentConfig, sections: Sequence[str] | None = None) -> 
     less :data:`NOT_FITTED`. Fits are named by this, so variants that differ only in how or where they
     deploy (``eval.teacher``, ``eval.split``, ``online.query``), or in where they store their results, share
     their fits, and a study's fits do not change with another study's sections."""
-    out = to_dict(cfg)
+    out = hash_view(ExperimentConfig, to_dict(cfg))
     keep = set(out) if sections is None else set(sections)
     return {k: v for k, v in out.items() if k in keep and k not in NOT_FITTED}
 

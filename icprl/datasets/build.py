@@ -132,6 +132,7 @@ def plan(env: EnvConfig, data: DataConfig, eval_teacher: str = "") -> DatasetPla
                         seed=(data.seed, t_i, s_i, c_i),
                         teacher=(dep if split == "test" else pre).name,
                         scale=scale,
+                        online_share=data.online_share,
                     )
                 )
     digest = config_hash(env, data, {"schema_version": schema.SCHEMA_VERSION}, *teachers.deploy_key(pre, dep))

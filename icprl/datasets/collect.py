@@ -1,10 +1,12 @@
-"""Pure generators of DarkRoom context datasets (appendix F). No Ray here: :mod:`icprl.distributed`
+"""Pure generators of DarkRoom context datasets (appendix F). No Ray here: :mod:`icprl.runtime.data`
 runs :func:`generate_shard` in parallel and writes the tables through Ray Data.
 
 I-PRL context (eq. 2): at each step one action from the calibrated mixture and one from the uniform
 policy, y ~ Bradley-Terry on A*(s, a) - A*(s, a') (eq. 3) at the step's time-to-go, and the next state
-follows the preferred action. DPT context: a trajectory of the same mixture with its rewards. Every
-row also carries query states with optimal-action labels (for DPT and DP²T).
+follows the preferred action; a share of the pretraining contexts (``data.online_share``, default none)
+may instead look like an online deployment's own (:func:`online_rollout`). DPT context: a trajectory of
+the same mixture with its rewards. Every row also carries query states with optimal-action labels (for
+DPT and DP²T).
 """
 
 from __future__ import annotations
@@ -41,6 +43,23 @@ class ShardSpec:
     """Who labels this shard's pairs (``data.teacher``; ``eval.teacher`` for the held-out split)."""
     scale: teachers.Scale | None = None
     """The utility scale equal/skip are relative to (measured on the pretraining pairs)."""
+    online_share: float = 0.0
+    """Share of each pretraining task's I-PRL contexts made by :func:`online_rollout` (``data.online_share``)."""
+
+
+def _pair_step(
+    s: np.ndarray, goals: np.ndarray, p: np.ndarray, to_go: int, size: int, second: str, temperature: float,
+    rng: np.random.Generator, teacher: teachers.Teacher, scale: teachers.Scale | None,
+) -> tuple[np.ndarray, ...]:  # fmt: skip
+    """One labelled step of N contexts: a mixture action against a uniform one (``second = "uniform"``, eq. 2)
+    or a second mixture draw (``"mixture"``); returns ``a, b, A*(s, a), A*(s, b), y, s'``."""
+    rows = np.arange(len(s))
+    a = beh.mixed_actions(s, goals, p, rng)
+    b = rng.integers(0, dr.N_ACTIONS, len(s)) if second == "uniform" else beh.mixed_actions(s, goals, p, rng)
+    adv = dr.optimal_advantage(s, goals, to_go, size)  # (N, 5)
+    ua, ub = adv[rows, a], adv[rows, b]
+    y = teachers.labels(teacher, ua, ub, rng, temperature, scale)
+    return a, b, ua, ub, y, dr.step_states(s, teachers.executed(y, a, b), size)
 
 
 def iprl_rollout(
@@ -65,14 +84,10 @@ def iprl_rollout(
     lab = np.empty((n, horizon), np.float32)
     u = np.empty((2, n, horizon), np.float64)
     ret = np.zeros(n, np.float32)
-    rows = np.arange(n)
     for h in range(horizon):
-        a = beh.mixed_actions(s, goals, p, rng)
-        b = rng.integers(0, dr.N_ACTIONS, n)
-        adv = dr.optimal_advantage(s, goals, horizon - h, size)  # (N, 5)
-        u[0, :, h], u[1, :, h] = adv[rows, a], adv[rows, b]
-        y = teachers.labels(teacher, u[0, :, h], u[1, :, h], rng, temperature, scale)
-        nxt = dr.step_states(s, teachers.executed(y, a, b), size)
+        a, b, u[0, :, h], u[1, :, h], y, nxt = _pair_step(
+            s, goals, p, horizon - h, size, "uniform", temperature, rng, teacher, scale
+        )
         obs[:, h], act_a[:, h], act_b[:, h], lab[:, h] = s, a, b, y
         ret += dr.rewards(nxt, goals)
         s = nxt
@@ -82,6 +97,65 @@ def iprl_rollout(
         "clean_label": teachers.clean_labels(u[0], u[1]), "utility_a": u[0], "utility_b": u[1],
         "context_return": ret,
     }  # fmt: skip
+
+
+def online_rollout(
+    goals: np.ndarray,
+    p: np.ndarray,
+    horizon: int,
+    size: int,
+    start: str,
+    temperature: float,
+    rng: np.random.Generator,
+    teacher: teachers.Teacher = teachers.PAPER,
+    scale: teachers.Scale | None = None,
+) -> dict[str, np.ndarray]:
+    """N I-PRL contexts the way an online deployment with ``sample2`` queries makes its own
+    (``data.online_share``): both actions of a pair drawn from the mixture, the preferred one taken, for
+    two consecutive episodes (the second from a new start state); each context is the ``horizon`` steps
+    from a uniform offset in ``[0, horizon)``, so all but offset 0 cross the reset, as the online window
+    does. The columns of :func:`iprl_rollout`; ``next_obs`` is each step's own next state (not the reset's
+    start) and ``context_return`` the window's rewards."""
+    n, total = len(goals), 2 * horizon
+    s = dr.start_states(n, size, start, rng)
+    obs, nxt_obs = np.empty((n, total, 2), np.int64), np.empty((n, total, 2), np.int64)
+    act = np.empty((2, n, total), np.int64)
+    lab = np.empty((n, total), np.float32)
+    u = np.empty((2, n, total), np.float64)
+    rew = np.empty((n, total), np.float32)
+    for t in range(total):
+        if t == horizon:
+            s = dr.start_states(n, size, start, rng)
+        a, b, u[0, :, t], u[1, :, t], y, nxt = _pair_step(
+            s, goals, p, horizon - t % horizon, size, "mixture", temperature, rng, teacher, scale
+        )
+        obs[:, t], nxt_obs[:, t], act[0, :, t], act[1, :, t], lab[:, t] = s, nxt, a, b, y
+        rew[:, t] = dr.rewards(nxt, goals)
+        s = nxt
+    window = rng.integers(0, horizon, n)[:, None] + np.arange(horizon)  # (N, H)
+
+    def cut(x: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(x, window.reshape(window.shape + (1,) * (x.ndim - 2)), axis=1)
+
+    ua, ub = cut(u[0]), cut(u[1])
+    return {
+        "obs": cut(obs), "next_obs": cut(nxt_obs), "action_a": cut(act[0]), "action_b": cut(act[1]),
+        "label": cut(lab), "clean_label": teachers.clean_labels(ua, ub), "utility_a": ua, "utility_b": ub,
+        "context_return": cut(rew).sum(1),
+    }  # fmt: skip
+
+
+def _interleave(
+    on: np.ndarray, off_cols: dict[str, np.ndarray], on_cols: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
+    """Columns of N rows from the rows where ``on`` is False (``off_cols``) and True (``on_cols``), in order."""
+    out = {}
+    for k, x in off_cols.items():
+        y = on_cols[k]
+        col = np.empty((len(on),) + x.shape[1:], np.result_type(x, y))
+        col[~on], col[on] = x, y
+        out[k] = col
+    return out
 
 
 def dpt_rollout(
@@ -121,7 +195,12 @@ def generate_shard(
     else:
         q_idx = ctx % n_q
     p = np.asarray(spec.ps, np.float64)[q_idx]
-    if spec.table == "iprl":
+    k = round(spec.online_share * per_task) if spec.split != "test" else 0  # held-out: always eq. 2's
+    if spec.table == "iprl" and k > 0:
+        teacher, on = teachers.parse(spec.teacher), ctx < k  # the first k contexts of each task (qualities cycle)
+        args = (horizon, size, start, temperature, rng, teacher, spec.scale)
+        cols = _interleave(on, iprl_rollout(goals[~on], p[~on], *args), online_rollout(goals[on], p[on], *args))
+    elif spec.table == "iprl":
         teacher = teachers.parse(spec.teacher)
         cols = iprl_rollout(goals, p, horizon, size, start, temperature, rng, teacher, spec.scale)
     else:

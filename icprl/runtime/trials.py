@@ -14,7 +14,7 @@ import ray
 from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
-from icprl.config import ExperimentConfig, config_hash, from_dict
+from icprl.config import ExperimentConfig, config_hash, from_dict, hash_view
 from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
@@ -64,8 +64,9 @@ def deployment_key(study: str, dataset: str, cfg_dict: Mapping[str, Any]) -> str
     algorithms and seeds the sweep runs (``algos`` at any level, ``seeds``) and where it logs (``tracking``)
     do not change one fit's evaluation, so they are left out."""
     drop = {"algos", "seeds", "tracking"}
+    view = hash_view(ExperimentConfig, dict(cfg_dict))  # a setting added later, at its default, changes nothing
     cfg = {k: ({n: x for n, x in v.items() if n != "algos"} if isinstance(v, Mapping) else v)
-           for k, v in cfg_dict.items() if k not in drop}  # fmt: skip
+           for k, v in view.items() if k not in drop}  # fmt: skip
     return config_hash(study, dataset, cfg)
 
 

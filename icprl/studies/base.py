@@ -170,6 +170,8 @@ class StudyBase:
     """The splits its deployments and report support (``eval.split``; ``val``: validation tasks)."""
     teacher_scale = False
     """Whether the study measures the utility scale ``equal`` / ``skip`` teachers need (:mod:`icprl.tasks.teachers`)."""
+    online_contexts = False
+    """Whether its pretraining contexts can be made online-like (``data.online_share``, DarkRoom I-PRL)."""
 
     def problem(self, cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
         raise NotImplementedError(f"{type(self).__name__} defines neither problem() nor fit()")

@@ -65,7 +65,7 @@ class DarkRoomIPRL(StudyBase):
     name, title, env, setting = "darkroom_iprl", "DarkRoom I-PRL", "darkroom", "iprl"
     algo_field, train_field = "algos", "train"
     eval_splits = ("test", "val")
-    teacher_scale = True
+    teacher_scale, online_contexts = True, True
     sections = ("env", "data", "model", "train", "eval", "algos")
 
     def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
