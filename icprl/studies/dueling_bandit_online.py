@@ -61,9 +61,11 @@ class DuelingBanditOnline(DuelingBandit):
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         base = super().cost(cfg)
-        bc = cfg.bandit  # one forward over every problem per step (x 9 for context_bootstrap); DTS as offline
-        seconds = 3 + bc.horizon * bc.n_test / 4000 * (9 if cfg.online.query == "context_bootstrap" else 1)
-        dts = len(cfg.seeds) * bc.n_test * bc.horizon / 20_000  # one online DTS run per seed
+        bc = cfg.bandit  # one forward over every problem per step (x 9 for context_bootstrap)
+        n = bc.n_val if cfg.eval.split == "val" else bc.n_test  # validation: 1000 problems at laptop, not 200
+        # laptop, measured on 2 shared cores: 53-150 s per fit for 200 problems x 200 steps; DTS ~25 s per seed
+        seconds = 3 + bc.horizon * n / 750 * (9 if cfg.online.query == "context_bootstrap" else 1)
+        dts = len(cfg.seeds) * n * bc.horizon / 1500  # one online DTS run per seed
         return dataclasses.replace(base.deploying_for(seconds), report_seconds=5 + dts)
 
     def evaluate(
