@@ -47,19 +47,46 @@ class ShardSpec:
     """Share of each pretraining task's I-PRL contexts made by :func:`online_rollout` (``data.online_share``)."""
 
 
-def _pair_step(
-    s: np.ndarray, goals: np.ndarray, p: np.ndarray, to_go: int, size: int, second: str, temperature: float,
-    rng: np.random.Generator, teacher: teachers.Teacher, scale: teachers.Scale | None,
-) -> tuple[np.ndarray, ...]:  # fmt: skip
-    """One labelled step of N contexts: a mixture action against a uniform one (``second = "uniform"``, eq. 2)
-    or a second mixture draw (``"mixture"``); returns ``a, b, A*(s, a), A*(s, b), y, s'``."""
-    rows = np.arange(len(s))
-    a = beh.mixed_actions(s, goals, p, rng)
-    b = rng.integers(0, dr.N_ACTIONS, len(s)) if second == "uniform" else beh.mixed_actions(s, goals, p, rng)
-    adv = dr.optimal_advantage(s, goals, to_go, size)  # (N, 5)
-    ua, ub = adv[rows, a], adv[rows, b]
-    y = teachers.labels(teacher, ua, ub, rng, temperature, scale)
-    return a, b, ua, ub, y, dr.step_states(s, teachers.executed(y, a, b), size)
+def _labelled_steps(
+    goals: np.ndarray, p: np.ndarray, horizon: int, episodes: int, second: str, size: int, start: str,
+    temperature: float, rng: np.random.Generator, teacher: teachers.Teacher, scale: teachers.Scale | None,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """``episodes`` consecutive episodes of N labelled pairs, each from a new start state: a mixture action
+    against a uniform one (``second = "uniform"``, eq. 2) or a second mixture draw (``"mixture"``), the step
+    taking the action the teacher preferred (the behavior's own on a tie or a skip: :func:`teachers.executed`).
+    Returns obs/next_obs ``(N, T, 2)`` and action_a/b, label, utility_a/b (A* of each action), reward
+    ``(N, T)``, T = ``episodes * horizon``."""
+    n, total = len(goals), episodes * horizon
+    rows = np.arange(n)
+    cols = {
+        "obs": np.empty((n, total, 2), np.int64), "next_obs": np.empty((n, total, 2), np.int64),
+        "action_a": np.empty((n, total), np.int64), "action_b": np.empty((n, total), np.int64),
+        "label": np.empty((n, total), np.float32), "utility_a": np.empty((n, total), np.float64),
+        "utility_b": np.empty((n, total), np.float64), "reward": np.empty((n, total), np.float32),
+    }  # fmt: skip
+    for t in range(total):
+        if t % horizon == 0:
+            s = dr.start_states(n, size, start, rng)
+        a = beh.mixed_actions(s, goals, p, rng)
+        b = rng.integers(0, dr.N_ACTIONS, n) if second == "uniform" else beh.mixed_actions(s, goals, p, rng)
+        adv = dr.optimal_advantage(s, goals, horizon - t % horizon, size)  # (N, 5)
+        ua, ub = adv[rows, a], adv[rows, b]
+        y = teachers.labels(teacher, ua, ub, rng, temperature, scale)
+        nxt = dr.step_states(s, teachers.executed(y, a, b), size)
+        for k, v in zip(("obs", "next_obs", "action_a", "action_b", "label", "utility_a", "utility_b"),
+                        (s, nxt, a, b, y, ua, ub), strict=True):  # fmt: skip
+            cols[k][:, t] = v
+        cols["reward"][:, t] = dr.rewards(nxt, goals)
+        s = nxt
+    return cols
+
+
+def _contexts(steps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The I-PRL table's columns of labelled steps: their clean labels, and the rewards summed per row."""
+    out = {k: v for k, v in steps.items() if k != "reward"}
+    out["clean_label"] = teachers.clean_labels(steps["utility_a"], steps["utility_b"])
+    out["context_return"] = steps["reward"].sum(1)
+    return out
 
 
 def iprl_rollout(
@@ -73,30 +100,11 @@ def iprl_rollout(
     teacher: teachers.Teacher = teachers.PAPER,
     scale: teachers.Scale | None = None,
 ) -> dict[str, np.ndarray]:
-    """N I-PRL contexts at once; returns obs/next_obs ``(N, H, 2)``, action_a/b, label, clean_label and the
-    pair's true utilities (``utility_a/b``: A* of each action) ``(N, H)``. The step takes the action the
-    teacher preferred (the behavior's own on a tie or a skip: :func:`teachers.executed`)."""
-    n = len(goals)
-    s = dr.start_states(n, size, start, rng)
-    obs = np.empty((n, horizon, 2), np.int64)
-    act_a = np.empty((n, horizon), np.int64)
-    act_b = np.empty((n, horizon), np.int64)
-    lab = np.empty((n, horizon), np.float32)
-    u = np.empty((2, n, horizon), np.float64)
-    ret = np.zeros(n, np.float32)
-    for h in range(horizon):
-        a, b, u[0, :, h], u[1, :, h], y, nxt = _pair_step(
-            s, goals, p, horizon - h, size, "uniform", temperature, rng, teacher, scale
-        )
-        obs[:, h], act_a[:, h], act_b[:, h], lab[:, h] = s, a, b, y
-        ret += dr.rewards(nxt, goals)
-        s = nxt
-    next_obs = np.concatenate([obs[:, 1:], s[:, None]], axis=1)
-    return {
-        "obs": obs, "next_obs": next_obs, "action_a": act_a, "action_b": act_b, "label": lab,
-        "clean_label": teachers.clean_labels(u[0], u[1]), "utility_a": u[0], "utility_b": u[1],
-        "context_return": ret,
-    }  # fmt: skip
+    """N I-PRL contexts at once (eq. 2, one episode each); returns obs/next_obs ``(N, H, 2)``, action_a/b,
+    label, clean_label and the pair's true utilities (``utility_a/b``: A* of each action) ``(N, H)``, and
+    each context's return."""
+    args = (size, start, temperature, rng, teacher, scale)
+    return _contexts(_labelled_steps(goals, p, horizon, 1, "uniform", *args))
 
 
 def online_rollout(
@@ -116,33 +124,11 @@ def online_rollout(
     from a uniform offset in ``[0, horizon)``, so all but offset 0 cross the reset, as the online window
     does. The columns of :func:`iprl_rollout`; ``next_obs`` is each step's own next state (not the reset's
     start) and ``context_return`` the window's rewards."""
-    n, total = len(goals), 2 * horizon
-    s = dr.start_states(n, size, start, rng)
-    obs, nxt_obs = np.empty((n, total, 2), np.int64), np.empty((n, total, 2), np.int64)
-    act = np.empty((2, n, total), np.int64)
-    lab = np.empty((n, total), np.float32)
-    u = np.empty((2, n, total), np.float64)
-    rew = np.empty((n, total), np.float32)
-    for t in range(total):
-        if t == horizon:
-            s = dr.start_states(n, size, start, rng)
-        a, b, u[0, :, t], u[1, :, t], y, nxt = _pair_step(
-            s, goals, p, horizon - t % horizon, size, "mixture", temperature, rng, teacher, scale
-        )
-        obs[:, t], nxt_obs[:, t], act[0, :, t], act[1, :, t], lab[:, t] = s, nxt, a, b, y
-        rew[:, t] = dr.rewards(nxt, goals)
-        s = nxt
-    window = rng.integers(0, horizon, n)[:, None] + np.arange(horizon)  # (N, H)
-
-    def cut(x: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(x, window.reshape(window.shape + (1,) * (x.ndim - 2)), axis=1)
-
-    ua, ub = cut(u[0]), cut(u[1])
-    return {
-        "obs": cut(obs), "next_obs": cut(nxt_obs), "action_a": cut(act[0]), "action_b": cut(act[1]),
-        "label": cut(lab), "clean_label": teachers.clean_labels(ua, ub), "utility_a": ua, "utility_b": ub,
-        "context_return": cut(rew).sum(1),
-    }  # fmt: skip
+    steps = _labelled_steps(goals, p, horizon, 2, "mixture", size, start, temperature, rng, teacher, scale)
+    window = rng.integers(0, horizon, len(goals))[:, None] + np.arange(horizon)  # (N, H)
+    cut = {k: np.take_along_axis(x, window.reshape(window.shape + (1,) * (x.ndim - 2)), axis=1)
+           for k, x in steps.items()}  # fmt: skip
+    return _contexts(cut)
 
 
 def _interleave(
