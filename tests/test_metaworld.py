@@ -72,6 +72,9 @@ def test_task_split_is_fixed_and_goals_hidden():
     env = mw.make_env("reach-v3", a[0], 7)
     obs, _ = env.reset(seed=0)
     assert obs.shape == env.observation_space.shape and np.all(obs[-3:] == 0)  # goal hidden
+    shown, _ = mw.make_env("reach-v3", a[0], 7, goal_visible=True).reset(seed=0)
+    np.testing.assert_allclose(shown[list(mw.GOAL)], mw.goal(a[0]), atol=1e-6)  # the goal, where the datasets keep it
+    np.testing.assert_allclose(mw.hide_goal(shown[None])[0], obs, rtol=1e-6)  # what the experts see
     steps = 0
     while True:
         _, _, term, trunc, _ = env.step(env.action_space.sample())
@@ -121,6 +124,9 @@ def test_snapshot_choice_convergence_and_scratch_baseline():
     assert se.has_converged(returns, succ, 1, 0.02)  # 990 <= 1000 * 1.02, and it succeeded
     assert not se.has_converged(returns, succ, 3, 0.02)  # 1000 improved on 450 by far
     assert not se.has_converged(returns, [0, 0, 0, 1, 1, 0], 1, 0.02)  # last one failed
+    rates = [0, 0, 0, 0.9, 1.0, 0.9]  # success rates of stochastic evaluations
+    assert se.has_converged(returns, rates, 1, 0.02, bar=0.9) and not se.has_converged(returns, rates, 1, 0.02)
+    assert not se.has_converged(returns, [0, 0, 0, 1, 1, 0.8], 1, 0.02, bar=0.9)
     hist = [
         {"step": s, "return": r, "success": float(s >= 300)} for s, r in zip(range(0, 600, 100), returns, strict=True)
     ]
@@ -128,6 +134,24 @@ def test_snapshot_choice_convergence_and_scratch_baseline():
     assert se.scratch_baseline(hist, 10_000)["return"] == 1000.0
     with pytest.raises(ValueError):
         se.scratch_baseline(hist[1:], 50)
+
+
+def test_evaluation_steps_are_dense_early():
+    assert se.eval_steps(4000, 1000, 500, 2000) == [500, 1000, 1500, 2000, 3000, 4000]
+    assert se.eval_steps(2500, 1000, 500, 0) == [1000, 2000, 2500]  # the budget's end is always evaluated
+    assert se.eval_steps(200, 100, 500, 5000) == [100, 200]  # no dense step inside a short budget
+    with pytest.raises(ValueError, match="eval_every"):
+        se.eval_steps(1000, 0, 500, 0)
+
+
+def test_lock_step_episodes_match_one_episode_at_a_time():
+    task = mw.task_vectors("reach-v3", 2, 0)[1]
+    envs = [mw.make_env("reach-v3", task, 30) for _ in range(3)]
+    push = np.array([[0.5, -0.2, 0.3, 0.0]] * 3, dtype=np.float32)  # the same action every step
+    returns, success = mw.episodes(lambda o: push[: len(o)], envs)
+    alone, _ = mw.episodes(lambda o: push[:1], envs[:1])
+    assert returns.shape == success.shape == (3,) and np.allclose(returns, alone[0])
+    assert 0 < returns[0] <= 30 * 10  # reach-v3 rewards lie in [0, 10]
 
 
 def test_gaussian_dpt_loss_closed_form():
@@ -147,6 +171,13 @@ def test_policy_sees_only_the_hand():
     moved = obs.clone()
     moved[:, 4:18] += 5.0  # another object position
     torch.testing.assert_close(pol.features(obs), pol.features(moved))
+    goal_moved = obs.clone()
+    goal_moved[:, list(mw.GOAL)] += 1.0
+    torch.testing.assert_close(pol.features(obs), pol.features(goal_moved))  # the goal is hidden
+    assert mw.policy_obs_mask(39, "all")[list(mw.GOAL)].sum() == 0 and mw.policy_obs_mask(39, "all").sum() == 36
+    seeing = dataclasses.replace(TINY, model=ModelConfig(1, 2, 16), policy_obs="goal_visible")
+    pol = metaworld_iprl.build_policy(seeing, "icpo", 39, 4)
+    assert not torch.allclose(pol.features(obs), pol.features(goal_moved))  # the ablation reads it
     with pytest.raises(ValueError, match="policy_obs"):
         mw.policy_obs_mask(39, "goal")
 
@@ -170,11 +201,17 @@ def test_expert_files_cache_and_labels(tiny_expert, tmp_path):
     path, task = tiny_expert
     manifest = io.read_manifest(path)
     assert manifest["steps"] == 200 and set(manifest["checkpoints"]) == {"0.2", "0.3", "0.4", "0.5", "0.8"}
+    # behavior snapshots are trained policies (after SAC's first update at learning_starts = 50)
+    assert all(c["step"] > TINY.sac.learning_starts for c in manifest["checkpoints"].values())
+    ck = manifest["checkpoints"]["0.2"]
+    assert ck["fraction"] == pytest.approx(ck["return"] / manifest["converged_return"])
+    hist = se.Expert.load(path).history()
+    assert [h["step"] for h in hist] == [0, 100, 200] and {"det_return", "det_success"} <= set(hist[0])
     assert not list(path.parent.glob(".tmp-*"))  # nothing half-written left behind
     lines = []
     again = se.train_expert(TINY, 0, task, path.parent, progress=lines.append)
     assert again == path and lines and "cache hit" in lines[0]
-    other = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, learning_rate=1e-3))
+    other = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, learning_rate=3e-4))
     assert se.expert_digest(other, task) != se.expert_digest(TINY, task)  # settings are in the key
 
     expert = se.Expert.load(path)
@@ -188,9 +225,10 @@ def test_expert_files_cache_and_labels(tiny_expert, tmp_path):
         expert.sample(0.9, obs)
 
 
-def test_context_rows_follow_the_preferred_action(tiny_expert):
+@pytest.mark.parametrize("split", ["test", "val_eval"])
+def test_context_rows_follow_the_preferred_action(tiny_expert, split):
     path, task = tiny_expert
-    shard = mwdata.MWShard("test", 0, "high", (0.8, 0.8), 3, (0, 1))
+    shard = mwdata.MWShard(split, 0, "high", (0.8, 0.8), 3, (0, 1))
     tab = mwdata.shard_table(shard, TINY, str(path), task, chunk=2)
     assert tab.num_rows == 3 and tab.drop_columns(["clean_label"]).schema == mwdata.mw_schema(20, 4, 39, 4)
     assert tab.schema.field("clean_label").type.list_size == 20  # the noiseless label, beside the teacher's
@@ -198,7 +236,7 @@ def test_context_rows_follow_the_preferred_action(tiny_expert):
     first_wins = cols["label"][..., None] == 1
     np.testing.assert_allclose(cols["action"], np.where(first_wins, cols["action_a"], cols["action_b"]))
     np.testing.assert_allclose(np.array(tab.column("context_return").to_pylist()), cols["reward"].sum(1), rtol=1e-5)
-    assert np.isfinite(np.array(tab.column("behavior_return").to_pylist())).all()  # held-out rows carry it
+    assert np.isfinite(np.array(tab.column("behavior_return").to_pylist())).all()  # deployment rows carry it
     again = mwdata.shard_table(shard, TINY, str(path), task, chunk=2)
     assert again.equals(tab)  # deterministic given the shard's seed
 
@@ -206,7 +244,7 @@ def test_context_rows_follow_the_preferred_action(tiny_expert):
 def test_icpo_gaussian_objective_prefers_the_preferred_action():
     """One gradient step of eq. 11 moves the policy's mean towards the preferred action."""
     torch.manual_seed(0)
-    m = dataclasses.replace(TINY, model=ModelConfig(n_layer=1, n_head=2, n_embd=16), policy_obs="all")
+    m = dataclasses.replace(TINY, model=ModelConfig(n_layer=1, n_head=2, n_embd=16), policy_obs="goal_visible")
     pol = metaworld_iprl.build_policy(m, "icpo", 3, 2)
     b, h = 8, 5
     pos, neg = torch.full((b, h, 2), 0.5), torch.full((b, h, 2), -0.5)

@@ -1,9 +1,10 @@
 """Per-task SAC experts for Meta-World (appendices E-F), trained by Ray actors and cached on disk.
 
 Each expert is Stable-Baselines3 SAC on one goal-hidden reach task. Every ``sac.eval_every`` steps
-the deterministic policy is evaluated and the actor snapshotted; at the end the snapshots whose
-measured return is closest to each of ``checkpoint_fractions`` of the converged (final) return are
-kept as behavior policies. The converged policy and its twin critic give the advantage labels:
+(every ``sac.dense_eval_every`` early on) the stochastic policy is evaluated over ``sac.eval_episodes``
+episodes and the actor snapshotted; at the end the trained snapshots whose mean return is closest to
+each of ``checkpoint_fractions`` of the converged return (the last three evaluations') are kept as
+behavior policies. The converged policy and its twin critic give the advantage labels:
 A*(s, a) ~ Q(s, a) - E_{a'~pi}[Q(s, a')], Q the minimum of the twin critics (appendix F).
 
 An expert is written to ``<root>/<hash>/`` through a staging folder and committed with its manifest
@@ -43,21 +44,35 @@ def choose_snapshots(returns: Sequence[float], reference: float, fractions: Sequ
 
 
 def converged_return(returns: Sequence[float], last: int = 3) -> float:
-    """The converged return: the mean of the last ``last`` evaluations (one evaluation of SAC is noisy:
-    measured here, one reach task went 1287 -> 1165 between two evaluations 2500 steps apart)."""
+    """The converged return: the mean of the last ``last`` evaluations (each already a mean over
+    ``sac.eval_episodes`` stochastic episodes; SAC's return still moves between evaluations)."""
     if not returns:
         raise ValueError("no evaluations")
     return float(np.mean(returns[-last:]))
 
 
-def has_converged(returns: Sequence[float], successes: Sequence[float], patience: int, tol: float) -> bool:
-    """True when the last ``patience`` evaluations all succeeded and none improved the best earlier
-    return by more than ``tol`` (relative). ``patience = 0`` never converges (fixed budget)."""
+def has_converged(
+    returns: Sequence[float], successes: Sequence[float], patience: int, tol: float, bar: float = 1.0
+) -> bool:
+    """True when the last ``patience`` evaluations all had a success rate of at least ``bar`` and none
+    improved the best earlier return by more than ``tol`` (relative). ``patience = 0`` never converges
+    (fixed budget)."""
     if patience <= 0 or len(returns) <= patience:
         return False
     best_before = max(returns[:-patience])
     recent = returns[-patience:]
-    return all(s >= 1.0 for s in successes[-patience:]) and max(recent) <= best_before * (1 + tol)
+    return all(s >= bar for s in successes[-patience:]) and max(recent) <= best_before * (1 + tol)
+
+
+def eval_steps(max_steps: int, every: int, dense_every: int, dense_until: int) -> list[int]:
+    """The training steps after which the policy is evaluated and snapshotted: every ``dense_every``
+    up to ``dense_until`` (early training, where the low-quality snapshots lie), then every ``every``,
+    and ``max_steps`` last."""
+    if every < 1 or dense_every < 1:
+        raise ValueError(f"sac.eval_every and sac.dense_eval_every must be >= 1, got {every} and {dense_every}")
+    dense = range(dense_every, min(dense_until, max_steps) + 1, dense_every)
+    start = dense[-1] if dense else 0
+    return sorted({*dense, *range(start + every, max_steps + 1, every), max_steps})
 
 
 def critic_advantage(
@@ -88,19 +103,9 @@ def expert_digest(m: MetaWorldConfig, task: np.ndarray) -> str:
             "horizon": m.horizon,
             "task": [round(float(x), 10) for x in task],
             "fractions": list(m.checkpoint_fractions),
-            "version": 1,
+            "version": 2,  # 2: snapshots chosen by stochastic returns, none before learning starts
         },
     )
-
-
-def evaluate_policy(predict: Callable[[np.ndarray], np.ndarray], env: Any) -> tuple[float, float]:
-    """Return and success (1 if the task was solved at any step) of one episode."""
-    obs, _ = env.reset(seed=0)
-    ret, success, done = 0.0, 0.0, False
-    while not done:
-        obs, r, term, trunc, info = env.step(predict(obs))
-        ret, success, done = ret + float(r), max(success, float(info.get("success", 0.0))), term or trunc
-    return ret, success
 
 
 def train_expert(
@@ -118,7 +123,8 @@ def train_expert(
     device = (
         "cuda" if sc.device == "auto" and torch.cuda.is_available() else ("cpu" if sc.device == "auto" else sc.device)
     )
-    env, eval_env = mw.make_env(m.env_name, task, m.horizon), mw.make_env(m.env_name, task, m.horizon)
+    env = mw.make_env(m.env_name, task, m.horizon)
+    eval_envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(max(1, sc.eval_episodes))]
     model = SAC(
         "MlpPolicy",
         env,
@@ -126,6 +132,8 @@ def train_expert(
         buffer_size=sc.buffer_size,
         batch_size=sc.batch_size,
         learning_starts=sc.learning_starts,
+        train_freq=sc.train_freq,
+        gradient_steps=sc.gradient_steps,
         policy_kwargs={"net_arch": list(sc.net_arch)},
         seed=sc.seed,
         device=device,
@@ -133,29 +141,45 @@ def train_expert(
     )
     # SB3 otherwise configures a logger on every learn() call, each making an empty /tmp/SB3-<time> folder
     model.set_logger(Logger(folder=None, output_formats=[]))
-    predict = lambda o: model.predict(o, deterministic=True)[0]  # noqa: E731
+
+    @torch.no_grad()
+    def measure(step: int, seconds: float) -> dict[str, float]:
+        """The stochastic policy over ``eval_episodes`` episodes (what a behavior snapshot is: contexts
+        sample it) and the deterministic one over one (reach-v3 is deterministic given its task)."""
+        model.actor.eval()
+        act = lambda o, det: model.actor(torch.as_tensor(o, device=model.device), deterministic=det).cpu().numpy()  # noqa: E731
+        ret, succ = mw.episodes(lambda o: act(o, False), eval_envs)
+        det_ret, det_succ = mw.episodes(lambda o: act(o, True), eval_envs[:1])
+        model.actor.train()
+        return {
+            "step": step, "return": float(ret.mean()), "success": float(succ.mean()),
+            "det_return": float(det_ret[0]), "det_success": float(det_succ[0]), "seconds": seconds,
+        }  # fmt: skip
+
     t0 = time.perf_counter()
-    ret, succ = evaluate_policy(predict, eval_env)
-    history = [{"step": 0, "return": ret, "success": succ, "seconds": 0.0}]
+    history = [measure(0, 0.0)]
     snapshots = [copy.deepcopy(model.actor.state_dict())]
     steps = 0
-    while steps < sc.max_steps:
-        chunk = min(sc.eval_every, sc.max_steps - steps)
-        model.learn(chunk, reset_num_timesteps=False)
-        steps += chunk
-        ret, succ = evaluate_policy(predict, eval_env)
-        history.append({"step": steps, "return": ret, "success": succ, "seconds": time.perf_counter() - t0})
+    for target in eval_steps(sc.max_steps, sc.eval_every, sc.dense_eval_every, sc.dense_eval_until):
+        model.learn(target - steps, reset_num_timesteps=False)
+        steps = target
+        history.append(measure(steps, time.perf_counter() - t0))
         snapshots.append(copy.deepcopy(model.actor.state_dict()))
+        h = history[-1]
         progress(
-            f"[expert task {task_id}] step {steps}/{sc.max_steps} return {ret:.1f} success {succ:.0f} "
+            f"[expert task {task_id}] step {steps}/{sc.max_steps} return {h['return']:.1f} success {h['success']:.1f} "
             f"({time.perf_counter() - t0:.0f}s, {steps / (time.perf_counter() - t0):.0f} steps/s)"
         )
-        rets = [h["return"] for h in history]
-        if has_converged(rets, [h["success"] for h in history], sc.converge_patience, sc.converge_tol):
+        rets, succs = [h["return"] for h in history], [h["success"] for h in history]
+        patience = sc.converge_patience if steps >= sc.converge_min_steps else 0
+        if has_converged(rets, succs, patience, sc.converge_tol, sc.converge_success):
             progress(f"[expert task {task_id}] converged at step {steps}")
             break
     reference = converged_return([h["return"] for h in history])
-    chosen = choose_snapshots([h["return"] for h in history], reference, m.checkpoint_fractions)
+    # behavior snapshots are trained policies: none from before SAC's first update
+    trained = [i for i, h in enumerate(history) if h["step"] > sc.learning_starts] or [len(history) - 1]
+    picked = choose_snapshots([history[i]["return"] for i in trained], reference, m.checkpoint_fractions)
+    chosen = [trained[i] for i in picked]
 
     def write(tmp: Path) -> dict[str, int]:
         model.save(tmp / MODEL_FILE)
@@ -177,14 +201,19 @@ def train_expert(
             "converged_return": reference,
             "converged_success": float(np.mean([h["success"] for h in history[-3:]])),
             "checkpoints": {
-                f"{f:g}": {"step": history[i]["step"], "return": history[i]["return"], "success": history[i]["success"]}
+                f"{f:g}": {
+                    "step": history[i]["step"],
+                    "return": history[i]["return"],
+                    "success": history[i]["success"],
+                    "fraction": history[i]["return"] / reference if reference else float("nan"),
+                }  # fmt: skip
                 for f, i in zip(m.checkpoint_fractions, chosen, strict=True)
             },
         }
 
     out = io.write_atomically(root, digest, write, manifest)
-    env.close()
-    eval_env.close()
+    for e in (env, *eval_envs):
+        e.close()
     return out
 
 
@@ -198,9 +227,16 @@ def scratch_baseline(history: list[dict[str, float]], budget_steps: int) -> dict
 
 
 # ------------------------------------------------------------------------------------------ using
+def _seen(obs: np.ndarray) -> torch.Tensor:
+    """What an expert's networks see of ``obs``: the goal hidden, as in its training (the datasets'
+    environments record the goal for the ``goal_visible`` ablation)."""
+    return torch.from_numpy(mw.hide_goal(obs))
+
+
 @dataclass
 class Expert:
-    """A trained expert on CPU: its behavior snapshots, converged actor and twin critic."""
+    """A trained expert on CPU: its behavior snapshots, converged actor and twin critic. Every method
+    takes observations with or without the goal, and hides it."""
 
     path: Path
     manifest: dict[str, Any]
@@ -230,17 +266,17 @@ class Expert:
         key = fraction if isinstance(fraction, str) else f"{fraction:g}"
         if key not in self.actors:
             raise KeyError(f"expert {self.path} has no checkpoint {key!r}; it has {sorted(self.actors)}")
-        return self.actors[key](torch.as_tensor(obs, dtype=torch.float32), deterministic=False).numpy()
+        return self.actors[key](_seen(obs), deterministic=False).numpy()
 
     @torch.no_grad()
     def sample_converged(self, obs: np.ndarray) -> np.ndarray:
         """Stochastic actions ``(N, d)`` of the converged policy."""
-        return self.model.actor(torch.as_tensor(obs, dtype=torch.float32), deterministic=False).numpy()
+        return self.model.actor(_seen(obs), deterministic=False).numpy()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The converged expert's deterministic actions ``(N, d)`` (DPT's optimal-action labels)."""
-        return self.model.actor(torch.as_tensor(obs, dtype=torch.float32), deterministic=True).numpy()
+        return self.model.actor(_seen(obs), deterministic=True).numpy()
 
     @torch.no_grad()
     def advantage(self, obs: np.ndarray, actions: np.ndarray, n_samples: int) -> np.ndarray:
@@ -252,5 +288,5 @@ class Expert:
         def sample(o: torch.Tensor) -> torch.Tensor:
             return self.model.actor(o, deterministic=False)
 
-        o = torch.as_tensor(obs, dtype=torch.float32)
+        o = _seen(obs)
         return critic_advantage(q, sample, o, torch.as_tensor(actions, dtype=torch.float32), n_samples).numpy()

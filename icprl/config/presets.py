@@ -43,7 +43,9 @@ def preset(name: str) -> ExperimentConfig:
                 n_tasks=4,
                 n_test_tasks=1,
                 n_val_tasks=1,
-                sac=SACConfig(max_steps=300, eval_every=150),
+                sac=SACConfig(
+                    max_steps=300, eval_every=150, dense_eval_every=150, learning_starts=100, eval_episodes=2
+                ),
                 contexts_per_task=4,
                 eval_contexts_per_task=1,
                 queries_per_context=4,
@@ -77,13 +79,14 @@ def preset(name: str) -> ExperimentConfig:
                 algos=("icpo",),
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=2000, eval_every=200, patience=3),
             ),
-            # 16 tasks x 15k SAC steps is about 32 minutes on 2 cores; the SAC settings are the paper's
-            # (SB3 defaults) with a step budget instead of training to convergence.
+            # 28 tasks as the paper's split asks (20 pretraining, 3 validation, 5 held out); SAC trains to
+            # convergence (success 0.9 of 10 stochastic episodes, return flat for 3 evaluations) between
+            # 15k and 30k steps: about 25k steps at most made every measured task's return plateau
             metaworld=MetaWorldConfig(
-                n_tasks=16,
-                n_test_tasks=3,
-                n_val_tasks=2,
-                sac=SACConfig(max_steps=15_000),
+                n_tasks=28,
+                n_test_tasks=5,
+                n_val_tasks=3,
+                sac=SACConfig(max_steps=30_000, converge_patience=3, converge_min_steps=15_000),
                 contexts_per_task=200,
                 sac_scratch_episodes=100,
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
@@ -118,7 +121,7 @@ def preset(name: str) -> ExperimentConfig:
                 train=TrainConfig(batch_size=32, max_steps=100_000, eval_every=1000, patience=10, icpo_queries=0),
             ),
             metaworld=MetaWorldConfig(
-                sac=SACConfig(max_steps=150_000, converge_patience=4),
+                sac=SACConfig(max_steps=150_000, converge_patience=4, converge_min_steps=15_000),
                 contexts_per_task=1000,
                 eval_contexts_per_task=10,
                 queries_per_context=150,
@@ -172,7 +175,7 @@ def check(cfg: ExperimentConfig) -> ExperimentConfig:
             n_tasks=3,
             n_test_tasks=1,
             n_val_tasks=1,
-            sac=r(m.sac, max_steps=300, eval_every=100, converge_patience=0),
+            sac=r(m.sac, max_steps=300, eval_every=100, dense_eval_every=100, learning_starts=100, converge_patience=0),
             eval_contexts_per_task=1,
             sac_scratch_episodes=2,
             train=r(m.train, **steps),

@@ -190,22 +190,41 @@ class BanditConfig:
 
 @dataclass(frozen=True)
 class SACConfig:
-    """Stable-Baselines3 SAC for the per-task Meta-World experts (SB3 defaults unless stated)."""
+    """Stable-Baselines3 SAC for the per-task Meta-World experts (SB3 defaults unless stated).
+
+    Width, batch, learning rate and warm-up are not SB3's defaults ([256, 256], 256, 3e-4, 100): on
+    reach-v3 here the defaults reached success at about 40k steps at 76-88 steps/s, these at 7-15k
+    at 125-160 steps/s (docs/results.md, "SAC experts")."""
 
     max_steps: int = 150_000
     """Environment steps at most (the ``paper`` preset: 1000 episodes of 150 steps)."""
-    eval_every: int = 2500
-    """Evaluate the deterministic policy (one episode: reach-v3 is deterministic given its task) and
-    snapshot the actor every this many steps."""
+    eval_every: int = 1000
+    """Evaluate the policy and snapshot the actor every this many steps (after ``dense_eval_until``)."""
+    dense_eval_every: int = 500
+    """... and every this many steps up to ``dense_eval_until``: the low-quality snapshots (20 % of the
+    converged return) lie in the first few thousand steps."""
+    dense_eval_until: int = 5000
+    eval_episodes: int = 10
+    """Stochastic episodes per evaluation: a snapshot's return is their mean (contexts sample the
+    behavior policies), and the converged return is the mean of the last three evaluations."""
     converge_patience: int = 0
     """0: train for ``max_steps``. Otherwise stop once the evaluated return has not improved by more
-    than ``converge_tol`` (relative) for this many evaluations in a row *and* success is 1."""
+    than ``converge_tol`` (relative) for this many evaluations in a row *and* each had a success rate
+    of at least ``converge_success``."""
     converge_tol: float = 0.02
-    learning_rate: float = 3e-4
-    batch_size: int = 256
+    converge_success: float = 0.9
+    converge_min_steps: int = 0
+    """No convergence before this many steps: reach's success comes well before its return's plateau
+    (one task succeeded at 10k steps with return 880 and plateaued at 1350 from 16k)."""
+    learning_rate: float = 1e-3
+    batch_size: int = 128
     buffer_size: int = 1_000_000
-    learning_starts: int = 100
-    net_arch: tuple[int, ...] = (256, 256)
+    learning_starts: int = 1500
+    """Uniform random actions for this many steps before the first update (10 episodes of 150)."""
+    net_arch: tuple[int, ...] = (128, 128)
+    train_freq: int = 1
+    """Environment steps between updates (SB3's ``train_freq``; ``gradient_steps`` updates each)."""
+    gradient_steps: int = 1
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "cpu"
     """SB3's device. Small MLPs at batch 256 run faster on a CPU core than on a GPU; ``auto`` takes CUDA."""
@@ -247,10 +266,12 @@ class MetaWorldConfig:
     data_seed: int = 0
     reward_scale: float = 0.1
     """Rewards enter DPT's context tokens multiplied by this (reach-v3 rewards lie in [0, 10])."""
-    policy_obs: Literal["all", "proprio"] = "proprio"
-    """What the transformer policies see of each observation: everything, or only the hand
-    (:data:`icprl.tasks.metaworld_reach.PROPRIO`). The object's position is fixed per task and
-    irrelevant to reach, so it identifies pretraining tasks without saying anything about the goal."""
+    policy_obs: Literal["proprio", "all", "goal_visible"] = "proprio"
+    """What the transformer policies see of each observation: only the hand
+    (:data:`icprl.tasks.metaworld_reach.PROPRIO`), everything but the goal (``all``), or everything with
+    the goal (``goal_visible``: appendix D's literal observation, an ablation that shows how much of a
+    return is reading the goal rather than learning it in context). The object's position is fixed per
+    task and irrelevant to reach, so it identifies pretraining tasks without saying anything about the goal."""
     sac_scratch_episodes: int = 1000
     """SAC-from-scratch baseline: the best evaluated snapshot of the held-out task's SAC run within
     this many episodes (section 7); must not exceed ``sac.max_steps / horizon``."""

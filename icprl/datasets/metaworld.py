@@ -5,8 +5,9 @@ checkpoints (pretraining: the 20 % and the 80 % one; deployment at quality q: bo
 labelled by Bradley-Terry on the converged critic's advantage A*, and the environment steps with the
 preferred one. The same row holds the I-PRL view (the pair and its label), the DPT view (the action
 taken and its true reward) and DPT/DP²T's query states (from another trajectory of the same task)
-labelled with the converged expert's deterministic action. Held-out rows also carry the return of
-an episode of the plain checkpoint (the behavior policy the context quality names).
+labelled with the converged expert's deterministic action. Deployment rows (split ``test``: the
+held-out tasks; ``val_eval``: the validation tasks, for choosing settings without the held-out ones)
+also carry the return of an episode of the plain checkpoint (the behavior policy the quality names).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ from icprl.tasks import metaworld_reach as mw
 from icprl.tasks import teachers
 
 TABLE = "mw"
+DEPLOY_SPLITS = {"test": "test", "val": "val_eval"}
+"""The table split holding each evaluation split's deployment contexts (``eval.split``: held-out or
+validation tasks; the ``val`` split itself holds the validation tasks' pretraining contexts)."""
 PRETRAIN = "mixed"
 """The ``quality`` of pretraining contexts (pairs from two checkpoints)."""
 
@@ -116,14 +120,6 @@ def pair_rollout(
     return ro
 
 
-def policy_rollout(
-    act: Callable[[np.ndarray], np.ndarray], envs: list[Any], horizon: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Returns and successes ``(N,)`` of lock-step episodes of ``act(obs (N, o)) -> (N, d)``."""
-    ro = trajectories(act, envs, horizon)
-    return ro.reward.sum(1), ro.success
-
-
 def trajectories(act: Callable[[np.ndarray], np.ndarray], envs: list[Any], horizon: int) -> Rollout:
     """Lock-step episodes of ``act(obs (N, o)) -> (N, d)``, every step recorded (``action`` = taken;
     ``first`` / ``second`` / ``label`` unused)."""
@@ -153,7 +149,7 @@ def shard_table(shard: MWShard, m: MetaWorldConfig, expert_path: str, task: np.n
     torch.manual_seed(int(np.random.SeedSequence(shard.seed).generate_state(1)[0]))
     rng = np.random.default_rng(np.random.SeedSequence(shard.seed))
     expert = Expert.load(expert_path)
-    envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(min(chunk, shard.n_contexts))]
+    envs = [mw.make_env(m.env_name, task, m.horizon, goal_visible=True) for _ in range(min(chunk, shard.n_contexts))]
     obs_dim, act_dim = mw.spaces(m.env_name)
     parts: list[dict[str, np.ndarray]] = []
     for lo in range(0, shard.n_contexts, len(envs)):
@@ -164,8 +160,8 @@ def shard_table(shard: MWShard, m: MetaWorldConfig, expert_path: str, task: np.n
         times = rng.integers(0, m.horizon, size=(k, m.queries_per_context))
         query_obs = ro.obs[src[:, None], times]  # (k, Q, o)
         query_action = expert.act(query_obs.reshape(-1, obs_dim)).reshape(k, -1, act_dim)
-        if shard.split == "test":
-            b_ret, b_succ = policy_rollout(lambda o: expert.sample(shard.fractions[1], o), envs[:k], m.horizon)
+        if shard.split in DEPLOY_SPLITS.values():
+            b_ret, b_succ = mw.episodes(lambda o: expert.sample(shard.fractions[1], o), envs[:k])
         else:
             b_ret, b_succ = np.full(k, np.nan), np.full(k, np.nan)
         parts.append(
@@ -294,12 +290,13 @@ def pretrain_chunks(
                 yield j, split, t, c, min(per_shard, per_task - lo)
 
 
-def split_rows(m: MetaWorldConfig, per_task: int, per_test_quality: int) -> dict[str, int]:
+def split_rows(m: MetaWorldConfig, per_task: int, per_test_quality: int, val_eval: bool = False) -> dict[str, int]:
     """Rows per split of a table with ``per_task`` rows per pretraining task and ``per_test_quality``
-    per held-out task and quality."""
+    per held-out task and quality (and per validation task and quality, with ``val_eval``)."""
     n = {k: len(v) for k, v in mw.task_split(m.n_tasks, m.n_test_tasks, m.n_val_tasks).items()}
-    test = n["test"] * len(QUALITIES) * per_test_quality
-    return {"train": n["train"] * per_task, "val": n["val"] * per_task, "test": test}
+    per_deploy_task = len(QUALITIES) * per_test_quality
+    rows = {"train": n["train"] * per_task, "val": n["val"] * per_task, "test": n["test"] * per_deploy_task}
+    return {**rows, "val_eval": n["val"] * per_deploy_task} if val_eval else rows
 
 
 def tasks_and_split(m: MetaWorldConfig) -> tuple[np.ndarray, dict[str, list[int]]]:
@@ -321,9 +318,10 @@ def plan(m: MetaWorldConfig, experts: dict[int, str], pretrain_teacher: str = te
         MWShard(split, t, PRETRAIN, m.pair_fractions, n, (m.data_seed, j, t, c), pre.name)
         for j, split, t, c, n in pretrain_chunks(splits, m.contexts_per_task)
     ]
-    for t in splits["test"]:
-        for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
-            shards.append(MWShard("test", t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, 2, t, qi), dep.name))
+    for j, (split, tasks_of) in enumerate((("test", "test"), ("val_eval", "val")), start=2):
+        for t in splits[tasks_of]:
+            for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
+                shards.append(MWShard(split, t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, j, t, qi), dep.name))
     data_part = {k: v for k, v in to_dict(m).items() if k in DATA_FIELDS}
     fit_digest, digest = digests(data_part, TABLE, experts, len(tasks), pre, dep)
     return MWPlan(

@@ -81,7 +81,7 @@ def shard_table(
     torch.manual_seed(int(np.random.SeedSequence(shard.seed).generate_state(1)[0]))
     rng = np.random.default_rng(np.random.SeedSequence(shard.seed))
     expert = Expert.load(expert_path)
-    envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(min(chunk, shard.n_pairs))]
+    envs = [mw.make_env(m.env_name, task, m.horizon, goal_visible=True) for _ in range(min(chunk, shard.n_pairs))]
     obs_dim, act_dim = mw.spaces(m.env_name)
     parts: list[dict[str, np.ndarray]] = []
     for lo in range(0, shard.n_pairs, len(envs)):

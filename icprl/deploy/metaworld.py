@@ -38,7 +38,7 @@ def deploy_tokens(
     for lo in range(0, n, chunk):
         ids = list(range(lo, min(lo + chunk, n)))
         cache = policy.encode_context(tokens(ids))  # type: ignore[operator]
-        envs = [mw.make_env(m.env_name, tasks[i], m.horizon) for i in ids]
+        envs = [mw.make_env(m.env_name, tasks[i], m.horizon, goal_visible=True) for i in ids]
         obs = np.stack([e.reset(seed=0)[0] for e in envs]).astype(np.float32)
         ro = mwdata.Rollout(len(ids), m.horizon, obs.shape[1], envs[0].action_space.shape[0])
         for t in range(m.horizon):

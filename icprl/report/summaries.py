@@ -101,12 +101,12 @@ def expert_history(expert: str) -> list[dict[str, float]]:
 
 
 def metaworld_references(
-    m: MetaWorldConfig, meta: Any, experts: Sequence[Mapping[str, Any]], splits: Mapping[str, list[int]]
+    m: MetaWorldConfig, meta: Any, experts: Sequence[Mapping[str, Any]], deployed: Sequence[int]
 ) -> dict[str, Any]:
-    """Behavior, context, expert and SAC-from-scratch figures on the held-out tasks. ``meta`` is any
-    per-context record with ``task_id``, ``quality``, ``context_return``, ``behavior_return`` and
-    ``behavior_success``."""
-    test = splits["test"]
+    """Behavior, context, expert and SAC-from-scratch figures on the ``deployed`` tasks (the held-out
+    or the validation ones). ``meta`` is any per-context record with ``task_id``, ``quality``,
+    ``context_return``, ``behavior_return`` and ``behavior_success``."""
+    test = list(deployed)
     out: dict[str, Any] = {"behavior": {}, "behavior_success": {}, "context": {}}
     for q in QUALITIES:
         sel = meta.quality == q
@@ -131,10 +131,10 @@ def metaworld_rows(
     seeds: Sequence[int],
     meta: Any,
     experts: Sequence[Mapping[str, Any]],
-    splits: Mapping[str, list[int]],
+    deployed: Sequence[int],
 ) -> list[MetaWorldRow]:
-    """Rows per algorithm and quality, then the behavior's and SAC from scratch's."""
-    ref = metaworld_references(m, meta, experts, splits)
+    """Rows per algorithm and quality, then the behavior's and SAC from scratch's, on the ``deployed`` tasks."""
+    ref = metaworld_references(m, meta, experts, deployed)
     rows = []
     for algo in algos:
         for q in QUALITIES:

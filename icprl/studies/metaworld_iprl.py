@@ -58,10 +58,11 @@ class MetaWorldIPRL(StudyBase):
     name, title, env, setting = "metaworld_iprl", "Meta-World reach I-PRL", "metaworld_reach", "iprl"
     algo_field, train_field = "metaworld.algos", "metaworld.train"
     sections = ("metaworld",)
+    eval_splits = ("test", "val")
 
     def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
         m = cfg.metaworld
-        return {mwdata.TABLE: mwdata.split_rows(m, m.contexts_per_task, m.eval_contexts_per_task)}
+        return {mwdata.TABLE: mwdata.split_rows(m, m.contexts_per_task, m.eval_contexts_per_task, val_eval=True)}
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         m = cfg.metaworld
@@ -114,7 +115,7 @@ class MetaWorldIPRL(StudyBase):
         policy = build_policy(m, spec["algo"], spec["obs_dim"], spec["act_dim"])
         policy.load_state_dict(ckpt["state_dict"])
         policy.eval()
-        batch, meta = mwdata.load(dataset, split)
+        batch, meta = mwdata.load(dataset, mwdata.DEPLOY_SPLITS[split])
         t0 = time.perf_counter()
         returns, success = deploy_offline(policy, batch, meta.task, m)
         return Evaluation(returns, meta.task_id, meta.quality, time.perf_counter() - t0, len(returns), success=success)
@@ -123,8 +124,9 @@ class MetaWorldIPRL(StudyBase):
         cfg, m = ctx.cfg, ctx.cfg.metaworld
         infos = mwdata.expert_infos(ctx.experts)
         splits = ctx.plan.info.splits
-        meta = mwdata.load(ctx.dataset, "test")[1]
-        rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits)
+        split = cfg.eval.split
+        meta = mwdata.load(ctx.dataset, mwdata.DEPLOY_SPLITS[split])[1]
+        rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits[split])
         c = self.common(ctx)
         return builders.metaworld(c, m, ctx.evals, rows, infos, splits, m.algos)
 

@@ -161,7 +161,7 @@ class MetaWorldTPRL(TPRLStudyBase):
         infos = mwdata.expert_infos(ctx.experts)
         splits = ctx.plan.info.splits
         meta = mtdata.load(ctx.dataset, "test")[1]
-        rows = metaworld_rows(m, ctx.evals, t.algos, cfg.seeds, meta, infos, splits)
+        rows = metaworld_rows(m, ctx.evals, t.algos, cfg.seeds, meta, infos, splits["test"])
         reward_metrics = reward_summaries(ctx.evals, cfg.seeds, t.algos)
         figures: tuple[Path, ...] = ()
         if "icrg" in t.algos:

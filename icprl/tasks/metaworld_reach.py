@@ -1,8 +1,10 @@
-"""Meta-World ML1 reach (metaworld 3.x, ``reach-v3``) with the goal hidden from the observation.
+"""Meta-World ML1 reach (metaworld 3.x, ``reach-v3``) with the goal hidden from the policies.
 
 A task is ML1's ``rand_vec`` (object position, then goal position): the environment is rebuilt from
 it anywhere (a Ray worker, a test) without pickling environments. ML1 sets ``partially_observable``,
-which zeroes the goal's three observation entries, so a policy must infer the goal from its context.
+which zeroes the goal's three observation entries (:data:`GOAL`). The SAC experts train that way. The
+datasets and deployments record the goal (``goal_visible``) so that ``metaworld.policy_obs`` decides
+what an in-context policy sees: by default not the goal, which it must infer from its context.
 Episodes are cut at ``horizon`` steps (Meta-World's own limit is 500). Given its task, reach-v3 is
 deterministic: a deterministic policy's return is measured by one episode.
 """
@@ -10,6 +12,7 @@ deterministic: a deterministic policy's return is measured by one episode.
 from __future__ import annotations
 
 import pickle
+from collections.abc import Callable, Sequence
 from functools import lru_cache
 
 import gymnasium as gym
@@ -45,16 +48,36 @@ def task_split(n_tasks: int, n_test: int, n_val: int) -> dict[str, list[int]]:
     return {"train": ids[:n_train], "val": ids[n_train : n_train + n_val], "test": ids[n_train + n_val :]}
 
 
-def make_env(env_name: str, task: np.ndarray, horizon: int) -> gym.Env:
-    """The goal-hidden environment of one task, cut at ``horizon`` steps."""
+def make_env(env_name: str, task: np.ndarray, horizon: int, goal_visible: bool = False) -> gym.Env:
+    """The environment of one task, cut at ``horizon`` steps, its goal's observation entries zeroed
+    (ML1's partial observability) unless ``goal_visible``."""
 
     if env_name not in ALL_V3_ENVIRONMENTS:
         raise ValueError(f"unknown Meta-World environment {env_name!r}")
     cls = ALL_V3_ENVIRONMENTS[env_name]
     env = cls()
-    data = {"rand_vec": np.asarray(task, dtype=np.float64), "env_cls": cls, "partially_observable": True}
+    data = {"rand_vec": np.asarray(task, dtype=np.float64), "env_cls": cls, "partially_observable": not goal_visible}
     env.set_task(metaworld.Task(env_name=env_name, data=pickle.dumps(data)))
     return gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
+
+
+def episodes(act: Callable[[np.ndarray], np.ndarray], envs: Sequence[gym.Env]) -> tuple[np.ndarray, np.ndarray]:
+    """Return and success (1 if the task was solved at any step) ``(N,)`` of one lock-step episode in
+    each of ``envs`` (all cut at the same horizon), acting with ``act(obs (N, o)) -> (N, d)``."""
+    obs = np.stack([e.reset(seed=0)[0] for e in envs])
+    returns, success = np.zeros(len(envs)), np.zeros(len(envs))
+    done = False
+    while not done:
+        actions = act(obs.astype(np.float32))
+        out = []
+        for i, env in enumerate(envs):
+            o, r, term, trunc, info = env.step(actions[i])
+            returns[i] += float(r)
+            success[i] = max(success[i], float(info.get("success", 0.0)))
+            done = done or term or trunc
+            out.append(o)
+        obs = np.stack(out)
+    return returns, success
 
 
 def spaces(env_name: str) -> tuple[int, int]:
@@ -71,17 +94,33 @@ def goal(task: np.ndarray) -> np.ndarray:
 
 PROPRIO = (0, 1, 2, 3, 18, 19, 20, 21)
 """Observation entries of the hand (xyz, gripper opening) in the current and the previous frame;
-the others are the (irrelevant to reach) object's pose, a second object's zeros, and the hidden goal."""
+the others are the (irrelevant to reach) object's pose, a second object's zeros, and the goal."""
+GOAL = (36, 37, 38)
+"""Observation entries of the goal's xyz (zero where the goal is hidden)."""
+POLICY_OBS = ("proprio", "all", "goal_visible")
+
+
+def hide_goal(obs: np.ndarray) -> np.ndarray:
+    """``obs (..., 39)`` with the goal's entries zeroed: what the goal-hidden SAC experts trained on."""
+    out = np.array(obs, dtype=np.float32, copy=True)
+    out[..., list(GOAL)] = 0.0
+    return out
 
 
 def policy_obs_mask(obs_dim: int, which: str) -> np.ndarray:
-    """1 for the observation entries a policy sees: ``all`` or ``proprio`` (:data:`PROPRIO`)."""
-    if which == "all":
+    """1 for the observation entries an in-context policy sees: ``proprio`` (:data:`PROPRIO`, the
+    default), ``all`` (every entry but the goal: ML1's partially observable observation) or
+    ``goal_visible`` (every entry, the goal's too: appendix D's observation, an ablation)."""
+    if which not in POLICY_OBS:
+        raise ValueError(f"metaworld.policy_obs must be one of {', '.join(POLICY_OBS)}, got {which!r}")
+    if which == "goal_visible":
         return np.ones(obs_dim)
+    if obs_dim != 39:
+        raise ValueError(f"metaworld.policy_obs={which} expects Meta-World's 39-d observation, got {obs_dim}")
     if which == "proprio":
-        if obs_dim != 39:
-            raise ValueError(f"metaworld.policy_obs=proprio expects Meta-World's 39-d observation, got {obs_dim}")
         mask = np.zeros(obs_dim)
         mask[list(PROPRIO)] = 1
         return mask
-    raise ValueError(f"metaworld.policy_obs must be 'all' or 'proprio', got {which!r}")
+    mask = np.ones(obs_dim)
+    mask[list(GOAL)] = 0
+    return mask
