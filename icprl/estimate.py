@@ -10,7 +10,8 @@ model of this kind of machine and of Ray's fixed costs:
   126 tokens, 110 ms; 6 x 256 at batch 32 and 201 tokens, 2,016 ms);
 - each fit pays ``FIT_STARTUP`` seconds of Ray Train start-up (measured on the smoke sweep: a
   controller, a worker and helper actors, about 24 s of CPU on 2 cores) and its evaluation;
-- SAC experts run ``SAC_STEPS_PER_S`` environment steps a second per actor (the bench: 69-77);
+- SAC experts run ``SAC_STEPS_PER_S`` environment steps a second per actor, their evaluations
+  included, for :func:`expected_sac_steps` steps;
 - trials run ``concurrent`` at a time (the sweep's rule: cluster CPUs // CPUs per fit).
 
 Early stopping usually ends a fit before ``max_steps``, which the estimate assumes it reaches, so
@@ -22,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from icprl.config import ModelConfig, TrainConfig
+from icprl.config import ModelConfig, SACConfig, TrainConfig
 
 STEP_OVERHEAD = 0.02
 """Seconds per optimiser step and layer that do not scale with FLOPs (kernel launches, Python)."""
@@ -32,8 +33,20 @@ FIT_STARTUP = 30.0
 """Seconds of Ray Train start-up per fit, in wall time with two fits side by side on 2 cores."""
 MUJOCO_STEPS_PER_S = 1300.0
 """Meta-World rollout steps a second over 2 Ray workers (the bench: 2,627 contexts of 150 steps in 299 s)."""
-SAC_STEPS_PER_S = 70.0
-"""SB3 SAC environment steps per second per expert actor."""
+SAC_STEPS_PER_S = 100.0
+"""SB3 SAC environment steps per second per expert actor, evaluations included (the laptop preset's
+experts, two actors on 2 cores: 99-103, 2026-12-17)."""
+CONVERGED_AFTER = 1.2
+"""A converging expert's steps over its ``converge_min_steps`` (measured on the laptop experts)."""
+
+
+def expected_sac_steps(sac: SACConfig) -> int:
+    """Steps an expert is expected to train: its budget, or about its minimum when it stops at convergence."""
+    if sac.converge_patience <= 0:
+        return sac.max_steps
+    return min(
+        sac.max_steps, int(max(sac.converge_min_steps, sac.eval_every * (sac.converge_patience + 1)) * CONVERGED_AFTER)
+    )
 
 
 def duration(seconds: float) -> str:

@@ -13,9 +13,11 @@ import pytest
 import ray
 import torch
 
+from icprl import estimate
 from icprl.behavior import sac_experts as se
 from icprl.config import MetaWorldConfig, ModelConfig, SACConfig, preset
 from icprl.datasets import metaworld as mwdata
+from icprl.datasets import mw_labels
 from icprl.models import transformer as tfm
 from icprl.models.gaussian import GaussianPolicy
 from icprl.objectives.dpt import dpt_gaussian_loss
@@ -144,6 +146,14 @@ def test_evaluation_steps_are_dense_early():
         se.eval_steps(1000, 0, 500, 0)
 
 
+def test_expected_expert_steps_follow_the_stopping_rule():
+    fixed = SACConfig(max_steps=15_000)
+    assert estimate.expected_sac_steps(fixed) == 15_000  # no convergence rule: the budget
+    conv = SACConfig(max_steps=30_000, converge_patience=3, converge_min_steps=15_000)
+    assert estimate.expected_sac_steps(conv) == int(15_000 * estimate.CONVERGED_AFTER)
+    assert estimate.expected_sac_steps(dataclasses.replace(conv, max_steps=16_000)) == 16_000  # never above it
+
+
 def test_lock_step_episodes_match_one_episode_at_a_time():
     task = mw.task_vectors("reach-v3", 2, 0)[1]
     envs = [mw.make_env("reach-v3", task, 30) for _ in range(3)]
@@ -239,6 +249,26 @@ def test_context_rows_follow_the_preferred_action(tiny_expert, split):
     assert np.isfinite(np.array(tab.column("behavior_return").to_pylist())).all()  # deployment rows carry it
     again = mwdata.shard_table(shard, TINY, str(path), task, chunk=2)
     assert again.equals(tab)  # deterministic given the shard's seed
+
+
+def test_label_quality_replays_the_context_and_branches(tiny_expert):
+    path, task = tiny_expert
+    tab = mwdata.shard_table(mwdata.MWShard("val", 0, "mixed", (0.2, 0.8), 1, (0, 3)), TINY, str(path), task)
+    row = {n: np.asarray(tab.column(n).to_pylist()[0], np.float32) for n in ("obs", "action", "action_a", "action_b")}
+    expert = se.Expert.load(path)
+    disc, plain, err = mw_labels.branch_returns(expert, TINY.env_name, task, TINY.horizon, row, [0, 7, 19], 0.99)
+    assert disc.shape == plain.shape == (3, 2) and err < 1e-4  # the replay rebuilt the recorded states
+    assert (plain >= disc - 1e-9).all() and np.all(plain[2] <= 10.0)  # one step left at t = 19: one reward
+    same = dict(row, action_b=row["action_a"])
+    d2, p2, _ = mw_labels.branch_returns(expert, TINY.env_name, task, TINY.horizon, same, [7], 0.99)
+    np.testing.assert_allclose([p2[0, 0], p2[0, 1]], plain[1, 0], rtol=1e-6)  # deterministic branches
+
+
+def test_label_agreement_closed_form():
+    returns = np.array([[10.0, 5.0], [1.0, 4.0], [3.0, 3.5], [7.0, 0.0]])  # diffs +5, -3, -0.5 (a tie), +7
+    got = mw_labels.agreement(np.array([1, 1, 0, 0]), returns, tie=1.0)
+    assert got["ties"] == 0.25 and got["agreement"] == pytest.approx(1 / 3)  # right on the first pair only
+    assert got["mean_abs_difference"] == pytest.approx(15.5 / 4)
 
 
 def test_icpo_gaussian_objective_prefers_the_preferred_action():

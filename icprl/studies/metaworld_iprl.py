@@ -77,7 +77,7 @@ class MetaWorldIPRL(StudyBase):
             for s in cfg.seeds
         )  # fmt: skip
         data = 5 + m.n_tasks * m.contexts_per_task * m.horizon / estimate.MUJOCO_STEPS_PER_S
-        return estimate.StudyCost(data, mwdata.expert_digests(m), m.sac.max_steps, trials, 10)
+        return estimate.StudyCost(data, mwdata.expert_digests(m), estimate.expected_sac_steps(m.sac), trials, 10)
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:
         m = cfg.metaworld

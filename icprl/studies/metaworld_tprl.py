@@ -89,7 +89,7 @@ class MetaWorldTPRL(TPRLStudyBase):
             t.algos, cfg.seeds, t.model, t.train, m.horizon, t.queries_per_context, 5 + steps_eval / 300
         )
         data = 5 + m.n_tasks * t.pairs_per_task * 2 * m.horizon / estimate.MUJOCO_STEPS_PER_S
-        return estimate.StudyCost(data, mwdata.expert_digests(m), m.sac.max_steps, trials, 10)
+        return estimate.StudyCost(data, mwdata.expert_digests(m), estimate.expected_sac_steps(m.sac), trials, 10)
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:
         return Experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0])
