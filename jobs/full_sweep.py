@@ -108,7 +108,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     args, cfg = plan.args, plan.cfg
     prov = provenance.collect()
     console = Console(sys.stdout)
-    titles = {name: s.title for name, s in studies.REGISTRY.items()}
+    titles = {name: s.shown_title(cfg) for name, s in studies.REGISTRY.items()}  # says so on validation tasks
     log = runtime_log.icprl_logger(console.warn)
     t0 = time.perf_counter()
     console.line(
@@ -207,9 +207,9 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
                 status, logs / "ray.log", [profile_md] if profile_md else [],
             )  # fmt: skip
     if rows:
-        console.text(
-            "\nResults (mean ± 95% CI over held-out tasks x seeds)\n\n" + tables.paper_tables(rows, titles, run_ids)
-        )
+        over = "validation" if cfg.eval.split == "val" else "held-out"
+        head = f"\nResults (mean ± 95% CI over {over} tasks x seeds)\n\n"
+        console.text(head + tables.paper_tables(rows, titles, run_ids))
         tables = ", ".join(str(f) for f in files if f.suffix in (".csv", ".md"))
         console.text(f"\nFull table and figures: {tables}, {logs / 'figures'} (also on the MLflow sweep run)")
     if profile_md is not None:
