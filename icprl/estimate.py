@@ -36,8 +36,8 @@ MUJOCO_STEPS_PER_S = 1300.0
 SAC_STEPS_PER_S = 100.0
 """SB3 SAC environment steps per second per expert actor, evaluations included (the laptop preset's
 experts, two actors on 2 cores: 99-103, 2026-12-17)."""
-CONVERGED_AFTER = 1.2
-"""A converging expert's steps over its ``converge_min_steps`` (measured on the laptop experts)."""
+CONVERGED_AFTER = 1.35
+"""A converging expert's steps over its ``converge_min_steps`` (the laptop experts: 20,192 on average over 15,000)."""
 
 
 def expected_sac_steps(sac: SACConfig) -> int:
