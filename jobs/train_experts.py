@@ -24,7 +24,6 @@ import numpy as np
 from icprl.app import flags
 from icprl.behavior import sac_experts
 from icprl.config import locations, preset
-from icprl.datasets import metaworld as mwdata
 from icprl.runtime import cluster, experts
 from icprl.store import storage
 from icprl.tasks import metaworld_reach as mw
@@ -63,20 +62,22 @@ def main(argv: list[str] | None = None) -> int:
     paths = experts.train_experts(m, vecs[ids], storage.join(storage.root(root), "experts"), print)
     print(
         "| task | steps | train seconds | converged return | success (last 3 evals) | "
-        f"deterministic success | stochastic success ({args.episodes} episodes) |"
+        f"deterministic success | stochastic success ({args.episodes} episodes) | "
+        "low / medium / high snapshot (% of converged, step) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for pos, t in enumerate(ids):
         expert = sac_experts.Expert.load(paths[pos])
         e = expert.manifest
-        det = sac_experts.evaluate_policy(
-            lambda o, ex=expert: ex.act(o[None])[0], mw.make_env(m.env_name, vecs[t], m.horizon)
-        )
+        det_ret, det_succ = mw.episodes(expert.act, [mw.make_env(m.env_name, vecs[t], m.horizon)])
         envs = [mw.make_env(m.env_name, vecs[t], m.horizon) for _ in range(args.episodes)]
-        _, succ = mwdata.policy_rollout(expert.sample_converged, envs, m.horizon)
+        _, succ = mw.episodes(expert.sample_converged, envs)
+        ck = e["checkpoints"]
+        snaps = " / ".join(f"{ck[f'{f:g}']['fraction']:.0%} @{ck[f'{f:g}']['step']}" for f in m.quality_fractions)
         print(
             f"| {t} | {e['steps']} | {e['train_seconds']:.0f} | {e['converged_return']:.1f} | "
-            f"{e['converged_success']:.2f} | {det[1]:.0f} (return {det[0]:.1f}) | {np.mean(succ):.2f} |"
+            f"{e['converged_success']:.2f} | {det_succ[0]:.0f} (return {det_ret[0]:.1f}) | {np.mean(succ):.2f} | "
+            f"{snaps} |"
         )
     return 0
 

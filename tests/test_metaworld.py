@@ -325,3 +325,22 @@ def test_presets_budget_sac_scratch_within_the_expert_run():
         m = preset(name).metaworld
         assert m.sac_scratch_episodes * m.horizon <= m.sac.max_steps
         assert set(m.pair_fractions) | set(m.quality_fractions) <= set(m.checkpoint_fractions)
+
+
+@pytest.mark.slow
+def test_train_experts_job_reports_its_experts(tmp_path):
+    """``jobs/train_experts.py`` as the README runs it (smoke preset, one task): it trains the expert,
+    then prints its row with both success rates and the snapshots' measured fractions."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "jobs" / "train_experts.py"), "--preset", "smoke", "--tasks", "0"]
+    out = subprocess.run(
+        [*cmd, "--storage", str(tmp_path), "--num-cpus", "1", "--episodes", "2"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| 0 |")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "300" and len(cells) == 8 and cells[7].count("@") == 3
