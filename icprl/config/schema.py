@@ -193,8 +193,8 @@ class SACConfig:
     """Stable-Baselines3 SAC for the per-task Meta-World experts (SB3 defaults unless stated).
 
     Width, batch, learning rate and warm-up are not SB3's defaults ([256, 256], 256, 3e-4, 100): on
-    reach-v3 here the defaults reached success at about 40k steps at 76-88 steps/s, these at 7-15k
-    at 125-160 steps/s (docs/results.md, "SAC experts")."""
+    reach-v3 here the defaults first succeeded at about 40k steps at 76-88 steps/s, these at 4-8k
+    at 97-109 steps/s (docs/results.md, "SAC experts for Meta-World reach")."""
 
     max_steps: int = 150_000
     """Environment steps at most (the ``paper`` preset: 1000 episodes of 150 steps)."""
@@ -227,7 +227,7 @@ class SACConfig:
     gradient_steps: int = 1
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "cpu"
-    """SB3's device. Small MLPs at batch 256 run faster on a CPU core than on a GPU; ``auto`` takes CUDA."""
+    """SB3's device. Small MLPs at batch 128 run faster on a CPU core than on a GPU; ``auto`` takes CUDA."""
     gpus_per_expert: float = 0.0
     """Ray GPU share of each expert actor (set with ``device: cuda`` on GPU nodes)."""
     max_actors: int = 0
