@@ -138,6 +138,19 @@ def test_snapshot_choice_convergence_and_scratch_baseline():
         se.scratch_baseline(hist[1:], 50)
 
 
+def test_branch_points_bracket_the_jump_past_each_target():
+    returns = [100.0, 150.0, 400.0, 950.0, 1000.0]  # 400 -> 950 jumps past 80 % of 1000
+    trained = [1, 2, 3, 4]
+    chosen = se.choose_snapshots([returns[i] for i in trained], 1000.0, (0.2, 0.4, 0.8))
+    chosen = [trained[i] for i in chosen]
+    assert chosen == [1, 2, 3]
+    # 0.2 is 5 pp off (kept at tol 0.05), 0.4 exact, 0.8 is 15 pp off: branch from 400 towards 950
+    assert se.branch_points(returns, trained, chosen, 1000.0, (0.2, 0.4, 0.8), 0.05) == [None, None, (2, 3)]
+    # a tighter tolerance: 0.2 branches from the untrained step-0 evaluation towards the first above 200
+    assert se.branch_points(returns, trained, chosen, 1000.0, (0.2, 0.4, 0.8), 0.01) == [(1, 2), None, (2, 3)]
+    assert se.branch_points(returns, trained, [4], 1000.0, (1.5,), 0.05) == [None]  # never reached
+
+
 def test_evaluation_steps_are_dense_early():
     assert se.eval_steps(4000, 1000, 500, 2000) == [500, 1000, 1500, 2000, 3000, 4000]
     assert se.eval_steps(2500, 1000, 500, 0) == [1000, 2000, 2500]  # the budget's end is always evaluated
@@ -233,6 +246,28 @@ def test_expert_files_cache_and_labels(tiny_expert, tmp_path):
     assert adv.shape == (4,) and np.isfinite(adv).all()
     with pytest.raises(KeyError, match="0.9"):
         expert.sample(0.9, obs)
+
+
+def test_refined_snapshots_leave_the_converged_expert_unchanged(tiny_expert, tmp_path):
+    """Branching for closer snapshots restores the converged networks before saving: the saved model
+    and training curve are those of a run without refinement, and branched snapshots say so."""
+    path, task = tiny_expert
+    sac = dataclasses.replace(TINY.sac, refine_tol=0.0)  # branch wherever a target was not hit exactly
+    refined = se.train_expert(dataclasses.replace(TINY, sac=sac), 0, task, tmp_path / "a", progress=lambda s: None)
+    plain_cfg = dataclasses.replace(TINY, sac=dataclasses.replace(sac, refine_every=0))
+    plain = se.train_expert(plain_cfg, 0, task, tmp_path / "b", progress=lambda s: None)
+    a, b = se.Expert.load(refined), se.Expert.load(plain)
+    timeless = lambda e: [{k: v for k, v in h.items() if k != "seconds"} for h in e.history()]  # noqa: E731
+    assert timeless(a) == timeless(b)
+    for x, y in zip(a.model.policy.state_dict().values(), b.model.policy.state_dict().values(), strict=True):
+        torch.testing.assert_close(x, y, atol=0, rtol=0)
+    ca, cb = io.read_manifest(refined)["checkpoints"], io.read_manifest(plain)["checkpoints"]
+    branched = [f for f, c in ca.items() if c["branched_from"] is not None]
+    assert branched and all(c["branched_from"] is None for c in cb.values())
+    ref = io.read_manifest(refined)["converged_return"]
+    for f in branched:  # at least as close to its target as the plain run's pick, and a trained policy
+        assert abs(ca[f]["return"] - float(f) * ref) <= abs(cb[f]["return"] - float(f) * ref) + 1e-9
+        assert ca[f]["step"] > TINY.sac.learning_starts and ca[f]["step"] > ca[f]["branched_from"]
 
 
 @pytest.mark.parametrize("split", ["test", "val_eval"])

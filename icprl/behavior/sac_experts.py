@@ -4,7 +4,10 @@ Each expert is Stable-Baselines3 SAC on one goal-hidden reach task. Every ``sac.
 (every ``sac.dense_eval_every`` early on) the stochastic policy is evaluated over ``sac.eval_episodes``
 episodes and the actor snapshotted; at the end the trained snapshots whose mean return is closest to
 each of ``checkpoint_fractions`` of the converged return (the last three evaluations') are kept as
-behavior policies. The converged policy and its twin critic give the advantage labels:
+behavior policies. Where the return jumped past a target between two evaluations (a snapshot further
+than ``sac.refine_tol`` from its fraction), training branches from the evaluation before the jump
+and is evaluated every ``sac.refine_every`` steps until it passes the target; the closest policy is
+kept. The converged policy and its twin critic give the advantage labels:
 A*(s, a) ~ Q(s, a) - E_{a'~pi}[Q(s, a')], Q the minimum of the twin critics (appendix F).
 
 An expert is written to ``<root>/<hash>/`` through a staging folder and committed with its manifest
@@ -75,6 +78,65 @@ def eval_steps(max_steps: int, every: int, dense_every: int, dense_until: int) -
     return sorted({*dense, *range(start + every, max_steps + 1, every), max_steps})
 
 
+def branch_points(
+    returns: Sequence[float],
+    eligible: Sequence[int],
+    chosen: Sequence[int],
+    reference: float,
+    fractions: Sequence[float],
+    tol: float,
+) -> list[tuple[int, int] | None]:
+    """Where to search again for each fraction's snapshot: ``(start, end)`` evaluation indices, the
+    last one below the target ``f * reference`` and the first eligible one at or above it, for each
+    fraction whose chosen snapshot (``chosen``, indices into ``returns``) is further than ``tol`` of
+    the reference from the target; ``None`` where it is close enough or no eligible evaluation
+    reached the target. Training from ``start`` towards ``end``'s step crosses the target."""
+    out: list[tuple[int, int] | None] = []
+    for f, c in zip(fractions, chosen, strict=True):
+        target = f * reference
+        if abs(returns[c] - target) <= tol * abs(reference):
+            out.append(None)
+            continue
+        above = [i for i in eligible if returns[i] >= target]
+        out.append((above[0] - 1, above[0]) if above and above[0] >= 1 else None)
+    return out
+
+
+def _sac_state(model: SAC) -> dict[str, Any]:
+    """Everything SAC's updates read besides the replay buffer: networks, optimizers, the entropy
+    coefficient and the step counters (a copy, on the model's device)."""
+    dicts, variables = model._get_torch_save_params()
+    get = lambda name: _attr(model, name)  # noqa: E731
+    return {
+        "dicts": {n: copy.deepcopy(get(n).state_dict()) for n in dicts},
+        "variables": {n: get(n).detach().clone() for n in variables},
+        "num_timesteps": model.num_timesteps,
+        "n_updates": model._n_updates,
+    }
+
+
+def _restore_sac_state(model: SAC, state: dict[str, Any]) -> None:
+    """Put ``model`` back to ``state`` (from ``_sac_state``), its replay buffer cut to the
+    transitions collected by then, its environment to be reset on the next ``learn``."""
+    for n, d in state["dicts"].items():
+        _attr(model, n).load_state_dict(d)
+    with torch.no_grad():
+        for n, v in state["variables"].items():
+            _attr(model, n).copy_(v)
+    buffer = model.replay_buffer
+    if buffer.full or model.n_envs != 1:
+        raise RuntimeError("snapshot refinement needs one environment and a replay buffer that never wrapped")
+    model.num_timesteps = buffer.pos = state["num_timesteps"]
+    model._n_updates = state["n_updates"]
+    model._last_obs = None  # learn() resets the environment
+
+
+def _attr(obj: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
 def critic_advantage(
     q: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     sample: Callable[[torch.Tensor], torch.Tensor],
@@ -103,7 +165,7 @@ def expert_digest(m: MetaWorldConfig, task: np.ndarray) -> str:
             "horizon": m.horizon,
             "task": [round(float(x), 10) for x in task],
             "fractions": list(m.checkpoint_fractions),
-            "version": 2,  # 2: snapshots chosen by stochastic returns, none before learning starts
+            "version": 3,  # 2: snapshots by stochastic returns, none before learning starts; 3: refined
         },
     )
 
@@ -134,7 +196,7 @@ def train_expert(
         learning_starts=sc.learning_starts,
         train_freq=sc.train_freq,
         gradient_steps=sc.gradient_steps,
-        policy_kwargs={"net_arch": list(sc.net_arch)},
+        policy_kwargs={"net_arch": list(sc.net_arch), "optimizer_kwargs": {"fused": sc.fused_adam}},
         seed=sc.seed,
         device=device,
         verbose=0,
@@ -159,12 +221,15 @@ def train_expert(
     t0 = time.perf_counter()
     history = [measure(0, 0.0)]
     snapshots = [copy.deepcopy(model.actor.state_dict())]
+    # full SAC states to branch from where the return jumps past a snapshot's target
+    states = [_sac_state(model) if sc.refine_every > 0 else None]
     steps = 0
     for target in eval_steps(sc.max_steps, sc.eval_every, sc.dense_eval_every, sc.dense_eval_until):
         model.learn(target - steps, reset_num_timesteps=False)
         steps = target
         history.append(measure(steps, time.perf_counter() - t0))
         snapshots.append(copy.deepcopy(model.actor.state_dict()))
+        states.append(_sac_state(model) if sc.refine_every > 0 else None)
         h = history[-1]
         progress(
             f"[expert task {task_id}] step {steps}/{sc.max_steps} return {h['return']:.1f} success {h['success']:.1f} "
@@ -180,10 +245,39 @@ def train_expert(
     trained = [i for i, h in enumerate(history) if h["step"] > sc.learning_starts] or [len(history) - 1]
     picked = choose_snapshots([history[i]["return"] for i in trained], reference, m.checkpoint_fractions)
     chosen = [trained[i] for i in picked]
+    # picks: per fraction, (its evaluation, its actor, the step it branched from or None)
+    picks = [(history[i], snapshots[i], None) for i in chosen]
+    if sc.refine_every > 0:
+        final = _sac_state(model)
+        plan = branch_points(
+            [h["return"] for h in history], trained, chosen, reference, m.checkpoint_fractions, sc.refine_tol
+        )
+        for k, (f, span) in enumerate(zip(m.checkpoint_fractions, plan, strict=True)):
+            if span is None:
+                continue
+            start, end = span
+            target = f * reference
+            _restore_sac_state(model, states[start])
+            at, candidates = history[start]["step"], [picks[k]]
+            while at < history[end]["step"]:
+                model.learn(min(sc.refine_every, history[end]["step"] - at), reset_num_timesteps=False)
+                at = model.num_timesteps
+                h = measure(at, time.perf_counter() - t0)
+                if at > sc.learning_starts:
+                    candidates.append((h, copy.deepcopy(model.actor.state_dict()), history[start]["step"]))
+                if h["return"] >= target:
+                    break
+            picks[k] = min(candidates, key=lambda c: abs(c[0]["return"] - target))
+            progress(
+                f"[expert task {task_id}] snapshot {f:g}: {history[chosen[k]]['return'] / reference:.0%} at step "
+                f"{history[chosen[k]]['step']}; branched from step {history[start]['step']} every "
+                f"{sc.refine_every}: {picks[k][0]['return'] / reference:.0%} at step {picks[k][0]['step']}"
+            )
+        _restore_sac_state(model, final)  # the converged networks are what is saved (the buffer is not)
 
     def write(tmp: Path) -> dict[str, int]:
         model.save(tmp / MODEL_FILE)
-        actors = {f"{f:g}": snapshots[i] for f, i in zip(m.checkpoint_fractions, chosen, strict=True)}
+        actors = {f"{f:g}": actor for f, (_, actor, _) in zip(m.checkpoint_fractions, picks, strict=True)}
         torch.save(actors, tmp / ACTORS_FILE)
         (tmp / HISTORY_FILE).write_text(json.dumps(history))
         return {}
@@ -202,12 +296,13 @@ def train_expert(
             "converged_success": float(np.mean([h["success"] for h in history[-3:]])),
             "checkpoints": {
                 f"{f:g}": {
-                    "step": history[i]["step"],
-                    "return": history[i]["return"],
-                    "success": history[i]["success"],
-                    "fraction": history[i]["return"] / reference if reference else float("nan"),
+                    "step": h["step"],
+                    "return": h["return"],
+                    "success": h["success"],
+                    "fraction": h["return"] / reference if reference else float("nan"),
+                    "branched_from": branched,
                 }  # fmt: skip
-                for f, i in zip(m.checkpoint_fractions, chosen, strict=True)
+                for f, (h, _, branched) in zip(m.checkpoint_fractions, picks, strict=True)
             },
         }
 
