@@ -75,6 +75,14 @@ BAD = {
         ["--studies", "darkroom_iprl", "--set", "eval.teacher=myopic(0.9)"],
         "eval.teacher: myopic(0.9) weighs a trajectory's steps; it applies to T-PRL studies only",
     ),
+    "sac-eval-episodes": (
+        ["--studies", "metaworld_iprl", "--set", "metaworld.sac.eval_episodes=0"],
+        "metaworld.sac.eval_episodes = 0: must be >= 1",
+    ),
+    "sac-refine-buffer": (
+        ["--studies", "metaworld_tprl", "--set", "metaworld.sac.buffer_size=100"],
+        "metaworld.sac.buffer_size = 100 is below max_steps = 300: snapshot refinement rewinds",
+    ),
     "online-share-range": (["--set", "data.online_share=1.5"], "data.online_share = 1.5: a share of the pretraining"),
     "online-share-study": (
         ["--studies", "darkroom_iprl,darkroom_tprl", "--set", "data.online_share=0.5"],

@@ -181,12 +181,16 @@ def train_expert(
         progress(f"[expert task {task_id}] cache hit: {final}")
         return final
     sc: SACConfig = m.sac
+    if sc.refine_every and sc.buffer_size < sc.max_steps:  # found before training, not after it
+        raise ValueError(f"sac.buffer_size = {sc.buffer_size} < max_steps = {sc.max_steps} with sac.refine_every on")
+    if sc.eval_episodes < 1:
+        raise ValueError(f"sac.eval_episodes = {sc.eval_episodes}: must be >= 1")
     torch.set_num_threads(1)
     device = (
         "cuda" if sc.device == "auto" and torch.cuda.is_available() else ("cpu" if sc.device == "auto" else sc.device)
     )
     env = mw.make_env(m.env_name, task, m.horizon)
-    eval_envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(max(1, sc.eval_episodes))]
+    eval_envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(sc.eval_episodes)]
     model = SAC(
         "MlpPolicy",
         env,
