@@ -224,6 +224,10 @@ def test_paper_tables_are_methods_by_quality_and_regret_by_h():
     assert "| icpo | dts | 0.34 [-0.16, 0.84] iqm 0.34 | 0.2 [-0.3, 0.7] iqm 0.2 |" in text
     assert "| behavior | dts | 0.44 | 0.3 |" in text
     assert "icrg (all): pref_accuracy 0.86 [0.36, 1.36] iqm 0.86 (n = 60)" in text
+    # returns in the thousands print whole, not as 1.05e+03 (Meta-World's are up to 1500)
+    mw = [_row("metaworld_iprl", "dpt", "low", "return", 1054.4, 246.2, 1214.0, "metaworld_reach")]
+    text = tables.paper_tables(mw, {})
+    assert "| dpt | 1054 [1054, 1055] iqm 1054 |" in text and "| expert | 1214 |" in text and "e+0" not in text
 
 
 def test_console_plain_lines_name_each_trial_and_the_eta():

@@ -18,12 +18,18 @@ REGRET_AT = (10, 50, 100)
 """Horizons (besides the last) at which the bandit study's weak regret is tabled (the paper's Figure 7)."""
 
 
+def fig(x: float, digits: int = 3) -> str:
+    """``x`` to ``digits`` significant digits, whole numbers from ``10**digits`` up (a return of 1054
+    prints 1054, not 1.05e+03)."""
+    return f"{x:.0f}" if math.isfinite(x) and abs(x) >= 10**digits else f"{x:.{digits}g}"
+
+
 def cell(r: ResultRow, digits: int = 3) -> str:
     """A figure as every table prints it: mean [95% stratified-bootstrap CI], IQM (:mod:`~icprl.report.stats`);
     a single score (n = 1) has no interval and no IQM apart from itself, so it prints alone."""
     if r.n < 2:
-        return f"{r.mean:.{digits}g}"
-    return f"{r.mean:.{digits}g} [{r.ci_low:.{digits}g}, {r.ci_high:.{digits}g}] iqm {r.iqm:.{digits}g}"
+        return fig(r.mean, digits)
+    return f"{fig(r.mean, digits)} [{fig(r.ci_low, digits)}, {fig(r.ci_high, digits)}] iqm {fig(r.iqm, digits)}"
 
 
 def format_markdown(rows: Sequence[ResultRow]) -> str:
@@ -100,11 +106,11 @@ def _pivot(metric: str, rows: Sequence[ResultRow], cols: Sequence[str], row_of: 
             behavior.setdefault(r.quality if first != "method" else "", {})[col_of(r)] = r.behavior
     for context, vals in behavior.items():
         name = f"behavior | {context}" if context else "behavior"
-        lines.append(f"| {name} | " + " | ".join(f"{vals[c]:.3g}" if c in vals else "-" for c in cols) + " |")
+        lines.append(f"| {name} | " + " | ".join(fig(vals[c]) if c in vals else "-" for c in cols) + " |")
     optimum = rows[0].optimum
     if first == "method" and not math.isnan(optimum) and metric != "success":  # a success rate's is 1
         label = "expert" if rows[0].env == "metaworld_reach" and metric == "return" else "optimum"
-        lines.append(f"| {label} | " + " | ".join(f"{optimum:.3g}" for _ in cols) + " |")
+        lines.append(f"| {label} | " + " | ".join(fig(optimum) for _ in cols) + " |")
     return lines
 
 
