@@ -33,9 +33,9 @@ FIT_STARTUP = 30.0
 """Seconds of Ray Train start-up per fit, in wall time with two fits side by side on 2 cores."""
 MUJOCO_STEPS_PER_S = 1300.0
 """Meta-World rollout steps a second over 2 Ray workers (the bench: 2,627 contexts of 150 steps in 299 s)."""
-SAC_STEPS_PER_S = 100.0
-"""SB3 SAC environment steps per second per expert actor, evaluations included (the laptop preset's
-experts, two actors on 2 cores: 99-103, 2026-12-17)."""
+SAC_STEPS_PER_S = 88.0
+"""SB3 SAC environment steps per second per expert actor, evaluations and snapshot branches included
+(the laptop preset's 28 experts, two actors on 2 cores: 546k steps in 103.7 actor-minutes, 2026-12-18)."""
 CONVERGED_AFTER = 1.35
 """A converging expert's steps over its ``converge_min_steps`` (the laptop experts: 20,192 on average over 15,000)."""
 
