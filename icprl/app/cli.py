@@ -235,17 +235,9 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
                 f"metaworld.sac_scratch_episodes = {m.sac_scratch_episodes} needs "
                 f"{m.sac_scratch_episodes * m.horizon} SAC steps, more than metaworld.sac.max_steps = {m.sac.max_steps}"
             )
-        sc = m.sac
-        for key in ("eval_every", "dense_eval_every", "eval_episodes"):
-            if getattr(sc, key) < 1:
-                return f"metaworld.sac.{key} = {getattr(sc, key)}: must be >= 1"
-        if sc.refine_every < 0 or sc.refine_tol < 0:
-            return f"metaworld.sac.refine_every = {sc.refine_every}, refine_tol = {sc.refine_tol}: must be >= 0"
-        if sc.refine_every and sc.buffer_size < sc.max_steps:
-            return (
-                f"metaworld.sac.buffer_size = {sc.buffer_size} is below max_steps = {sc.max_steps}: snapshot "
-                "refinement rewinds the replay buffer, which must never wrap (set metaworld.sac.refine_every=0)"
-            )
+        problem = m.sac.problem("metaworld.sac.")
+        if problem:
+            return problem
         if m.n_test_tasks + m.n_val_tasks >= m.n_tasks:
             return (
                 f"metaworld: n_test_tasks + n_val_tasks = {m.n_test_tasks + m.n_val_tasks} leaves no pretraining task"

@@ -181,10 +181,9 @@ def train_expert(
         progress(f"[expert task {task_id}] cache hit: {final}")
         return final
     sc: SACConfig = m.sac
-    if sc.refine_every and sc.buffer_size < sc.max_steps:  # found before training, not after it
-        raise ValueError(f"sac.buffer_size = {sc.buffer_size} < max_steps = {sc.max_steps} with sac.refine_every on")
-    if sc.eval_episodes < 1:
-        raise ValueError(f"sac.eval_episodes = {sc.eval_episodes}: must be >= 1")
+    problem = sc.problem()  # found before training, not after it
+    if problem:
+        raise ValueError(problem)
     torch.set_num_threads(1)
     device = (
         "cuda" if sc.device == "auto" and torch.cuda.is_available() else ("cpu" if sc.device == "auto" else sc.device)

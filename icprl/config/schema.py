@@ -242,6 +242,21 @@ class SACConfig:
     max_actors: int = 0
     """Expert actors alive at once; 0 = one per CPU of the cluster now (a local Ray: its cores)."""
 
+    def problem(self, prefix: str = "sac.") -> str | None:
+        """The first setting an expert cannot train with, as one line naming ``prefix + field``, or None
+        (the CLI asks before Ray starts; ``train_expert`` before it trains)."""
+        for key in ("eval_every", "dense_eval_every", "eval_episodes"):
+            if getattr(self, key) < 1:
+                return f"{prefix}{key} = {getattr(self, key)}: must be >= 1"
+        if self.refine_every < 0 or self.refine_tol < 0:
+            return f"{prefix}refine_every = {self.refine_every}, refine_tol = {self.refine_tol}: must be >= 0"
+        if self.refine_every and self.buffer_size < self.max_steps:
+            return (
+                f"{prefix}buffer_size = {self.buffer_size} is below max_steps = {self.max_steps}: snapshot "
+                f"refinement rewinds the replay buffer, which must never wrap (set {prefix}refine_every=0)"
+            )
+        return None
+
 
 @dataclass(frozen=True)
 class MetaWorldConfig:
