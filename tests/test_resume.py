@@ -1,5 +1,6 @@
 """A smoke sweep killed part-way finishes with --resume without redoing the trials that had finished;
-in the resumed sweep one trial's process dies after its fit, and Tune's retry reuses that fit."""
+in the resumed sweep one trial's process dies after its fit, and Tune's retry reuses that fit. A packed
+sweep's trial (several fits on one TorchTrainer) dies after its fits, and its retry reuses them all."""
 
 from __future__ import annotations
 
@@ -23,8 +24,10 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
     repo = fresh_copy(tmp_path / "repo")
     env = job_env()
     uri, store = f"sqlite:///{repo / 'mlflow.db'}", repo / "icprl_store"
+    # one fit per trial, as the laptop and paper presets run (the smoke preset packs them: the test below)
     cmd = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl",
-           "--set", "train.max_steps=24", "--set", "eval.action_selection=sample"]  # fmt: skip
+           "--set", "train.max_steps=24", "--set", "eval.action_selection=sample",
+           "--set", "pack_fits=false"]  # fmt: skip
     first = subprocess.Popen(
         cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
     )
@@ -78,8 +81,46 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
         parents[0].data.params["train.max_steps"] == "24"
         and parents[0].data.params["eval.action_selection"] == "sample"
     )
-    assert sweeps["FINISHED"].data.tags["overrides"] == "train.max_steps=24 eval.action_selection=sample"
+    assert (
+        sweeps["FINISHED"].data.tags["overrides"] == "train.max_steps=24 eval.action_selection=sample pack_fits=false"
+    )
     trains = client.search_runs([exp.experiment_id], "tags.kind = 'train'")
     assert {int(m.step) for t in trains for m in client.get_metric_history(t.info.run_id, "val_loss")} == {15, 24}
     datasets = [d for d in (store / "datasets").iterdir() if not d.name.startswith(".")]
     assert len(datasets) == 1
+
+
+@pytest.mark.slow
+def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path):
+    """The smoke preset packs its fits (``pack_fits``): DarkRoom I-PRL's three jobs go into two packs
+    on 2 CPUs, (dpt, icpo) and (dp2t). The first pack's process dies after both fits; its retry trains
+    nothing, evaluates both from the pack's checkpoints, and the tables equal an unpacked sweep's."""
+    repo = fresh_copy(tmp_path / "repo")
+    env = {**job_env(), "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
+    base = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl"]
+    proc = subprocess.run(base, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    assert "retrying after a failure" in out
+    (log,) = re.findall(r"Ray's own output: (\S+)", out)
+    ray_log = Path(log).read_text()
+    assert "crash_after_fit: killing the trial process" in ray_log
+    for algo in ("dpt", "icpo"):
+        assert f"[darkroom_iprl {algo} seed 0] reusing the finished fit" in ray_log
+    store = repo / "icprl_store"
+    (packed,) = (store / "ray_results").glob("*-pack2")
+    assert len([d for d in packed.glob("checkpoint_*") if d.is_dir()]) == 2  # both fits, once each
+    recs = {
+        pickle.loads(f.read_bytes())["job"]: pickle.loads(f.read_bytes())
+        for f in (store / "trials").glob("*/trial.pkl")
+    }
+    assert set(recs) == {("dpt", 0), ("dp2t", 0), ("icpo", 0)}
+    assert all(str(packed) in recs[(a, 0)]["checkpoint"] for a in ("dpt", "icpo"))
+    one = subprocess.run(
+        [*base, "--set", "pack_fits=false", "--storage", str(tmp_path / "lone"), "--tracking-uri",
+         f"sqlite:///{tmp_path / 'lone.db'}"],
+        cwd=repo, env=job_env(), capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert one.returncode == 0, one.stdout[-3000:] + one.stderr[-3000:]
+    table = re.compile(r"^\| (?:dpt|dp2t|icpo) \|.*$", re.M)
+    assert table.findall(out) and table.findall(out) == table.findall(one.stdout)

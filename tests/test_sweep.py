@@ -139,3 +139,12 @@ def test_trials_refuse_a_fit_without_train_workers():
     )
     with pytest.raises(ValueError, match=r"darkroom_iprl: train.num_workers = 0"):
         trials.run_trials([batch])
+
+
+def test_packs_deal_jobs_round_robin_into_one_pack_per_slot():
+    grid = [{"run_name": f"r{i}"} for i in range(5)]
+    assert trials.packs(grid, 2, pack=False) == [[g] for g in grid]
+    dealt = trials.packs(grid, 2, pack=True)
+    assert [[g["run_name"] for g in p] for p in dealt] == [["r0", "r2", "r4"], ["r1", "r3"]]
+    assert trials.packs(grid[:1], 2, pack=True) == [grid[:1]]
+    assert len(trials.packs(grid, 8, pack=True)) == 5  # never an empty pack

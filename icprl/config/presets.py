@@ -68,6 +68,8 @@ def preset(name: str) -> ExperimentConfig:
                 train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2),
             ),
             seeds=(0,),
+            # its fits are seconds long and Train's start-up is 80 % of their trial time (profile.md)
+            pack_fits=True,
         )
     if name == "laptop":
         # lr 1e-3 (not the paper's 3e-4, meant for 256-wide models) and the step budget were chosen on

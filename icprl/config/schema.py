@@ -411,3 +411,7 @@ class ExperimentConfig:
     """Pretraining seeds; results are reported over tasks and these seeds."""
     storage: str = "icprl_store"
     """Root for datasets, checkpoints and Ray results (a shared path on a cluster)."""
+    pack_fits: bool = False
+    """Deal a sweep's fits into as many packs as run at once, each one TorchTrainer that trains its jobs in
+    turn on one worker group, so Train's start-up (about 16 s of CPU a fit, docs/architecture.md) is paid
+    once per pack. For sweeps of many short fits (the smoke preset); the results are the same."""

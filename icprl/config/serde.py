@@ -73,9 +73,9 @@ def config_hash(*parts: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-NOT_FITTED = ("preset", "eval", "online", "tracking", "storage")
-"""Sections no fit reads: the deployment settings (``eval.*``, ``online.*``), where results go, and the
-preset's name (its fields are hashed as they are)."""
+NOT_FITTED = ("preset", "eval", "online", "tracking", "storage", "pack_fits")
+"""Sections no fit reads: the deployment settings (``eval.*``, ``online.*``), where results go, how fits
+share Train workers (``pack_fits``) and the preset's name (its fields are hashed as they are)."""
 
 
 def fit_config(cfg: ExperimentConfig, sections: Sequence[str] | None = None) -> dict[str, Any]:

@@ -1,22 +1,24 @@
-"""Pretraining on Ray Train: one TorchTrainer fit per trial, running the study's ``fit`` hook."""
+"""Pretraining on Ray Train: one TorchTrainer fit per trial, running the study's ``fit`` hook of each of
+the trial's jobs in turn (one job, or a pack of them: ``ExperimentConfig.pack_fits``)."""
 
 from __future__ import annotations
 
 import logging
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import ray.train
 import ray.train.torch
 import ray.util
 import torch
-from ray.train import FailureConfig, RunConfig, ScalingConfig
+from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
 from ray.train.torch import TorchTrainer
 
 from icprl.config import ExperimentConfig, from_dict, to_dict
 from icprl.pretrain import checkpoint
+from icprl.runtime.progress import PACK_JOB
 from icprl.store import io, storage
 from icprl.studies.base import Study
 
@@ -24,43 +26,123 @@ PLACEMENT_GROUP = "placement_group"
 """The key of every report that names the fit's placement group (hex id)."""
 
 
+class FitJob(NamedTuple):
+    """One (study, algorithm, seed) to train in a TorchTrainer fit, on its dataset, with its config."""
+
+    cfg: ExperimentConfig
+    study: Study
+    algo: str
+    seed: int
+    dataset: str
+    provenance: Mapping[str, str] = {}
+
+
 def _train_loop(config: dict[str, Any]) -> None:
-    """Ray Train worker: the study's ``fit`` (:mod:`icprl.pretrain`), its reports and checkpoint to Ray."""
-    cfg = from_dict(ExperimentConfig, config["cfg"])
-    torch.set_num_threads(cfg.train.torch_threads)
+    """Ray Train worker: each job's ``fit`` in turn (the study's, :mod:`icprl.pretrain`), its reports and
+    checkpoint to Ray. A packed fit's jobs tag every report with their index in the pack (:data:`PACK_JOB`)."""
     logging.getLogger("ray.train").setLevel(logging.WARNING)  # our own progress lines say enough
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     device = ray.train.torch.get_device() if config["device"] == "cuda" else torch.device("cpu")
-    study: Study = config["study"]
-    tag = f"[{study.name} {config['algo']} seed {config['seed']}]"
-
     group = ray.util.get_current_placement_group()
     # which placement group holds this fit's workers: a Tune trial stopped early (ASHA) dies without the
     # Train controller removing it, and on a local Ray (no dashboard, so no State API for Train's own
     # cleaner) the search's callback removes it by this id (``icprl.runtime.search``)
     extra = {PLACEMENT_GROUP: group.id.hex()} if group is not None else {}
+    for job in config["jobs"]:
+        cfg = from_dict(ExperimentConfig, job["cfg"])
+        torch.set_num_threads(cfg.train.torch_threads)
+        study: Study = job["study"]
+        tag = f"[{study.name} {job['algo']} seed {job['seed']}]"
+        tags = extra if job["index"] is None else {**extra, PACK_JOB: job["index"]}
 
-    def report(metrics: dict[str, float], ckpt: dict[str, Any] | None) -> None:
-        metrics = {**metrics, **extra}
-        if rank == 0 and "val_loss" in metrics:
-            print(
-                f"{tag} step {int(metrics['step'])} train {metrics['train_loss']:.4f} "
-                f"val {metrics['val_loss']:.4f} ({metrics['seconds']:.0f}s)",
-                flush=True,
-            )
-        if ckpt is None:
-            ray.train.report(metrics)
-            return
-        with tempfile.TemporaryDirectory() as d:
-            if rank == 0:
-                kept = {"provenance": config.get("provenance", {}), "dataset": config["dataset"]}
-                checkpoint.save({**ckpt, **kept}, Path(d))
-            ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d) if rank == 0 else None)
+        def report(metrics: dict[str, float], ckpt: dict[str, Any] | None, tag=tag, tags=tags, job=job) -> None:
+            metrics = {**metrics, **tags}
+            if rank == 0 and "val_loss" in metrics:
+                print(
+                    f"{tag} step {int(metrics['step'])} train {metrics['train_loss']:.4f} "
+                    f"val {metrics['val_loss']:.4f} ({metrics['seconds']:.0f}s)",
+                    flush=True,
+                )
+            if ckpt is None:
+                ray.train.report(metrics)
+                return
+            with tempfile.TemporaryDirectory() as d:
+                if rank == 0:
+                    kept = {"provenance": job["provenance"], "dataset": job["dataset"]}
+                    checkpoint.save({**ckpt, **kept}, Path(d))
+                ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d) if rank == 0 else None)
 
-    wrap = ray.train.torch.prepare_model if world > 1 else None
-    dataset = storage.local(config["dataset"], last=io.MANIFEST)
-    study.fit(cfg, config["algo"], config["seed"], dataset, device, report, rank, wrap)
+        wrap = ray.train.torch.prepare_model if world > 1 else None
+        dataset = storage.local(job["dataset"], last=io.MANIFEST)
+        study.fit(cfg, job["algo"], job["seed"], dataset, device, report, rank, wrap)
+
+
+def _ref(store: str, path: str) -> str:
+    # an object store's checkpoint path comes without its scheme (``bucket/key``)
+    return f"{storage.root(store).split('://')[0]}://{path}" if storage.is_uri(store) else path
+
+
+def fit_jobs(
+    jobs: Sequence[FitJob],
+    device: str,
+    workers: int,
+    run_name: str,
+    callbacks: list[Any] | None = None,
+    worker_cpus: float = 1.0,
+    max_failures: int = 1,
+    indices: Sequence[int] | None = None,
+) -> list[tuple[str, dict[str, Any]]]:
+    """One TorchTrainer fit that trains ``jobs`` one after another on the same worker group (so Train's
+    start-up and end are paid once); returns each job's checkpoint ref and the metrics of its last
+    report (its summary: steps, timing figures, best validation loss). Checkpoints and Ray results go
+    under the first job's storage.
+
+    Inside a Tune trial, pass ``[TuneReportCallback()]`` so every report reaches Tune as a result.
+    ``indices`` (a pack's fit: each job's index in its pack) tag every report of a job (:data:`PACK_JOB`);
+    without them a fit trains one job."""
+    if not jobs:
+        raise ValueError("a fit needs at least one job")
+    if indices is None and len(jobs) > 1:
+        raise ValueError("a fit of several jobs needs their indices, which tag their reports")
+    if indices is not None and (len(indices) != len(jobs) or len(set(indices)) != len(jobs)):
+        raise ValueError(f"indices {list(indices)} must name the {len(jobs)} jobs once each")
+    store = jobs[0].cfg.storage
+    loop_config = {
+        "device": device,
+        "jobs": [
+            {"cfg": to_dict(j.cfg), "study": j.study, "algo": j.algo, "seed": j.seed, "dataset": str(j.dataset),
+             "provenance": dict(j.provenance), "index": None if indices is None else int(indices[i])}
+            for i, j in enumerate(jobs)
+        ],
+    }  # fmt: skip
+    trainer = TorchTrainer(
+        _train_loop,
+        train_loop_config=loop_config,
+        scaling_config=ScalingConfig(
+            num_workers=workers, use_gpu=device == "cuda", resources_per_worker={"CPU": worker_cpus}
+        ),
+        run_config=RunConfig(
+            name=run_name,
+            storage_path=storage.join(storage.root(store), "ray_results"),
+            failure_config=FailureConfig(max_failures=max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=None),  # every job's checkpoint stays
+            callbacks=callbacks or [],
+        ),
+    )
+    result = trainer.fit()
+    if indices is None:
+        if result.checkpoint is None:
+            raise RuntimeError(f"training run {run_name} reported no checkpoint")
+        return [(_ref(store, result.checkpoint.path), dict(result.metrics or {}))]
+    found: dict[int, tuple[str, dict[str, Any]]] = {}
+    for ck, metrics in result.best_checkpoints or []:  # in report order: a retried job's last one wins
+        if ck is not None and PACK_JOB in (metrics or {}):
+            found[int(metrics[PACK_JOB])] = (_ref(store, ck.path), dict(metrics))
+    missing = [f"{j.study.name} {j.algo} seed {j.seed}" for i, j in zip(indices, jobs, strict=True) if i not in found]
+    if missing:
+        raise RuntimeError(f"training run {run_name} reported no checkpoint for {', '.join(missing)}")
+    return [found[int(i)] for i in indices]
 
 
 def fit_run(
@@ -77,39 +159,10 @@ def fit_run(
     provenance: Mapping[str, str] | None = None,
     max_failures: int = 1,
 ) -> tuple[str, dict[str, Any]]:
-    """One TorchTrainer fit; returns the ref of its best (last reported) checkpoint folder and the
-    metrics of its last report (the fit's summary: steps, timing figures, best validation loss).
-
-    Inside a Tune trial, pass ``[TuneReportCallback()]`` so every report reaches Tune as a result."""
-    loop_config = {
-        "cfg": to_dict(cfg),
-        "study": study,
-        "algo": algo,
-        "seed": seed,
-        "dataset": str(dataset),
-        "device": device,
-        "provenance": dict(provenance or {}),
-    }
-    trainer = TorchTrainer(
-        _train_loop,
-        train_loop_config=loop_config,
-        scaling_config=ScalingConfig(
-            num_workers=workers, use_gpu=device == "cuda", resources_per_worker={"CPU": worker_cpus}
-        ),
-        run_config=RunConfig(
-            name=run_name,
-            storage_path=storage.join(storage.root(cfg.storage), "ray_results"),
-            failure_config=FailureConfig(max_failures=max_failures),
-            callbacks=callbacks or [],
-        ),
-    )
-    result = trainer.fit()
-    if result.checkpoint is None:
-        raise RuntimeError(f"training run {run_name} reported no checkpoint")
-    path = result.checkpoint.path
-    # an object store's checkpoint path comes without its scheme (``bucket/key``)
-    ref = f"{storage.root(cfg.storage).split('://')[0]}://{path}" if storage.is_uri(cfg.storage) else path
-    return ref, dict(result.metrics or {})
+    """One TorchTrainer fit of one job (:func:`fit_jobs`); returns the ref of its checkpoint folder and
+    the metrics of its last report."""
+    job = FitJob(cfg, study, algo, seed, str(dataset), dict(provenance or {}))
+    return fit_jobs([job], device, workers, run_name, callbacks, worker_cpus, max_failures)[0]
 
 
 def fit_policy(*args: Any, **kwargs: Any) -> str:

@@ -8,6 +8,9 @@ from typing import Any, NamedTuple, Protocol
 
 from ray.tune import Callback as TuneCallback
 
+PACK_JOB = "pack_job"
+"""The key of a packed fit's reports that says which of its jobs reported (:mod:`icprl.runtime.fit`)."""
+
 Job = tuple[str, int]
 
 
@@ -80,11 +83,14 @@ def first_error_line(error: BaseException | str | None) -> str:
 
 class _Progress(TuneCallback):
     """Tune callback (runs in the driver): each trial's start, progress (every validation report),
-    end, failure and retry, to the sweep's display."""
+    end, failure and retry, to the sweep's display. A trial that fits a pack of jobs in turn shows as
+    those jobs one after another (its reports say which job: :data:`icprl.runtime.fit.PACK_JOB`)."""
 
-    def __init__(self, display: Display, names: dict[str, str], steps: dict[str, tuple[int, tuple[str, ...]]]):
-        self.display, self.names, self.steps = display, names, steps
+    def __init__(self, display: Display, jobs: dict[str, list[tuple[str, int, tuple[str, ...]]]]):
+        """``jobs``: per trial run name, its jobs' (label, max steps, stage names) in the order they fit."""
+        self.display, self.jobs = display, jobs
         self.best: dict[str, float] = {}
+        self.current: dict[str, int] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         # Tune pickles its callbacks into the run's state (for Tuner.restore); the display (a live
@@ -95,14 +101,29 @@ class _Progress(TuneCallback):
         self.__dict__.update(state)
         self.display = self.display or PlainDisplay()
 
+    def _run(self, trial: Any) -> str:
+        return trial.config["job"]["run_name"]
+
     def _name(self, trial: Any) -> str:
-        return self.names[trial.config["job"]["run_name"]]
+        return self.jobs[self._run(trial)][self.current.get(self._run(trial), 0)][0]
+
+    def _start(self, trial: Any, index: int) -> None:
+        self.current[self._run(trial)] = index
+        name, max_steps, stages = self.jobs[self._run(trial)][index]
+        self.display.trial_started(name, max_steps, stages)
+
+    def _finish(self, trial: Any) -> None:
+        best = self.best.get(self._name(trial))
+        self.display.trial_finished(self._name(trial), f"best val loss {best:.4f}" if best is not None else "")
 
     def on_trial_start(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        max_steps, stages = self.steps[trial.config["job"]["run_name"]]
-        self.display.trial_started(self._name(trial), max_steps, stages)
+        self._start(trial, 0)
 
     def on_trial_result(self, iteration: int, trials: list[Any], trial: Any, result: dict, **info: Any) -> None:
+        index = result.get(PACK_JOB)
+        if index is not None and int(index) > self.current.get(self._run(trial), 0):
+            self._finish(trial)
+            self._start(trial, int(index))
         if "val_loss" in result and "step" in result:
             stage = result.get("stage", "")
             self.display.trial_result(self._name(trial), int(result["step"]), float(result["val_loss"]), str(stage))
@@ -110,8 +131,11 @@ class _Progress(TuneCallback):
             self.best[self._name(trial)] = float(result["best_val_loss"])
 
     def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        best = self.best.get(self._name(trial))
-        self.display.trial_finished(self._name(trial), f"best val loss {best:.4f}" if best is not None else "")
+        self._finish(trial)
+        # jobs of a pack that reused a finished fit report nothing: shown as finished with the pack
+        for index in range(self.current.get(self._run(trial), 0) + 1, len(self.jobs[self._run(trial)])):
+            self._start(trial, index)
+            self._finish(trial)
 
     def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
         where = getattr(trial, "error_file", None) or trial.path
@@ -119,6 +143,7 @@ class _Progress(TuneCallback):
 
     def on_trial_recover(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
         self.display.line(f"trial {self._name(trial)}: retrying after a failure")
+        self.current[self._run(trial)] = 0
 
 
 def _trial_error(trial: Any) -> Any:

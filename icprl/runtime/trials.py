@@ -15,12 +15,13 @@ from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
 from icprl.config import ExperimentConfig, config_hash, from_dict, hash_view
+from icprl.pretrain import checkpoint
 from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
 from icprl.runtime.cluster import cluster_cpus
 from icprl.runtime.evaluate import Evaluator
-from icprl.runtime.fit import finished_checkpoint, fit_run
+from icprl.runtime.fit import FitJob, finished_checkpoint, fit_jobs
 from icprl.runtime.progress import (
     PlainDisplay,
     TrialsFailed,
@@ -62,8 +63,9 @@ def deployment_key(study: str, dataset: str, cfg_dict: Mapping[str, Any]) -> str
     ``eval.teacher`` or in the ``online`` section, or are ``darkroom_iprl`` and ``darkroom_iprl_online``)
     differ here, so a ``--resume`` reuses another variant's fit but never its evaluation. Which other
     algorithms and seeds the sweep runs (``algos`` at any level, ``seeds``) and where it logs (``tracking``)
-    do not change one fit's evaluation, so they are left out."""
-    drop = {"algos", "seeds", "tracking"}
+    do not change one fit's evaluation, and nor does whether fits were packed (``pack_fits``), so they are
+    left out."""
+    drop = {"algos", "seeds", "tracking", "pack_fits"}
     view = hash_view(ExperimentConfig, dict(cfg_dict))  # a setting added later, at its default, changes nothing
     cfg = {k: ({n: x for n, x in v.items() if n != "algos"} if isinstance(v, Mapping) else v)
            for k, v in view.items() if k not in drop}  # fmt: skip
@@ -114,66 +116,110 @@ class _TrialSpec(NamedTuple):
     provenance: Mapping[str, str]
 
 
+def _reusable(store: str, name: str, marker: str) -> str | None:
+    """The checkpoint a finished fit of ``name`` left: in its own Ray results folder, or (a fit packed
+    with others, whose checkpoints live under the pack's folder) the one its ``fit_done`` marker names."""
+    ckpt = finished_checkpoint(store, name)
+    if ckpt is not None or not storage.exists(marker):
+        return ckpt
+    path = storage.read_bytes(marker).decode()
+    try:
+        storage.torch_load(storage.join(path, checkpoint.CHECKPOINT_FILE), map_location="cpu", weights_only=False)
+    except Exception:  # noqa: BLE001 - gone or half-written: the job trains again
+        return None
+    return path
+
+
 def _trial(
     config: dict[str, Any],
     specs: list[_TrialSpec],
     crash_after_fit: tuple[str, ...] = (),
     fail_trial: tuple[str, ...] = (),
 ) -> None:
-    """One Tune trial: fit one (algorithm, seed) of one study on a TorchTrainer, evaluate it on a
-    one-CPU task, record both under ``<storage>/trials/<run name>`` and report the evaluation's
-    scalars to Tune.
+    """One Tune trial: fit its jobs (one (algorithm, seed) of one study, or a pack of several, in turn)
+    on one TorchTrainer, evaluate each on an evaluation actor, record each under
+    ``<storage>/trials/<run name>`` and report the evaluations' scalars to Tune.
 
-    A retried trial (Tune's ``FailureConfig``) or a ``--resume``d one takes the checkpoint its fit
-    already left in storage instead of training again. ``crash_after_fit`` names runs whose first
+    A retried trial (Tune's ``FailureConfig``) or a ``--resume``d one takes the checkpoint a job's fit
+    already left in storage instead of training it again. ``crash_after_fit`` names runs whose first
     attempt kills its own process after the fit (the fault-tolerance test); ``fail_trial`` names
     runs every attempt of which raises before its fit (the failure-report test)."""
-    spec = specs[config["job"]["batch"]]
-    cfg = from_dict(ExperimentConfig, spec.cfg_dict)
-    job: Job = (config["job"]["algo"], int(config["job"]["seed"]))
-    name, study = config["job"]["run_name"], spec.study.name
-    if name in fail_trial:
-        raise RuntimeError(f"ICPRL_FAIL_TRIAL: {study} {job[0]} seed {job[1]} fails on purpose")
-    marker = storage.join(trial_dir(cfg.storage, name), "fit_done")
-    retried = storage.exists(marker)
-    ckpt = finished_checkpoint(cfg.storage, name) if (spec.resume or retried) else None
-    fit_seconds, worker, t0 = None, dict.fromkeys(TIMING_KEYS), time.perf_counter()
-    if ckpt is not None:
-        print(f"[{study} {job[0]} seed {job[1]}] reusing the finished fit {ckpt}", flush=True)
-    else:
-        fitted, metrics = fit_run(
-            cfg,
-            spec.study,
-            job[0],
-            job[1],
-            spec.dataset,
-            spec.device,
-            spec.workers,
-            name,
-            [TuneReportCallback()],
-            spec.worker_cpus,
-            spec.provenance,
-        )
-        ckpt, fit_seconds = fitted, time.perf_counter() - t0
-        worker = {k: metrics.get(k) for k in TIMING_KEYS}
-        storage.write_bytes(marker, ckpt.encode())
-        if name in crash_after_fit and not retried:
-            print(f"[{study} {job[0]} seed {job[1]}] crash_after_fit: killing the trial process", flush=True)
+    pack = config["job"]["pack"]
+    todo: list[tuple[dict[str, Any], str]] = []
+    done: dict[str, str] = {}
+    for j in pack:
+        spec = specs[j["batch"]]
+        name, study = j["run_name"], spec.study.name
+        if name in fail_trial:
+            raise RuntimeError(f"ICPRL_FAIL_TRIAL: {study} {j['algo']} seed {j['seed']} fails on purpose")
+        store = from_dict(ExperimentConfig, spec.cfg_dict).storage
+        marker = storage.join(trial_dir(store, name), "fit_done")
+        ckpt = _reusable(store, name, marker) if (spec.resume or storage.exists(marker)) else None
+        if ckpt is not None:
+            print(f"[{study} {j['algo']} seed {j['seed']}] reusing the finished fit {ckpt}", flush=True)
+            done[name] = ckpt
+        else:
+            todo.append((j, marker))
+    timing: dict[str, tuple[float | None, dict[str, Any]]] = {}
+    if todo:
+        first = specs[todo[0][0]["batch"]]
+        jobs = [
+            FitJob(from_dict(ExperimentConfig, specs[j["batch"]].cfg_dict), specs[j["batch"]].study, j["algo"],
+                   int(j["seed"]), specs[j["batch"]].dataset, dict(specs[j["batch"]].provenance))
+            for j, _ in todo
+        ]  # fmt: skip
+        t0 = time.perf_counter()
+        indices = [pack.index(j) for j, _ in todo] if len(pack) > 1 else None
+        fitted = fit_jobs(
+            jobs, first.device, first.workers, config["job"]["run_name"], [TuneReportCallback()], first.worker_cpus,
+            indices=indices,
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+        # Train's start-up and end, paid once by a pack, shared evenly by its jobs
+        own = [float(m.get("seconds") or 0.0) for _, m in fitted]
+        overhead = max(0.0, wall - sum(own)) / len(fitted)
+        for ((j, marker), (ckpt, metrics)), s in zip(zip(todo, fitted, strict=True), own, strict=True):
+            done[j["run_name"]] = ckpt
+            fit_seconds = wall if indices is None else s + overhead
+            timing[j["run_name"]] = (fit_seconds, {k: metrics.get(k) for k in TIMING_KEYS})
+            storage.write_bytes(marker, ckpt.encode())
+        crashing = [j for j, marker in todo if j["run_name"] in crash_after_fit]
+        if crashing:
+            j = crashing[0]
+            print(f"[{specs[j['batch']].study.name} {j['algo']} seed {j['seed']}] crash_after_fit: killing the "
+                  "trial process", flush=True)  # fmt: skip
             os._exit(1)
     evaluation.use_actor(config["job"].get("evaluator"))
-    t0 = time.perf_counter()
+    scalars: dict[str, Any] = {}
     try:
-        args = (cfg, ckpt, spec.dataset, job[1], *evaluation.split_args(cfg.eval.split))
-        ev = ray.get(evaluation.evaluate(spec.study.evaluate, *args))
+        for j in pack:
+            spec = specs[j["batch"]]
+            cfg, name = from_dict(ExperimentConfig, spec.cfg_dict), j["run_name"]
+            t0 = time.perf_counter()
+            args = (cfg, done[name], spec.dataset, int(j["seed"]), *evaluation.split_args(cfg.eval.split))
+            ev = ray.get(evaluation.evaluate(spec.study.evaluate, *args))
+            fit_seconds, worker = timing.get(name, (None, dict.fromkeys(TIMING_KEYS)))
+            record = {
+                "job": (j["algo"], int(j["seed"])), "checkpoint": done[name], "eval": ev,
+                "evaluated_on": evaluation.evaluated_on(),
+                "timing": TrialTiming(fit_seconds, time.perf_counter() - t0, *(worker[k] for k in TIMING_KEYS)),
+                "deployed_as": deployment_key(spec.study.name, spec.dataset, spec.cfg_dict),
+            }  # fmt: skip
+            _write_trial(cfg.storage, name, record)
+            scalars = ev.scalars() if len(pack) == 1 else scalars
     finally:
         evaluation.use_actor(None)
-    timing = TrialTiming(fit_seconds, time.perf_counter() - t0, *(worker[k] for k in TIMING_KEYS))
-    record = {
-        "job": job, "checkpoint": ckpt, "eval": ev, "evaluated_on": evaluation.evaluated_on(), "timing": timing,
-        "deployed_as": deployment_key(study, spec.dataset, spec.cfg_dict),
-    }  # fmt: skip
-    _write_trial(cfg.storage, name, record)
-    tune.report({"evaluated": 1, **ev.scalars()})
+    tune.report({"evaluated": len(pack), **scalars})
+
+
+def packs(grid: list[dict[str, Any]], slots: int, pack: bool) -> list[list[dict[str, Any]]]:
+    """The trials of a sweep: one job each, or with ``pack`` (``ExperimentConfig.pack_fits``) the jobs
+    dealt round-robin into ``slots`` packs (as many as run at once), so each slot starts one
+    TorchTrainer for all of its jobs. Jobs keep their order within a pack."""
+    if not pack or len(grid) <= 1:
+        return [[g] for g in grid]
+    n = max(1, min(slots, len(grid)))
+    return [grid[i::n] for i in range(n)]
 
 
 def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list[Outcome]:
@@ -214,6 +260,8 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
     grid, crash_after_fit, fail_trial = [], [], []
     names: dict[str, str] = {}
     steps: dict[str, tuple[int, tuple[str, ...]]] = {}
+    jobs_of: dict[str, list[tuple[str, int, tuple[str, ...]]]] = {}
+    pack_fits = all(bool(b.cfg_dict.get("pack_fits")) for b in batches)
     for i, b in enumerate(batches):
         store = storage.root(b.cfg_dict["storage"])
         checkpoints: dict[Job, str] = {}
@@ -246,10 +294,21 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
         outcomes.append(Outcome(checkpoints, evals, timings))
     if grid:
         concurrent = max(1, int(slots // fit_cost))
+        if pack_fits and len({(b.device, b.train.num_workers, b.train.cpus_per_worker) for b in batches}) > 1:
+            raise ValueError(
+                "pack_fits packs every study's fits onto the same Train workers: the studies of this sweep ask "
+                "for different train.device, train.num_workers or train.cpus_per_worker"
+            )
+        trials = []
+        for p in packs(grid, concurrent, pack_fits):
+            # a pack's Ray results folder: its first job's name, marked (no lone fit of that job clashes)
+            run_name = p[0]["run_name"] if len(p) == 1 else f"{p[0]['run_name']}-pack{len(p)}"
+            trials.append({"pack": p, "run_name": run_name})
+            jobs_of[run_name] = [(names[g["run_name"]], *steps[g["run_name"]]) for g in p]
         actor_names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(concurrent)]
         evaluators = [Evaluator.options(name=n).remote() for n in actor_names]
-        for k, g in enumerate(grid):  # trials launched one after another get different evaluators
-            g["evaluator"] = actor_names[k % concurrent]
+        for k, t in enumerate(trials):  # trials launched one after another get different evaluators
+            t["evaluator"] = actor_names[k % concurrent]
         specs = [
             _TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.train.num_workers, b.train.cpus_per_worker,
                        b.resume, dict(b.provenance))
@@ -267,13 +326,13 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
         studies = "-".join(dict.fromkeys(b.study.name for b in batches))
         tuner = tune.Tuner(
             trainable,
-            param_space={"job": tune.grid_search(grid)},
+            param_space={"job": tune.grid_search(trials)},
             tune_config=tune.TuneConfig(max_concurrent_trials=concurrent, reuse_actors=True),
             run_config=tune.RunConfig(
                 name=f"{studies}-{time.strftime('%Y%m%d-%H%M%S')}",
                 storage_path=storage.join(store, "tune"),
                 failure_config=tune.FailureConfig(max_failures=2),
-                callbacks=[_Progress(display, names, steps)],
+                callbacks=[_Progress(display, jobs_of)],
                 verbose=0,
             ),
         )
@@ -295,7 +354,8 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
             out.checkpoints[job], out.evals[job] = rec["checkpoint"], rec["eval"]
             out.timings[job] = rec.get("timing") or TrialTiming(None, 0.0)
         if missing:
-            raise TrialsFailed(_failure(results, missing, names, store))
+            packed = {r: "pack of " + ", ".join(lab for lab, *_ in js) for r, js in jobs_of.items() if len(js) > 1}
+            raise TrialsFailed(_failure(results, missing, {**names, **packed}, store))
     return outcomes
 
 
