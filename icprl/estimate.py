@@ -139,8 +139,12 @@ class StudyCost:
         return replace(self, trials=tuple(replace(t, eval_seconds=seconds) for t in self.trials))
 
 
-def sweep_seconds(costs: list[StudyCost], cpus: int, fit_cpus: float, cached_experts: set[str]) -> dict[str, float]:
-    """``{"data": ..., "experts": ..., "trials": ..., "report": ..., "total": ...}`` in seconds."""
+def sweep_seconds(
+    costs: list[StudyCost], cpus: int, fit_cpus: float, cached_experts: set[str], packed: bool = False
+) -> dict[str, float]:
+    """``{"data": ..., "experts": ..., "trials": ..., "report": ..., "total": ...}`` in seconds. ``packed``
+    (``pack_fits``): the trials are dealt round-robin into one pack per slot, each paying
+    ``FIT_STARTUP`` once."""
     concurrent = max(1, int(cpus // max(fit_cpus, 1e-9)))
     todo: dict[str, int] = {}
     for c in costs:
@@ -149,12 +153,16 @@ def sweep_seconds(costs: list[StudyCost], cpus: int, fit_cpus: float, cached_exp
                 todo[e] = c.expert_steps
     rounds = math.ceil(len(todo) / max(1, cpus))
     experts = rounds * (max(todo.values()) / SAC_STEPS_PER_S) if todo else 0.0
-    trials = sorted((t.seconds for c in costs for t in c.trials), reverse=True)
-    # greedy: each trial goes to the slot that frees first (what Tune's FIFO queue does)
+    trials = [t.seconds for c in costs for t in c.trials]
     slots = [0.0] * concurrent
-    for s in trials:
-        i = slots.index(min(slots))
-        slots[i] += s
+    if packed:  # runtime.trials.packs: the k-th trial of the sweep's order goes to pack k mod slots
+        for k, sec in enumerate(trials):
+            slots[k % concurrent] += sec - FIT_STARTUP
+        slots = [x + FIT_STARTUP if x else x for x in slots]
+    else:  # greedy: each trial goes to the slot that frees first (what Tune's FIFO queue does)
+        for sec in sorted(trials, reverse=True):
+            i = slots.index(min(slots))
+            slots[i] += sec
     out = {
         "data": sum(c.data_seconds for c in costs),
         "experts": experts,

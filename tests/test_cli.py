@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import ray
 
+from icprl import estimate
 from icprl.app import cli
 from icprl.app.console import Console
 from icprl.config import locations, preset, settings
@@ -167,6 +168,9 @@ def test_estimate_grows_with_the_plan(in_tmp):
     assert 60 < smoke["total"] < 20 * 60 < laptop["total"]
     assert longer["trials"] > smoke["trials"] and longer["data"] == smoke["data"]
     assert cli.estimate_seconds(cli.build(["--preset", "smoke"]), 4)["trials"] < smoke["trials"]
+    # the smoke preset packs its 12 fits into 2 (pack_fits): two Train start-ups instead of twelve
+    unpacked = cli.estimate_seconds(cli.build(["--preset", "smoke", "--set", "pack_fits=false"]), 2)
+    assert unpacked["trials"] - smoke["trials"] == pytest.approx(10 * estimate.FIT_STARTUP / 2, rel=0.05)
 
 
 def test_locations_resolve_against_the_base(tmp_path, monkeypatch):

@@ -94,7 +94,7 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
 def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path):
     """The smoke preset packs its fits (``pack_fits``): DarkRoom I-PRL's three jobs go into two packs
     on 2 CPUs, (dpt, icpo) and (dp2t). The first pack's process dies after both fits; its retry trains
-    nothing, evaluates both from the pack's checkpoints, and the tables equal an unpacked sweep's."""
+    nothing, evaluates both from their checkpoints, and the tables equal an unpacked sweep's."""
     repo = fresh_copy(tmp_path / "repo")
     env = {**job_env(), "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
     base = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl"]
@@ -108,14 +108,15 @@ def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path):
     for algo in ("dpt", "icpo"):
         assert f"[darkroom_iprl {algo} seed 0] reusing the finished fit" in ray_log
     store = repo / "icprl_store"
-    (packed,) = (store / "ray_results").glob("*-pack2")
-    assert len([d for d in packed.glob("checkpoint_*") if d.is_dir()]) == 2  # both fits, once each
-    recs = {
-        pickle.loads(f.read_bytes())["job"]: pickle.loads(f.read_bytes())
-        for f in (store / "trials").glob("*/trial.pkl")
-    }
-    assert set(recs) == {("dpt", 0), ("dp2t", 0), ("icpo", 0)}
-    assert all(str(packed) in recs[(a, 0)]["checkpoint"] for a in ("dpt", "icpo"))
+    # each packed fit's checkpoint moved to its own run's folder, as a lone fit leaves it; the pack's is gone
+    assert not list((store / "ray_results").glob("*-pack*"))
+    recs = [pickle.loads(f.read_bytes()) for f in (store / "trials").glob("*/trial.pkl")]
+    assert sorted(r["job"] for r in recs) == [("dp2t", 0), ("dpt", 0), ("icpo", 0)]
+    for r in recs:
+        ck = Path(r["checkpoint"])
+        assert ck.parent.parent == store / "ray_results"
+        assert [d.name for d in ck.parent.glob("checkpoint_*") if d.is_dir()] == [ck.name]  # fitted once
+        assert (store / "trials" / ck.parent.name / "trial.pkl").is_file()  # the record's folder: the same name
     one = subprocess.run(
         [*base, "--set", "pack_fits=false", "--storage", str(tmp_path / "lone"), "--tracking-uri",
          f"sqlite:///{tmp_path / 'lone.db'}"],

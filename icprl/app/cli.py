@@ -288,7 +288,7 @@ def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None 
     root = storage.root(plan.cfg.storage)
     cached = {e for c in cs for e in c.experts if storage.exists(storage.join(root, "experts", e, "manifest.json"))}
     fit_cpus = max(_train(v).num_workers * _train(v).cpus_per_worker for v in plan.variants)
-    return estimate.sweep_seconds(cs, cpus, fit_cpus, cached)
+    return estimate.sweep_seconds(cs, cpus, fit_cpus, cached, packed=plan.cfg.pack_fits)
 
 
 def describe_estimate(est: dict[str, float], cpus: int) -> str:

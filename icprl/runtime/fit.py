@@ -35,6 +35,9 @@ class FitJob(NamedTuple):
     seed: int
     dataset: str
     provenance: Mapping[str, str] = {}
+    run_name: str | None = None
+    """Where a packed fit moves this job's checkpoint: ``ray_results/<run_name>/``, as a lone fit of the
+    job would have left it (so ``--resume``, the store's ``ls`` and ``gc`` see no difference)."""
 
 
 def _train_loop(config: dict[str, Any]) -> None:
@@ -96,7 +99,7 @@ def fit_jobs(
     """One TorchTrainer fit that trains ``jobs`` one after another on the same worker group (so Train's
     start-up and end are paid once); returns each job's checkpoint ref and the metrics of its last
     report (its summary: steps, timing figures, best validation loss). Checkpoints and Ray results go
-    under the first job's storage.
+    under the first job's storage; a packed job's checkpoint is then moved to its own ``run_name``.
 
     Inside a Tune trial, pass ``[TuneReportCallback()]`` so every report reaches Tune as a result.
     ``indices`` (a pack's fit: each job's index in its pack) tag every report of a job (:data:`PACK_JOB`);
@@ -142,7 +145,17 @@ def fit_jobs(
     missing = [f"{j.study.name} {j.algo} seed {j.seed}" for i, j in zip(indices, jobs, strict=True) if i not in found]
     if missing:
         raise RuntimeError(f"training run {run_name} reported no checkpoint for {', '.join(missing)}")
-    return [found[int(i)] for i in indices]
+    out = []
+    for i, j in zip(indices, jobs, strict=True):
+        ref, metrics = found[int(i)]
+        if j.run_name is not None:
+            ref = storage.move_tree(
+                ref, storage.join(storage.root(store), "ray_results", j.run_name, storage.name(ref))
+            )
+        out.append((ref, metrics))
+    if all(j.run_name is not None for j in jobs):  # the pack's own folder: Ray's state of a finished run
+        storage.delete(storage.join(storage.root(store), "ray_results", run_name))
+    return out
 
 
 def fit_run(

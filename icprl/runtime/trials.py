@@ -15,7 +15,6 @@ from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
 from icprl.config import ExperimentConfig, config_hash, from_dict, hash_view
-from icprl.pretrain import checkpoint
 from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
@@ -116,20 +115,6 @@ class _TrialSpec(NamedTuple):
     provenance: Mapping[str, str]
 
 
-def _reusable(store: str, name: str, marker: str) -> str | None:
-    """The checkpoint a finished fit of ``name`` left: in its own Ray results folder, or (a fit packed
-    with others, whose checkpoints live under the pack's folder) the one its ``fit_done`` marker names."""
-    ckpt = finished_checkpoint(store, name)
-    if ckpt is not None or not storage.exists(marker):
-        return ckpt
-    path = storage.read_bytes(marker).decode()
-    try:
-        storage.torch_load(storage.join(path, checkpoint.CHECKPOINT_FILE), map_location="cpu", weights_only=False)
-    except Exception:  # noqa: BLE001 - gone or half-written: the job trains again
-        return None
-    return path
-
-
 def _trial(
     config: dict[str, Any],
     specs: list[_TrialSpec],
@@ -154,7 +139,7 @@ def _trial(
             raise RuntimeError(f"ICPRL_FAIL_TRIAL: {study} {j['algo']} seed {j['seed']} fails on purpose")
         store = from_dict(ExperimentConfig, spec.cfg_dict).storage
         marker = storage.join(trial_dir(store, name), "fit_done")
-        ckpt = _reusable(store, name, marker) if (spec.resume or storage.exists(marker)) else None
+        ckpt = finished_checkpoint(store, name) if (spec.resume or storage.exists(marker)) else None
         if ckpt is not None:
             print(f"[{study} {j['algo']} seed {j['seed']}] reusing the finished fit {ckpt}", flush=True)
             done[name] = ckpt
@@ -165,7 +150,7 @@ def _trial(
         first = specs[todo[0][0]["batch"]]
         jobs = [
             FitJob(from_dict(ExperimentConfig, specs[j["batch"]].cfg_dict), specs[j["batch"]].study, j["algo"],
-                   int(j["seed"]), specs[j["batch"]].dataset, dict(specs[j["batch"]].provenance))
+                   int(j["seed"]), specs[j["batch"]].dataset, dict(specs[j["batch"]].provenance), j["run_name"])
             for j, _ in todo
         ]  # fmt: skip
         t0 = time.perf_counter()

@@ -180,6 +180,18 @@ def copy_tree(src: str, dest: str) -> None:
             fs.copy_file(info.path, f"{d}/{info.path[len(s) :].lstrip('/')}")
 
 
+def move_tree(src: str, dest: str) -> str:
+    """Move the folder ``src`` to ``dest`` (the same store; a local folder is renamed, an object store's
+    copied server-side, then removed); returns ``dest``."""
+    if not is_uri(src):
+        Path(dest).parent.mkdir(parents=True, exist_ok=True)
+        Path(src).rename(dest)
+        return dest
+    copy_tree(src, dest)
+    delete(src)
+    return dest
+
+
 def _upload(src: Path, fs: pafs.FileSystem, dest: str) -> None:
     with open(src, "rb") as fin, fs.open_output_stream(dest) as fout:
         shutil.copyfileobj(fin, fout, 8 * 2**20)
