@@ -61,9 +61,27 @@ def tiny_expert(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------------------- tasks
+def test_ml1_goals_are_drawn_once_per_machine_and_redrawn_when_unreadable(tmp_path, monkeypatch):
+    fresh = mw.ml1_goals("reach-v3", 0, tmp_path)  # drawn by ML1, written
+    (f,) = tmp_path.iterdir()
+    assert f.name.startswith("reach-v3-split0-metaworld") and f.suffix == ".npy"
+    np.testing.assert_array_equal(np.load(f), fresh)
+
+    def no_ml1(*a, **k):
+        raise AssertionError("ML1 drawn again")
+
+    monkeypatch.setattr(mw.metaworld, "ML1", no_ml1)
+    np.testing.assert_array_equal(mw.ml1_goals("reach-v3", 0, tmp_path), fresh)  # read back, not drawn
+    monkeypatch.undo()
+    f.write_bytes(b"half a file")
+    np.testing.assert_array_equal(mw.ml1_goals("reach-v3", 0, tmp_path), fresh)  # drawn again, rewritten
+    np.testing.assert_array_equal(np.load(f), fresh)
+    assert [p.name for p in tmp_path.iterdir()] == [f.name]  # no temporary file left
+
+
 def test_task_split_is_fixed_and_goals_hidden():
     a = mw.task_vectors("reach-v3", 50, 0)
-    b = mw.task_vectors.__wrapped__("reach-v3", 50, 0)  # recomputed, not the cached array
+    b = mw.task_vectors.__wrapped__("reach-v3", 50, 0)  # not the lru-cached array
     np.testing.assert_array_equal(a, b)
     assert a.shape == (50, 6) and len({tuple(g) for g in a[:, 3:]}) == 50  # 50 distinct goals
     assert not np.array_equal(mw.task_vectors("reach-v3", 50, 1), a)  # another split seed, another order

@@ -11,14 +11,19 @@ deterministic: a deterministic policy's return is measured by one episode.
 
 from __future__ import annotations
 
+import os
 import pickle
 from collections.abc import Callable, Sequence
 from functools import lru_cache
+from importlib.metadata import version
+from pathlib import Path
 
 import gymnasium as gym
 import metaworld
 import numpy as np
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+from icprl.store import storage
 
 ML1_TASKS = 50
 """ML1 draws 50 training goals per environment; our tasks are taken from them."""
@@ -29,10 +34,33 @@ def task_vectors(env_name: str, n_tasks: int, split_seed: int) -> np.ndarray:
     """``(n_tasks, 6)`` task parameters (object xyz, goal xyz), fixed by ``split_seed``."""
     if not 0 < n_tasks <= ML1_TASKS:
         raise ValueError(f"metaworld.n_tasks must be in 1..{ML1_TASKS} (ML1's goals), got {n_tasks}")
+    return ml1_goals(env_name, split_seed)[:n_tasks]
+
+
+def ml1_goals(env_name: str, split_seed: int, cache: Path | None = None) -> np.ndarray:
+    """ML1's 50 training goals of ``env_name`` in the split's order (a ``split_seed`` permutation).
+
+    ML1 draws them by resetting its environment 100 times, 1.7 s of CPU in every process that asks (the
+    driver's estimate, each expert actor, Ray Data worker, evaluation actor and Train worker), so each
+    machine keeps them in its cache folder (``$ICPRL_CACHE/metaworld``), named by Meta-World's version;
+    an unreadable file is drawn again and rewritten."""
+    cache = cache or storage.cache_dir() / "metaworld"
+    f = cache / f"{env_name}-split{split_seed}-metaworld{version('metaworld')}.npy"
+    try:
+        kept = np.load(f)
+        if kept.shape[0] == ML1_TASKS and kept.ndim == 2:
+            return kept
+    except (OSError, ValueError, EOFError):
+        pass
     ml1 = metaworld.ML1(env_name, seed=split_seed)
     vecs = np.array([pickle.loads(t.data)["rand_vec"] for t in ml1.train_tasks], dtype=np.float64)
-    order = np.random.default_rng(split_seed).permutation(len(vecs))
-    return vecs[order[:n_tasks]]
+    out = vecs[np.random.default_rng(split_seed).permutation(len(vecs))]
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = cache / f".{f.name}.{os.getpid()}.tmp"  # another process may be writing the same file
+    with open(tmp, "wb") as fh:
+        np.save(fh, out)
+    os.replace(tmp, f)
+    return out
 
 
 def task_split(n_tasks: int, n_test: int, n_val: int) -> dict[str, list[int]]:
