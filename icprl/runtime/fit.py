@@ -111,6 +111,7 @@ def fit_jobs(
     if indices is not None and (len(indices) != len(jobs) or len(set(indices)) != len(jobs)):
         raise ValueError(f"indices {list(indices)} must name the {len(jobs)} jobs once each")
     store = jobs[0].cfg.storage
+    results = storage.join(storage.root(store), "ray_results")
     loop_config = {
         "device": device,
         "jobs": [
@@ -127,7 +128,7 @@ def fit_jobs(
         ),
         run_config=RunConfig(
             name=run_name,
-            storage_path=storage.join(storage.root(store), "ray_results"),
+            storage_path=results,
             failure_config=FailureConfig(max_failures=max_failures),
             checkpoint_config=CheckpointConfig(num_to_keep=None),  # every job's checkpoint stays
             callbacks=callbacks or [],
@@ -149,12 +150,10 @@ def fit_jobs(
     for i, j in zip(indices, jobs, strict=True):
         ref, metrics = found[int(i)]
         if j.run_name is not None:
-            ref = storage.move_tree(
-                ref, storage.join(storage.root(store), "ray_results", j.run_name, storage.name(ref))
-            )
+            ref = storage.move_tree(ref, storage.join(results, j.run_name, storage.name(ref)))
         out.append((ref, metrics))
     if all(j.run_name is not None for j in jobs):  # the pack's own folder: Ray's state of a finished run
-        storage.delete(storage.join(storage.root(store), "ray_results", run_name))
+        storage.delete(storage.join(results, run_name))
     return out
 
 

@@ -130,6 +130,7 @@ def _trial(
     attempt kills its own process after the fit (the fault-tolerance test); ``fail_trial`` names
     runs every attempt of which raises before its fit (the failure-report test)."""
     pack = config["job"]["pack"]
+    cfgs = {j["batch"]: from_dict(ExperimentConfig, specs[j["batch"]].cfg_dict) for j in pack}  # parsed once
     todo: list[tuple[dict[str, Any], str]] = []
     done: dict[str, str] = {}
     for j in pack:
@@ -137,7 +138,7 @@ def _trial(
         name, study = j["run_name"], spec.study.name
         if name in fail_trial:
             raise RuntimeError(f"ICPRL_FAIL_TRIAL: {study} {j['algo']} seed {j['seed']} fails on purpose")
-        store = from_dict(ExperimentConfig, spec.cfg_dict).storage
+        store = cfgs[j["batch"]].storage
         marker = storage.join(trial_dir(store, name), "fit_done")
         ckpt = finished_checkpoint(store, name) if (spec.resume or storage.exists(marker)) else None
         if ckpt is not None:
@@ -149,8 +150,8 @@ def _trial(
     if todo:
         first = specs[todo[0][0]["batch"]]
         jobs = [
-            FitJob(from_dict(ExperimentConfig, specs[j["batch"]].cfg_dict), specs[j["batch"]].study, j["algo"],
-                   int(j["seed"]), specs[j["batch"]].dataset, dict(specs[j["batch"]].provenance), j["run_name"])
+            FitJob(cfgs[j["batch"]], specs[j["batch"]].study, j["algo"], int(j["seed"]), specs[j["batch"]].dataset,
+                   dict(specs[j["batch"]].provenance), j["run_name"])
             for j, _ in todo
         ]  # fmt: skip
         t0 = time.perf_counter()
@@ -179,7 +180,7 @@ def _trial(
     try:
         for j in pack:
             spec = specs[j["batch"]]
-            cfg, name = from_dict(ExperimentConfig, spec.cfg_dict), j["run_name"]
+            cfg, name = cfgs[j["batch"]], j["run_name"]
             t0 = time.perf_counter()
             args = (cfg, done[name], spec.dataset, int(j["seed"]), *evaluation.split_args(cfg.eval.split))
             ev = ray.get(evaluation.evaluate(spec.study.evaluate, *args))
