@@ -98,6 +98,28 @@ def test_summary_is_rliables_stratified_bootstrap_with_the_iqm():
     assert all(math.isnan(v) for v in summarize(np.array([1.0, np.nan]))[:4])
 
 
+def test_vectorised_interval_is_rliables_stratified_bootstrap(monkeypatch):
+    """The interval drawn all at once (report.stats) against rliable's own StratifiedBootstrap
+    (percentile method), 20,000 resamples each: the endpoints agree to 3 % of the interval's width
+    (their Monte Carlo spread is about 0.5 %), for seeds x tasks, one stratum, and curves."""
+    from rliable import library
+
+    from icprl.report import stats
+
+    monkeypatch.setattr(stats, "BOOTSTRAP_REPS", 20_000)
+    rng = np.random.default_rng(7)
+    for x in (rng.normal(size=(3, 20)), rng.exponential(size=(10, 3)), rng.normal(size=(12, 1)),
+              rng.normal(size=(3, 6, 4)) + np.arange(4)):  # fmt: skip
+        state = np.random.get_state()
+        np.random.seed(0)
+        statistic = (lambda s: np.array([s.mean()])) if x.ndim == 2 else (lambda s: s.mean(axis=(0, 1)))
+        ref = library.get_interval_estimates({"x": x}, statistic, reps=20_000)[1]["x"].reshape(2, -1)
+        np.random.set_state(state)
+        ours = stats._mean_interval(x).reshape(2, -1)
+        width = ref[1] - ref[0]
+        assert (width > 0).all() and (np.abs(ours - ref) <= 0.03 * width).all(), (x.shape, ours, ref)
+
+
 def test_curve_summary_bootstraps_only_the_asked_horizons():
     x = np.random.default_rng(0).normal(size=(3, 10, 6)) + np.arange(6)  # (runs, problems, H)
     mean, low, high = summarize_curves(x, np.array([0, 5]))

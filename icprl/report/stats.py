@@ -1,6 +1,7 @@
 """The one statistic every table and figure reports (#19): the mean with a 95% stratified-bootstrap
-confidence interval, and the interquartile mean (IQM) beside it, both from ``rliable`` (Agarwal et al.
-2021, "Deep RL at the edge of the statistical precipice").
+confidence interval, and the interquartile mean (IQM) beside it, as ``rliable`` computes them (Agarwal
+et al. 2021, "Deep RL at the edge of the statistical precipice"): the IQM is rliable's, the interval
+rliable's stratified bootstrap drawn vectorised (:func:`_mean_interval`, 100x faster than rliable's).
 
 Scores are arranged as rliable arranges them: ``(runs, tasks)``, a row per pretraining seed and a
 column per held-out task (a DarkRoom goal, a Meta-World task, a bandit problem). The bootstrap
@@ -16,17 +17,16 @@ mean of the middle 50 % of all scores) is the robust companion rliable recommend
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from typing import NamedTuple
 
 import numpy as np
 
 BOOTSTRAP_REPS = 2000
 """Bootstrap resamples per interval (rliable's percentile method). Measured on a (3 seeds, 20 tasks)
-matrix over 20 bootstrap seeds, the endpoints move by 1-2 % of the interval's width (sd); one
-interval takes 0.09 s, a report computes some 50."""
+matrix over 20 bootstrap seeds, the endpoints move by 1-2 % of the interval's width (sd)."""
 BOOTSTRAP_SEED = 0
+_CHUNK = 4_000_000
+"""Resampled scores held at once (32 MB of float64): the resamples are drawn in chunks of this many."""
 
 
 class Summary(NamedTuple):
@@ -40,19 +40,6 @@ class Summary(NamedTuple):
     """Scores summarised (runs x tasks)."""
 
 
-@contextmanager
-def _numpy_seed(seed: int) -> Iterator[None]:
-    """rliable's StratifiedBootstrap draws its indices from numpy's *global* generator (its
-    ``random_state`` argument does not reach ``update_indices``), so the draw is seeded here and the
-    caller's global state put back afterwards."""
-    state = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
-
-
 def _as_runs_by_tasks(scores: np.ndarray, what: str) -> np.ndarray:
     x = np.asarray(scores, dtype=np.float64)
     if x.ndim == 1:
@@ -64,14 +51,25 @@ def _as_runs_by_tasks(scores: np.ndarray, what: str) -> np.ndarray:
     return x
 
 
-def _interval(x: np.ndarray, statistic: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
-    """rliable's 95% stratified-bootstrap percentile interval of ``statistic`` over ``x`` (runs, tasks, ...):
-    ``(2, k)``, the lower ends then the upper, with the seeded draw of :func:`_numpy_seed`."""
-    from rliable import library
+def _mean_interval(x: np.ndarray) -> np.ndarray:
+    """The 95% stratified-bootstrap percentile interval of the mean over the first two axes of ``x``
+    ``(runs, tasks, ...)``: ``(2, ...)``, the lower ends then the upper.
 
-    with _numpy_seed(BOOTSTRAP_SEED):
-        _, ci = library.get_interval_estimates({"x": x}, statistic, reps=BOOTSTRAP_REPS, random_state=None)
-    return np.asarray(ci["x"])
+    rliable's ``StratifiedBootstrap`` (``get_interval_estimates(..., method="percentile")``), drawn
+    all at once: each resample takes, for every task (and every trailing index), ``runs`` runs with
+    replacement, as rliable's ``update_indices`` does, and the percentiles are numpy's linear ones,
+    as arch's. rliable applies the statistic in a Python loop through arch, 0.1 s per interval;
+    this takes about a millisecond. Its own generator (``BOOTSTRAP_SEED``) leaves numpy's global one
+    alone. ``tests/test_math.py`` checks the endpoints against rliable's."""
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    runs, rest = x.shape[0], x.shape[1:]
+    strata = np.ogrid[tuple(slice(n) for n in rest)]  # broadcasts over each (task, ...) position
+    per = max(1, _CHUNK // x.size)
+    means = []
+    for lo in range(0, BOOTSTRAP_REPS, per):
+        idx = rng.integers(0, runs, size=(min(per, BOOTSTRAP_REPS - lo), *x.shape))
+        means.append(x[(idx, *strata)].mean(axis=(1, 2)))  # (resamples, ...)
+    return np.percentile(np.concatenate(means), [2.5, 97.5], axis=0)
 
 
 def summarize(scores: np.ndarray) -> Summary:
@@ -85,7 +83,7 @@ def summarize(scores: np.ndarray) -> Summary:
     mean, iqm = float(x.mean()), float(metrics.aggregate_iqm(x))
     if x.shape[0] == 1:  # a single score: nothing to resample
         return Summary(mean, mean, mean, iqm, int(x.size))
-    low, high = (float(v) for v in _interval(x, lambda s: np.array([s.mean()]))[:, 0])
+    low, high = (float(v) for v in _mean_interval(x))
     return Summary(mean, low, high, iqm, int(x.size))
 
 
@@ -103,6 +101,6 @@ def summarize_curves(scores: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np
     if x.shape[0] == 1:  # one problem of one run
         low[at], high[at] = mean[at], mean[at]
         return mean, low, high
-    ci = _interval(x[:, :, at], lambda s: s.mean(axis=(0, 1)))
+    ci = _mean_interval(x[:, :, at])
     low[at], high[at] = ci[0], ci[1]
     return mean, low, high
