@@ -20,6 +20,15 @@ def test_calibration_hits_targets_by_measurement():
     assert 0.0 < ps[0] < ps[1] < ps[2] < 1.0
 
 
+def test_a_calibration_is_computed_once_per_process_and_keyed_by_every_argument():
+    goals, _ = dr.task_split(10, 100, 20, 0)
+    first = beh.calibrate(goals, 0.4, 100, 10, "random", n_episodes=200, seed=5)
+    assert beh.calibrate(goals.copy(), 0.4, 100, 10, "random", n_episodes=200, seed=5) is first
+    assert first == beh._calibrate(goals, 0.4, 100, 10, "random", 200, 5, 14)  # the cache changes nothing
+    other = beh.calibrate(goals[:50], 0.4, 100, 10, "random", n_episodes=200, seed=5)
+    assert other is not first and beh.calibrate(goals, 0.4, 100, 10, "random", n_episodes=200, seed=6) != first
+
+
 def test_mixture_extremes():
     goals = np.array([[3, 3], [7, 1]])
     opt = dr.optimal_return(goals, 100, 10, "random").mean()

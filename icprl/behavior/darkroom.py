@@ -79,7 +79,21 @@ def calibrate(
     seed: int,
     iters: int = 14,
 ) -> Calibration:
-    """Bisection on p so the mixture returns ``target`` x the optimum over ``goals``."""
+    """Bisection on p so the mixture returns ``target`` x the optimum over ``goals``. Kept per process:
+    a sweep asks for the same calibration for its estimate and for each variant's data (four times
+    for DarkRoom I-PRL and its online variant, about 0.75 s each in the driver at the smoke size)."""
+    key = (goals.shape, np.asarray(goals).tobytes(), target, horizon, size, start, n_episodes, seed, iters)
+    if key not in _CALIBRATIONS:
+        _CALIBRATIONS[key] = _calibrate(goals, target, horizon, size, start, n_episodes, seed, iters)
+    return _CALIBRATIONS[key]
+
+
+_CALIBRATIONS: dict[tuple, Calibration] = {}
+
+
+def _calibrate(
+    goals: np.ndarray, target: float, horizon: int, size: int, start: str, n_episodes: int, seed: int, iters: int
+) -> Calibration:
     opt = float(dr.optimal_return(goals, horizon, size, start).mean())
     lo, hi = 0.0, 1.0
     for _ in range(iters):
