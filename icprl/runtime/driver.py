@@ -1,8 +1,9 @@
 """The driver: runs studies through their protocol (:class:`~icprl.studies.base.Study`).
 
 Each study in turn gets its prerequisites (expert actors) and its dataset (Ray Data); then the
-trials of **all** of them run in one Ray Tune run; then each runs its baselines (one-CPU tasks),
-writes its report and logs it to MLflow (from this process only). It names no study.
+trials of **all** of them run in one Ray Tune run; then all their baselines and shared deployments
+start (one-CPU tasks), and each study in turn waits for its own, writes its report and logs it to
+MLflow (from this process only). It names no study.
 """
 
 from __future__ import annotations
@@ -152,14 +153,19 @@ def run_studies(
     t_trials = time.perf_counter()
     batches, shared = share_fits([p.batch for p in prepared])
     outcomes = run_trials(batches, view)
-    outcomes = redeploy_shared(runs, prepared, outcomes, shared)
     t_trials = time.perf_counter() - t_trials
+    # every study's remaining remote work (shared fits deployed on other variants' data, baselines)
+    # starts now, and each study waits for its own only: the first studies' reports, single-threaded
+    # in this process, overlap the later ones' deployments on the other CPUs
+    redeploys = deploy_shared(runs, prepared, outcomes, shared)
+    baselines = [submit_baselines(run, p.data.dataset) for run, p in zip(runs, prepared, strict=True)]
     results = []
-    for i, (run, p, (checkpoints, evals, timings)) in enumerate(zip(runs, prepared, outcomes, strict=True)):
+    for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
         stage(i, "logging")
         d = p.data
         t_base = time.perf_counter()
-        done = run_baselines(run, d.dataset)
+        checkpoints, evals, timings = collect_shared(i, runs, outcomes, shared, redeploys)
+        done = collect_baselines(run, baselines[i])
         t_report = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="icprl-report-") as out:
             ctx = Context(
@@ -184,7 +190,7 @@ def run_studies(
 def share_fits(batches: Sequence[TrialBatch]) -> tuple[list[TrialBatch], list[dict[Job, tuple[int, Job]]]]:
     """Variants whose fits are named alike (they differ only in how they deploy, e.g. ``eval.teacher``)
     fit once: a job whose run name an earlier batch already has is left out of the trials, and deploys
-    the earlier batch's checkpoint on its own dataset instead (:func:`redeploy_shared`). Returns the
+    the earlier batch's checkpoint on its own dataset instead (:func:`deploy_shared`). Returns the
     batches to run and, per batch, its shared jobs -> (the batch that fits them, their job there)."""
     first: dict[str, tuple[int, Job]] = {}
     out, shared = [], []
@@ -201,12 +207,12 @@ def share_fits(batches: Sequence[TrialBatch]) -> tuple[list[TrialBatch], list[di
     return out, shared
 
 
-def redeploy_shared(
+def deploy_shared(
     runs: Sequence[StudyRun], prepared: Sequence[_Prepared], outcomes: Sequence[Outcome],
     shared: Sequence[Mapping[Job, tuple[int, Job]]],
-) -> list[Outcome]:  # fmt: skip
-    """Each shared job's checkpoint (fitted by another batch of the sweep) deployed on this batch's dataset,
-    on one-CPU tasks, side by side."""
+) -> dict[tuple[int, Job], Any]:  # fmt: skip
+    """Each shared job's checkpoint (fitted by another batch of the sweep) deployed on this batch's
+    dataset, on one-CPU tasks, side by side: their refs by (batch, job), not awaited."""
     refs: dict[tuple[int, Job], Any] = {}
     for i, mine in enumerate(shared):
         for job, (lead, lead_job) in mine.items():
@@ -214,27 +220,38 @@ def redeploy_shared(
             cfg = runs[i].cfg
             args = (cfg, ckpt, prepared[i].data.dataset, job[1], *evaluation.split_args(cfg.eval.split))
             refs[(i, job)] = evaluation.evaluate(runs[i].study.evaluate, *args)
-    out = [Outcome(dict(o.checkpoints), dict(o.evals), dict(o.timings)) for o in outcomes]
-    for (i, job), ref in refs.items():
-        lead, lead_job = shared[i][job]
-        out[i].checkpoints[job] = outcomes[lead].checkpoints[lead_job]
-        out[i].evals[job] = ev = ray.get(ref)
-        out[i].timings[job] = TrialTiming(None, ev.seconds)  # the deployment's own time (they run side by side)
-    for i in sorted({i for i, _ in refs}):
-        lead = {shared[i][j][0] for j in shared[i]}
+    return refs
+
+
+def collect_shared(
+    i: int, runs: Sequence[StudyRun], outcomes: Sequence[Outcome], shared: Sequence[Mapping[Job, tuple[int, Job]]],
+    refs: Mapping[tuple[int, Job], Any],
+) -> Outcome:  # fmt: skip
+    """Batch ``i``'s outcome with its shared jobs' deployments (:func:`deploy_shared`) waited for."""
+    o = outcomes[i]
+    out = Outcome(dict(o.checkpoints), dict(o.evals), dict(o.timings))
+    mine = shared[i]
+    for job, (lead, lead_job) in mine.items():
+        out.checkpoints[job] = outcomes[lead].checkpoints[lead_job]
+        out.evals[job] = ev = ray.get(refs[(i, job)])
+        out.timings[job] = TrialTiming(None, ev.seconds)  # the deployment's own time (they run side by side)
+    if mine:
+        lead = {runs[k].variant for k, _ in mine.values()}
         runs[i].say(
-            f"deployed {len(shared[i])} fit(s) of variant {', '.join(runs[k].variant for k in sorted(lead))} on "
-            "this variant's contexts (the fits are shared, not retrained)"
+            f"deployed {len(mine)} fit(s) of variant {', '.join(sorted(lead))} on this variant's contexts "
+            "(the fits are shared, not retrained)"
         )
     return out
 
 
-def run_baselines(run: StudyRun, dataset: str) -> dict[Any, Any]:
-    """The study's baselines (DTS, ...), each a one-CPU task, by key."""
-    baselines = run.study.baselines(run.cfg, dataset)
-    refs = {b.key: call_remote.remote(b.fn, *b.args) for b in baselines}
+def submit_baselines(run: StudyRun, dataset: str) -> dict[Any, Any]:
+    """The study's baselines (DTS, ...), each a one-CPU task: their refs by key, not awaited."""
+    return {b.key: call_remote.remote(b.fn, *b.args) for b in run.study.baselines(run.cfg, dataset)}
+
+
+def collect_baselines(run: StudyRun, refs: Mapping[Any, Any]) -> dict[Any, Any]:
     done = {k: ray.get(r) for k, r in refs.items()}
-    if baselines:
+    if refs:
         run.say(f"baselines: {len(done)} done")
     return done
 
