@@ -155,10 +155,14 @@ def run_studies(
     outcomes = run_trials(batches, view)
     t_trials = time.perf_counter() - t_trials
     # every study's remaining remote work (shared fits deployed on other variants' data, baselines)
-    # starts now, and each study waits for its own only: the first studies' reports, single-threaded
-    # in this process, overlap the later ones' deployments on the other CPUs
-    redeploys = deploy_shared(runs, prepared, outcomes, shared)
-    baselines = [submit_baselines(run, p.data.dataset) for run, p in zip(runs, prepared, strict=True)]
+    # is submitted now in study order (Ray starts it in that order), and each study waits for its
+    # own only: the first studies' reports, single-threaded in this process, overlap the later
+    # ones' deployments on the other CPUs
+    redeploys: dict[tuple[int, Job], Any] = {}
+    baselines = []
+    for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
+        redeploys |= deploy_shared(runs, prepared, outcomes, shared, only=i)
+        baselines.append(submit_baselines(run, p.data.dataset))
     results = []
     for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
         stage(i, "logging")
@@ -209,12 +213,15 @@ def share_fits(batches: Sequence[TrialBatch]) -> tuple[list[TrialBatch], list[di
 
 def deploy_shared(
     runs: Sequence[StudyRun], prepared: Sequence[_Prepared], outcomes: Sequence[Outcome],
-    shared: Sequence[Mapping[Job, tuple[int, Job]]],
+    shared: Sequence[Mapping[Job, tuple[int, Job]]], only: int | None = None,
 ) -> dict[tuple[int, Job], Any]:  # fmt: skip
     """Each shared job's checkpoint (fitted by another batch of the sweep) deployed on this batch's
-    dataset, on one-CPU tasks, side by side: their refs by (batch, job), not awaited."""
+    dataset, on one-CPU tasks, side by side: their refs by (batch, job), not awaited (batch ``only``'s
+    alone if given)."""
     refs: dict[tuple[int, Job], Any] = {}
     for i, mine in enumerate(shared):
+        if only is not None and i != only:
+            continue
         for job, (lead, lead_job) in mine.items():
             ckpt = outcomes[lead].checkpoints[lead_job]
             cfg = runs[i].cfg
