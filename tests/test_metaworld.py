@@ -195,6 +195,35 @@ def test_lock_step_episodes_match_one_episode_at_a_time():
     assert 0 < returns[0] <= 30 * 10  # reach-v3 rewards lie in [0, 10]
 
 
+def test_reused_environments_replay_a_new_ones_episodes_to_the_bit(monkeypatch):
+    """take_envs hands out environments an earlier caller gave back, set to another task and goal
+    visibility: their episodes equal those of new environments exactly; the pool keeps POOL_LIMIT."""
+    monkeypatch.setattr(mw, "_POOL", {})
+    tasks = mw.task_vectors("reach-v3", 3, 0)
+    acts = np.random.default_rng(0).uniform(-1, 1, (40, 2, 4)).astype(np.float32)
+
+    def rollout(envs):
+        obs, out = np.stack([e.reset(seed=0)[0] for e in envs]), []
+        for a in acts:
+            steps = [e.step(a[i]) for i, e in enumerate(envs)]
+            obs = np.stack([s[0] for s in steps])
+            out.append(np.concatenate([obs, [[s[1]] for s in steps]], 1))
+        return np.stack(out)
+
+    used = mw.take_envs("reach-v3", [tasks[0], tasks[1]], 40, goal_visible=False)
+    rollout(used)
+    mw.give_back(used)
+    again = mw.take_envs("reach-v3", [tasks[2], tasks[0]], 40, goal_visible=True)
+    assert {id(e.unwrapped) for e in again} == {id(e.unwrapped) for e in used}  # reused, not rebuilt
+    fresh = [mw.make_env("reach-v3", t, 40, goal_visible=True) for t in (tasks[2], tasks[0])]
+    assert np.array_equal(rollout(again), rollout(fresh))
+    assert not np.array_equal(rollout(again)[:, :, 36:39], 0 * rollout(again)[:, :, 36:39])  # the goal shows
+    mw.give_back(again)
+    monkeypatch.setattr(mw, "POOL_LIMIT", 1)
+    mw.give_back(fresh)  # one more fits nowhere: closed, not kept
+    assert len(next(iter(mw._POOL.values()))) == 2
+
+
 def test_gaussian_dpt_loss_closed_form():
     mean = torch.tensor([[[0.0, 0.0], [1.0, 1.0]]])
     target = torch.tensor([[[1.0, 0.0], [1.0, -1.0]]])

@@ -149,7 +149,7 @@ def shard_table(shard: MWShard, m: MetaWorldConfig, expert_path: str, task: np.n
     torch.manual_seed(int(np.random.SeedSequence(shard.seed).generate_state(1)[0]))
     rng = np.random.default_rng(np.random.SeedSequence(shard.seed))
     expert = Expert.load(expert_path)
-    envs = [mw.make_env(m.env_name, task, m.horizon, goal_visible=True) for _ in range(min(chunk, shard.n_contexts))]
+    envs = mw.take_envs(m.env_name, [task] * min(chunk, shard.n_contexts), m.horizon, goal_visible=True)
     obs_dim, act_dim = mw.spaces(m.env_name)
     parts: list[dict[str, np.ndarray]] = []
     for lo in range(0, shard.n_contexts, len(envs)):
@@ -187,8 +187,7 @@ def shard_table(shard: MWShard, m: MetaWorldConfig, expert_path: str, task: np.n
                 "behavior_success": b_succ.astype(np.float32),
             }
         )
-    for e in envs:
-        e.close()
+    mw.give_back(envs)
     cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     tab = schema.to_arrow(cols, mw_schema(m.horizon, m.queries_per_context, obs_dim, act_dim, len(task)))
     return schema.with_clean_labels(tab, cols["clean_label"])

@@ -28,7 +28,7 @@ def branch_returns(
     and undiscounted, and the largest difference between a replayed observation at t and the row's
     recorded one (0 when the replay rebuilt the state exactly)."""
     k = len(times)
-    envs = [mw.make_env(env_name, task, horizon, goal_visible=True) for _ in range(2 * k)]
+    envs = mw.take_envs(env_name, [task] * (2 * k), horizon, goal_visible=True)
     t_of = np.repeat(np.asarray(times), 2)
     idx = list(times)
     branch = np.stack([row["action_a"][idx], row["action_b"][idx]], 1).reshape(2 * k, -1)  # (2k, d)
@@ -49,8 +49,7 @@ def branch_returns(
                 plain[i] += float(r)
             out.append(o)
         obs = np.stack(out)
-    for e in envs:
-        e.close()
+    mw.give_back(envs)
     return disc.reshape(k, 2), plain.reshape(k, 2), replay_error
 
 

@@ -81,7 +81,7 @@ def shard_table(
     torch.manual_seed(int(np.random.SeedSequence(shard.seed).generate_state(1)[0]))
     rng = np.random.default_rng(np.random.SeedSequence(shard.seed))
     expert = Expert.load(expert_path)
-    envs = [mw.make_env(m.env_name, task, m.horizon, goal_visible=True) for _ in range(min(chunk, shard.n_pairs))]
+    envs = mw.take_envs(m.env_name, [task] * min(chunk, shard.n_pairs), m.horizon, goal_visible=True)
     obs_dim, act_dim = mw.spaces(m.env_name)
     parts: list[dict[str, np.ndarray]] = []
     for lo in range(0, shard.n_pairs, len(envs)):
@@ -110,8 +110,7 @@ def shard_table(
             fraction=np.full(k, shard.fraction, np.float32),
         )
         parts.append(cols)
-    for e in envs:
-        e.close()
+    mw.give_back(envs)
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     tab = schema.to_arrow(out, mw_tprl_schema(m.horizon, t.queries_per_context, obs_dim, act_dim, len(task)))
     return schema.with_clean_labels(tab, out["clean_label"])

@@ -38,13 +38,12 @@ def deploy_tokens(
     for lo in range(0, n, chunk):
         ids = list(range(lo, min(lo + chunk, n)))
         cache = policy.encode_context(tokens(ids))  # type: ignore[operator]
-        envs = [mw.make_env(m.env_name, tasks[i], m.horizon, goal_visible=True) for i in ids]
+        envs = mw.take_envs(m.env_name, [tasks[i] for i in ids], m.horizon, goal_visible=True)
         obs = np.stack([e.reset(seed=0)[0] for e in envs]).astype(np.float32)
         ro = mwdata.Rollout(len(ids), m.horizon, obs.shape[1], envs[0].action_space.shape[0])
         for t in range(m.horizon):
             act = policy.mean_cached(cache, torch.from_numpy(obs)[:, None, :])[:, 0].numpy()  # type: ignore[operator]
             obs = mwdata._step(envs, act, ro, t)
         returns[ids], success[ids] = ro.reward.sum(1), ro.success
-        for e in envs:
-            e.close()
+        mw.give_back(envs)
     return returns, success

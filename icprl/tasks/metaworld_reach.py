@@ -14,9 +14,10 @@ from __future__ import annotations
 import os
 import pickle
 from collections.abc import Callable, Sequence
-from functools import lru_cache
+from functools import cache, lru_cache
 from importlib.metadata import version
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import metaworld
@@ -79,14 +80,58 @@ def task_split(n_tasks: int, n_test: int, n_val: int) -> dict[str, list[int]]:
 def make_env(env_name: str, task: np.ndarray, horizon: int, goal_visible: bool = False) -> gym.Env:
     """The environment of one task, cut at ``horizon`` steps, its goal's observation entries zeroed
     (ML1's partial observability) unless ``goal_visible``."""
+    return _set_up(_new(env_name), env_name, task, horizon, goal_visible)
 
+
+def _new_class(env_name: str) -> type:
     if env_name not in ALL_V3_ENVIRONMENTS:
         raise ValueError(f"unknown Meta-World environment {env_name!r}")
-    cls = ALL_V3_ENVIRONMENTS[env_name]
-    env = cls()
-    data = {"rand_vec": np.asarray(task, dtype=np.float64), "env_cls": cls, "partially_observable": not goal_visible}
+    return ALL_V3_ENVIRONMENTS[env_name]
+
+
+def _new(env_name: str) -> Any:
+    return _new_class(env_name)()
+
+
+def _set_up(env: Any, env_name: str, task: np.ndarray, horizon: int, goal_visible: bool) -> gym.Env:
+    data = {
+        "rand_vec": np.asarray(task, dtype=np.float64),
+        "env_cls": ALL_V3_ENVIRONMENTS[env_name],
+        "partially_observable": not goal_visible,
+    }
     env.set_task(metaworld.Task(env_name=env_name, data=pickle.dumps(data)))
     return gym.wrappers.TimeLimit(env, max_episode_steps=horizon)
+
+
+POOL_LIMIT = 32
+"""Environments :func:`give_back` keeps per process and environment kind for the next caller
+(each holds about 22 MB: MuJoCo's model and data)."""
+_POOL: dict[type, list[Any]] = {}
+
+
+def take_envs(env_name: str, tasks: Sequence[np.ndarray], horizon: int, goal_visible: bool = False) -> list[gym.Env]:
+    """:func:`make_env` of each of ``tasks``, built from environments an earlier caller in this
+    process gave back (:func:`give_back`) where there are any.
+
+    Building a reach-v3 environment parses its MuJoCo model, 0.13-0.2 s of CPU, and a Meta-World
+    shard or deployment chunk builds 32; ``set_task`` on a used one takes 70 us, and its episodes
+    from ``reset`` equal a new one's to the bit (``tests/test_metaworld.py``). Every caller resets
+    before stepping. Taken environments are the caller's alone until given back; one never given
+    back (an exception on the way) is simply not reused."""
+    free = _POOL.setdefault(_new_class(env_name), [])
+    return [_set_up(free.pop() if free else _new(env_name), env_name, t, horizon, goal_visible) for t in tasks]
+
+
+def give_back(envs: Sequence[gym.Env]) -> None:
+    """Return environments of :func:`take_envs` for reuse in this process (beyond :data:`POOL_LIMIT`
+    of one kind: closed). The caller must not use them afterwards."""
+    for env in envs:
+        raw = env.unwrapped
+        free = _POOL.setdefault(type(raw), [])
+        if len(free) < POOL_LIMIT:
+            free.append(raw)
+        else:
+            env.close()
 
 
 def episodes(act: Callable[[np.ndarray], np.ndarray], envs: Sequence[gym.Env]) -> tuple[np.ndarray, np.ndarray]:
@@ -108,11 +153,12 @@ def episodes(act: Callable[[np.ndarray], np.ndarray], envs: Sequence[gym.Env]) -
     return returns, success
 
 
+@cache
 def spaces(env_name: str) -> tuple[int, int]:
-    """(observation size, action size), read from the environment."""
-    env = make_env(env_name, task_vectors(env_name, 1, 0)[0], 1)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
-    env.close()
+    """(observation size, action size), read from the environment (once per process)."""
+    envs = take_envs(env_name, task_vectors(env_name, 1, 0)[:1], 1)
+    obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]  # type: ignore[index]
+    give_back(envs)
     return int(obs_dim), int(act_dim)
 
 
