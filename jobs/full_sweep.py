@@ -16,6 +16,7 @@ os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from icprl.app import cli  # noqa: E402
@@ -121,33 +122,44 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
     checked: list = []
     profile_md = None
     status, code = "FAILED", 1
-    with runtime_log.capture(logs / "ray.log", args.verbose):
-        cluster.init_ray(args.address, args.num_cpus)
-        cpus = cluster.cluster_cpus()
-        costs = cli.costs(plan)  # each study's work: the estimate here, the trials' stage names below
-        est = cli.estimate_seconds(plan, cpus, costs)
-        console.line(f"estimated time: {cli.describe_estimate(est, cpus)}")
-        _warn_local_storage(cfg.storage, log)
-        spec = {
-            "preset": cfg.preset,
-            "studies": list(plan.studies),
-            "spaces": [str(f) for f in args.space],
-            "ablation": args.ablation,
-            "sets": list(args.sets),
-            "seeds": list(cfg.seeds),
-            "storage": str(cfg.storage),
-            "device": args.device,
-        }
-        tags = {
-            "preset": cfg.preset,
-            "studies": ",".join(plan.studies),
-            "ablation": args.ablation or "none",
-            "overrides": " ".join(args.sets) or "none",
-            **prov,
-        }
-        sweep_id = tracking.open_sweep(
-            cfg.tracking, cfg.tracking.experiment, name, tracking.sweep_key(spec), tags, args.resume
-        )
+    spec = {
+        "preset": cfg.preset,
+        "studies": list(plan.studies),
+        "spaces": [str(f) for f in args.space],
+        "ablation": args.ablation,
+        "sets": list(args.sets),
+        "seeds": list(cfg.seeds),
+        "storage": str(cfg.storage),
+        "device": args.device,
+    }
+    tags = {
+        "preset": cfg.preset,
+        "studies": ",".join(plan.studies),
+        "ablation": args.ablation or "none",
+        "overrides": " ".join(args.sets) or "none",
+        **prov,
+    }
+    with runtime_log.capture(logs / "ray.log", args.verbose), ThreadPoolExecutor(1) as aside:
+        # MLflow's sweep run opens while Ray starts (a new store creates its tables: about 2.4 s,
+        # and ray.init mostly waits for its processes)
+        opening = aside.submit(
+            tracking.open_sweep, cfg.tracking, cfg.tracking.experiment, name, tracking.sweep_key(spec), tags,
+            args.resume,
+        )  # fmt: skip
+        try:
+            cluster.init_ray(args.address, args.num_cpus)
+            cpus = cluster.cluster_cpus()
+            costs = cli.costs(plan)  # each study's work: the estimate here, the trials' stage names below
+            est = cli.estimate_seconds(plan, cpus, costs)
+            console.line(f"estimated time: {cli.describe_estimate(est, cpus)}")
+            _warn_local_storage(cfg.storage, log)
+        except BaseException:  # no sweep ran: its MLflow run, if it opened, ends FAILED rather than RUNNING
+            if opening.exception() is None:
+                tracking.close_sweep(
+                    cfg.tracking, cfg.tracking.experiment, opening.result(), [], [], {}, logs, cfg.preset, {}, "FAILED"
+                )
+            raise
+        sweep_id = opening.result()
         if prov["git_dirty"] == "true":  # the uncommitted changes the results came from
             logs.mkdir(parents=True, exist_ok=True)
             (logs / "git.diff").write_text(provenance.diff())

@@ -148,3 +148,32 @@ def test_packs_deal_jobs_round_robin_into_one_pack_per_slot():
     assert [[g["run_name"] for g in p] for p in dealt] == [["r0", "r2", "r4"], ["r1", "r3"]]
     assert trials.packs(grid[:1], 2, pack=True) == [grid[:1]]
     assert len(trials.packs(grid, 8, pack=True)) == 5  # never an empty pack
+
+
+def test_studies_report_in_the_order_their_remote_work_is_done():
+    """After the trials each study waits only for its own baselines and shared deployments
+    (driver.ready_order): one with nothing to wait for goes first, a slow one last."""
+    import time
+
+    import ray
+
+    from icprl.runtime import cluster, driver
+
+    @ray.remote(num_cpus=1)
+    def sleep(seconds: float) -> float:
+        time.sleep(seconds)
+        return seconds
+
+    cluster.init_ray(num_cpus=2)
+    try:
+        slow, fast = sleep.remote(3.0), sleep.remote(0.2)
+        ray.get(sleep.remote(0.0))  # the workers are up
+        order, seen = [], []
+        for i in driver.ready_order({0: [slow], 1: [], 2: [fast], 3: [fast, slow]}):
+            order.append(i)
+            seen.append(ray.wait([slow], timeout=0)[0] != [])
+        assert order == [1, 2, 0, 3]
+        assert seen == [False, False, True, True]  # 0 and 3 came once the slow task had finished
+        assert list(driver.ready_order({})) == [] and list(driver.ready_order({1: [], 0: []})) == [0, 1]
+    finally:
+        ray.shutdown()

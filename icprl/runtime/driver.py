@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -155,16 +155,18 @@ def run_studies(
     outcomes = run_trials(batches, view)
     t_trials = time.perf_counter() - t_trials
     # every study's remaining remote work (shared fits deployed on other variants' data, baselines)
-    # is submitted now in study order (Ray starts it in that order), and each study waits for its
-    # own only: the first studies' reports, single-threaded in this process, overlap the later
-    # ones' deployments on the other CPUs
+    # is submitted now in study order (Ray starts it in that order), and the studies report in
+    # the order their work is done: the reports, single-threaded in this process, overlap the
+    # other studies' deployments and baselines on the other CPUs
     redeploys: dict[tuple[int, Job], Any] = {}
     baselines = []
     for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
         redeploys |= deploy_shared(runs, prepared, outcomes, shared, only=i)
         baselines.append(submit_baselines(run, p.data.dataset))
-    results = []
-    for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
+    waits = {i: [*baselines[i].values(), *(r for (j, _), r in redeploys.items() if j == i)] for i in range(len(runs))}
+    results: dict[int, StudyResult] = {}
+    for i in ready_order(waits):
+        run, p = runs[i], prepared[i]
         stage(i, "logging")
         d = p.data
         t_base = time.perf_counter()
@@ -184,11 +186,29 @@ def run_studies(
             run.study.name, run.variant, d.experts_seconds, d.data_seconds, fits, t_report - t_base,
             time.perf_counter() - t_report,
         )  # fmt: skip
-        results.append(
-            StudyResult(report, run_id, d.dataset, seconds, checkpoints, evals, p.seconds, d.experts, prof, t_trials)
+        results[i] = StudyResult(
+            report, run_id, d.dataset, seconds, checkpoints, evals, p.seconds, d.experts, prof, t_trials
         )
         stage(i, "done")
-    return results
+    return [results[i] for i in range(len(runs))]
+
+
+def ready_order(waits: Mapping[int, Sequence[Any]]) -> Iterator[int]:
+    """The keys of ``waits`` (each with the object refs it needs), each as soon as all its refs are
+    ready: the first ready key in key order, else the first once any ref is ready (ties: key order)."""
+    left = dict(sorted(waits.items()))
+    while left:
+        pending = list(dict.fromkeys(r for refs in left.values() for r in refs))
+        if pending:
+            _, not_ready = ray.wait(pending, num_returns=len(pending), timeout=0)
+            done = [i for i, refs in left.items() if not set(refs) & set(not_ready)]
+            if not done:
+                ray.wait(not_ready, num_returns=1)
+                continue
+        else:
+            done = list(left)
+        yield done[0]
+        del left[done[0]]
 
 
 def share_fits(batches: Sequence[TrialBatch]) -> tuple[list[TrialBatch], list[dict[Job, tuple[int, Job]]]]:
