@@ -132,7 +132,10 @@ class StudyCost:
     """SAC steps of each expert."""
     trials: tuple[TrialCost, ...]
     report_seconds: float = 5.0
-    """Its summaries and MLflow logging, after the trials."""
+    """Its summaries and MLflow logging, after the trials, in the driver."""
+    remote_seconds: float = 0.0
+    """One-CPU work after the trials (deployments of fits shared with another variant), beside the
+    reports on the cluster's CPUs."""
 
     def deploying_for(self, seconds: float) -> StudyCost:
         """The same study whose every fit deploys for ``seconds`` (the online studies' own deployments)."""
@@ -167,7 +170,8 @@ def sweep_seconds(
         "data": sum(c.data_seconds for c in costs),
         "experts": experts,
         "trials": max(slots) if trials else 0.0,
-        "report": sum(c.report_seconds for c in costs),
+        # the driver writes the reports one after another while the shared deployments run on the CPUs
+        "report": max(sum(c.report_seconds for c in costs), sum(c.remote_seconds for c in costs) / max(1, cpus)),
     }
     out["total"] = sum(out.values())
     return out

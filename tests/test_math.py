@@ -144,3 +144,14 @@ def test_profile_splits_a_fit_into_train_start_load_steps_validation():
     # 40 s = 5 (data) + 20 (trials) + 1.5 (report) + 13.5 (the rest); 10.75 trial-seconds, 4 of Train's
     assert "experts and data 5.0 s (12 %)" in md and "the rest (Ray start" in md and "14 s (34 %)" in md
     assert "sum to 11 trial-seconds" in md and "Train's start-up and end 4.0 (37 %)" in md
+
+
+def test_estimate_runs_shared_deployments_beside_the_reports():
+    """After the trials the driver writes reports one after another while the deployments of shared
+    fits run on the cluster's CPUs: the phase takes the longer of the two."""
+    from icprl import estimate
+
+    a = estimate.StudyCost(1.0, (), 0, (), report_seconds=4.0)
+    b = estimate.StudyCost(1.0, (), 0, (), report_seconds=2.0, remote_seconds=20.0)
+    assert estimate.sweep_seconds([a, b], 2, 1.0, set())["report"] == 10.0  # 20 s of deployments on 2 CPUs
+    assert estimate.sweep_seconds([a, b], 8, 1.0, set())["report"] == 6.0  # the reports' 4 + 2 s

@@ -276,7 +276,7 @@ def costs(plan: Plan) -> list[estimate.StudyCost]:
         keys = [(fit_key(v, t.algo), t.seed) for t in c.trials]
         mine = tuple(t for t, k in zip(c.trials, keys, strict=True) if k not in seen)
         shared = sum(t.eval_seconds for t, k in zip(c.trials, keys, strict=True) if k in seen)
-        out.append(dataclasses.replace(c, trials=mine, report_seconds=c.report_seconds + shared))
+        out.append(dataclasses.replace(c, trials=mine, remote_seconds=c.remote_seconds + shared))
         seen.update(keys)
     return out
 
