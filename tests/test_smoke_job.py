@@ -98,7 +98,9 @@ def test_full_sweep_smoke(tmp_path):
     rows = {ln.split(" | ")[0].strip("| *"): ln.split(" | ") for ln in profile.splitlines() if ln.startswith("| ")}
     assert set(rows) >= set(studies) | {"all"} and rows["all"][3] == "12", profile
     assert all(float(rows["all"][k]) > 0 for k in (4, 6, 8)), profile  # Train start+end, steps, deploy
-    assert float(rows["metaworld_iprl"][1]) > 0 and float(rows["dueling_bandit"][9]) > 0, profile  # experts, DTS
+    # experts; the baselines column is the wait for them after the trials (DTS runs beside the first
+    # reports, so it may be over by then: its rows are checked below)
+    assert float(rows["metaworld_iprl"][1]) > 0 and float(rows["dueling_bandit"][9]) >= 0, profile
     assert {f"figures/{f}" for f in ("fig2_iprl.png", "fig3_tprl.png", "fig7_bandits.png")} <= sweep_files
     table = Path(client.download_artifacts(sweep_id, "results.csv", str(tmp_path)))
     rows = sweep.read_csv(table)

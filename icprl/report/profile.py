@@ -4,9 +4,10 @@ Per study: its experts and dataset (wall time, one study after another), then pe
 trial saw and what its Train worker measured: Train's start-up and end (controller, placement group,
 worker processes, checkpoint upload: the fit's wall time less the worker's own), the worker opening
 its data and building the model, optimizer steps, validation passes, and the deployment on an
-evaluation actor; then what the study waited for after the trial phase (its baselines, and the
-deployments of fits it shares with another variant; both start when the trials end and run beside
-the earlier studies' reports) and its report (figures, tables, MLflow logging). The
+evaluation actor; then the wall time the study waited for its remote work after the trial phase
+(the ``baselines`` column: its baselines, and the deployments of fits it shares with another variant;
+both start when the trials end and run beside the other studies' reports, so a baseline done by
+then counts 0) and its report (figures, tables, MLflow logging). The
 fit columns are sums over the study's fits, which run side by side (``cluster CPUs // CPUs per
 fit`` at once), so they add up to more than the trial phase's wall time.
 """
