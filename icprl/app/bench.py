@@ -98,10 +98,13 @@ def bench_env(sizes: tuple[int, ...], min_seconds: float) -> list[dict[str, Any]
 
 
 # -------------------------------------------------------------------------------- data generation
-def bench_data(contexts_per_task: int) -> dict[str, Any]:
-
+def bench_data(contexts_per_task: int, n_shards: int) -> dict[str, Any]:
+    """I-PRL pretraining contexts per second through Ray Data on 1 and 2 workers, on the laptop's
+    goals with ``contexts_per_task`` and ``n_shards`` (the paper preset's by default: 1000, 16)."""
     cfg = preset("laptop")
-    data = dataclasses.replace(cfg.data, contexts_per_task=contexts_per_task, n_shards=8, calibration_episodes=500)
+    data = dataclasses.replace(
+        cfg.data, contexts_per_task=contexts_per_task, n_shards=n_shards, calibration_episodes=500
+    )
     plan = build.plan(cfg.env, data)
     specs = [s for s in plan.specs if s.table == "iprl" and s.split == "train"]
     n_contexts = sum(len(s.task_ids) for s in specs) * contexts_per_task
@@ -313,7 +316,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if "env" not in skip:
         res["env"] = bench_env((1, 100, 10_000), 0.05 if tiny else 0.5)
     if "data" not in skip:
-        res["data"] = bench_data(2 if tiny else 400)
+        paper = preset("paper").data
+        res["data"] = bench_data(2, 8) if tiny else bench_data(paper.contexts_per_task, paper.n_shards)
     if "pretrain" not in skip:
         lap, pap = preset("laptop"), preset("paper")
         sizes = {"laptop": (lap.model, lap.train, lap.data.queries_per_context)}

@@ -47,7 +47,9 @@ def build_tables(
                 num_cpus=1,
                 compute=ray.data.TaskPoolStrategy(size=workers),
             )
-            rows.write_parquet(storage.join(tmp, table))
+            # the same pool size and CPUs as the generator's, so Ray Data fuses the two: each shard is
+            # written by the task that made it, without a trip through the object store to a writer
+            rows.write_parquet(storage.join(tmp, table), concurrency=workers, ray_remote_args={"num_cpus": 1})
             counts[table] = 0
             for f in storage.files(storage.join(tmp, table), ".parquet"):
                 fs, path = storage.filesystem(f)
