@@ -82,7 +82,8 @@ def calibrate(
     """Bisection on p so the mixture returns ``target`` x the optimum over ``goals``. Kept per process:
     a sweep asks for the same calibration for its estimate and for each variant's data (four times
     for DarkRoom I-PRL and its online variant, about 0.75 s each in the driver at the smoke size)."""
-    key = (goals.shape, np.asarray(goals).tobytes(), target, horizon, size, start, n_episodes, seed, iters)
+    g = np.asarray(goals)
+    key = (g.shape, g.dtype.str, g.tobytes(), target, horizon, size, start, n_episodes, seed, iters)
     if key not in _CALIBRATIONS:
         _CALIBRATIONS[key] = _calibrate(goals, target, horizon, size, start, n_episodes, seed, iters)
     return _CALIBRATIONS[key]

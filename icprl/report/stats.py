@@ -89,8 +89,9 @@ def summarize(scores: np.ndarray) -> Summary:
 
 def summarize_curves(scores: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A curve per horizon: ``scores`` ``(runs, tasks, H)``. Returns the mean at every h and the
-    95% stratified-bootstrap interval at the (0-based) horizons ``at`` only (NaN elsewhere): one
-    bootstrap of all of them together, so the band is one resampling of the runs."""
+    95% stratified-bootstrap interval at the (0-based) horizons ``at`` only (NaN elsewhere), drawn
+    together; as in rliable, each horizon resamples the runs of each task on its own, so the band is
+    a set of pointwise intervals."""
     x = _as_runs_by_tasks(scores, "summarize_curves")
     if x.ndim != 3:
         raise ValueError(f"summarize_curves: scores must be (runs, tasks, H), got shape {x.shape}")
