@@ -159,11 +159,12 @@ def run_studies(
     # the order their work is done: the reports, single-threaded in this process, overlap the
     # other studies' deployments and baselines on the other CPUs
     redeploys: dict[tuple[int, Job], Any] = {}
-    baselines = []
+    baselines, waits = [], {}
     for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
-        redeploys |= deploy_shared(runs, prepared, outcomes, shared, only=i)
+        mine = deploy_shared(runs, prepared, outcomes, shared, only=i)
+        redeploys |= mine
         baselines.append(submit_baselines(run, p.data.dataset))
-    waits = {i: [*baselines[i].values(), *(r for (j, _), r in redeploys.items() if j == i)] for i in range(len(runs))}
+        waits[i] = [*baselines[i].values(), *mine.values()]
     results: dict[int, StudyResult] = {}
     for i in ready_order(waits):
         run, p = runs[i], prepared[i]
