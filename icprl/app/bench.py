@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import math
 import platform
 import tempfile
 import time
@@ -34,7 +35,7 @@ from icprl.deploy.darkroom import deploy_offline
 from icprl.models import transformer as tfm
 from icprl.models.policy import DiscretePolicy, PolicySpec
 from icprl.objectives.dpt import dpt_loss
-from icprl.pretrain.fit import autocast
+from icprl.pretrain.fit import autocast, native_bf16
 from icprl.runtime import cluster
 from icprl.runtime import data as ray_data
 from icprl.tasks import darkroom as dr
@@ -200,12 +201,15 @@ def _hf_step(model_cfg: ModelConfig, batch: int) -> Callable[[], None] | None:
 
 
 def bench_pretraining(
-    sizes: dict[str, tuple[ModelConfig, TrainConfig, int]], min_seconds: float
+    sizes: dict[str, tuple[ModelConfig, TrainConfig, int]], min_seconds: float, bf16: bool | None = None
 ) -> list[dict[str, Any]]:
+    """``bf16``: time the bf16 autocast step too (default: where this CPU computes bf16 natively; an
+    emulated one is some 29x slower than fp32 and would take minutes a row to say so)."""
+    bf16 = native_bf16(torch.device("cpu")) if bf16 is None else bf16
     rows = []
     for name, (mc, tc, n_queries) in sizes.items():
         t_ours = _timeit(_ours_step(mc, tc.batch_size, n_queries), min_seconds, 2)
-        t_bf16 = _timeit(_ours_step(mc, tc.batch_size, n_queries, "bf16"), min_seconds, 2)
+        t_bf16 = _timeit(_ours_step(mc, tc.batch_size, n_queries, "bf16"), min_seconds, 2) if bf16 else float("nan")
         hf = _hf_step(mc, tc.batch_size)
         t_hf = _timeit(hf, min_seconds, 2) if hf else float("nan")
         rows.append(
@@ -323,7 +327,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         sizes = {"laptop": (lap.model, lap.train, lap.data.queries_per_context)}
         if not tiny:
             sizes["paper"] = (pap.model, pap.train, pap.env.horizon + 1)
-        res["pretrain"] = bench_pretraining(sizes, 0.1 if tiny else 2.0)
+        res["pretrain"] = bench_pretraining(sizes, 0.1 if tiny else 2.0, bf16=True if tiny else None)
     if "deploy" not in skip:
         res["deploy"] = bench_deploy(4 if tiny else 20, 2 if tiny else 12, 1 if tiny else 4)
     if "sac" not in skip:
@@ -355,8 +359,12 @@ def format_report(res: dict[str, Any]) -> str:
         out.append(
             f"pretrain {r['size']:6s} ({r['layers']}x{r['width']}, batch {r['batch']}): "
             f"ours {r['ours_step_ms']:.1f} ms/step ({r['ours_samples_per_s']:.0f} samples/s), "
-            f"HF GPT2Model {r['hf_gpt2_step_ms']:.1f} ms/step, x{r['speedup']:.2f}; ours in bf16 autocast "
-            f"{r['ours_bf16_step_ms']:.1f} ms/step, x{r['speedup_bf16']:.2f}"
+            f"HF GPT2Model {r['hf_gpt2_step_ms']:.1f} ms/step, x{r['speedup']:.2f}; "
+            + (
+                f"ours in bf16 autocast {r['ours_bf16_step_ms']:.1f} ms/step, x{r['speedup_bf16']:.2f}"
+                if not math.isnan(r["ours_bf16_step_ms"])
+                else "bf16 not timed (this CPU emulates it)"
+            )
         )
     if "deploy" in res:
         d = res["deploy"]
