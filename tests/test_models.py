@@ -20,54 +20,14 @@ def _model(seed=0):
     return tfm.ContextQueryTransformer(ModelConfig(n_layer=2, n_head=2, n_embd=16), 7, 3, max_context=10).eval()
 
 
-def _joint_mask(visible: torch.Tensor) -> torch.Tensor:
-    """The joint layout ``(C + Q, C + Q)``: causal context, each query its visible steps and itself."""
-    q, c = visible.shape
-    mask = torch.zeros(c + q, c + q, dtype=torch.bool)
-    mask[:c, :c] = torch.ones(c, c, dtype=torch.bool).tril()
-    mask[c:, :c] = visible
-    mask[c:, c:] = torch.eye(q, dtype=torch.bool)
-    return mask
-
-
-def _joint_forward(m, ctx, q, visible, keep=None):
-    """The reference: one pass over all C + Q tokens under the joint mask."""
-    c = ctx.shape[1]
-    x = torch.cat([m.ctx_in(ctx) + m.pos(torch.arange(c)), m.query_in(q) + m.pos.weight[m.max_context]], 1)
-    mask = tfm.with_keep(_joint_mask(visible), keep, c)
-    for blk in m.blocks:
-        x = blk(x, mask)[0]
-    return m.ln_f(x[:, c:])
-
-
-def test_joint_mask_layout():
+def test_attention_mask_layout():
     vis = tfm.prefix_visible(3, 4)
     assert vis.tolist() == [[False] * 4, [True, True, False, False], [True] * 4]
-    m = _joint_mask(vis)
+    m = tfm.attention_mask(vis)
+    assert m.shape == (7, 7)
     assert m[:4, :4].tolist() == torch.ones(4, 4, dtype=torch.bool).tril().tolist()
     assert not m[:4, 4:].any()  # context never sees queries
-
-
-@pytest.mark.parametrize("with_keep", [False, True])
-def test_two_pass_forward_equals_the_joint_pass_and_its_gradients(with_keep):
-    """The model computes context and queries in two passes (no Q x Q block, no last-layer context
-    outputs); outputs and every parameter's gradient equal the joint pass over C + Q tokens."""
-    m = _model(2).train()
-    g = torch.Generator().manual_seed(3)
-    ctx, q = torch.randn(3, 10, 7, generator=g), torch.randn(3, 6, 3, generator=g)
-    vis = tfm.prefix_visible(6, 10)
-    keep = (torch.rand(3, 10, generator=g) > 0.3) if with_keep else None
-    out = m(ctx, q, vis, keep)
-    ref = _joint_forward(m, ctx, q, vis, keep)
-    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
-    w = torch.randn(out.shape, generator=g)
-    grads = torch.autograd.grad((out * w).sum(), list(m.parameters()), allow_unused=True)
-    ref_grads = torch.autograd.grad((ref * w).sum(), list(m.parameters()), allow_unused=True)
-    for (name, _), a, b in zip(m.named_parameters(), grads, ref_grads, strict=True):
-        if b is None or not b.abs().any():  # the last layer's context MLP: unused by either
-            assert a is None or not a.abs().any(), name
-            continue
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4, msg=name)
+    assert m[4:, 4:].tolist() == torch.eye(3, dtype=torch.bool).tolist()
 
 
 def test_batched_queries_equal_one_at_a_time():

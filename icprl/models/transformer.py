@@ -5,12 +5,6 @@ Context tokens attend causally to earlier context tokens. Each query token atten
 steps its row of ``visible`` allows, and to itself, never to other queries. So one forward pass scores
 many query states against one context (DESIGN.md, performance notes), and queries that see a prefix
 reproduce DPT's "predict at every context prefix" training.
-
-Context tokens never attend to queries, so every pass is computed in two: the context alone (causal,
-no mask where no step is dropped), keeping each layer's keys and values, then the queries against
-them. That is the joint ``(C + Q)``-token pass without its ``Q x Q`` block, which is all masked but
-the diagonal, and without the last layer's context outputs, which nothing reads. Training and the
-deployment cache run the same code.
 """
 
 from __future__ import annotations
@@ -20,6 +14,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from icprl.config import ModelConfig
+
+
+def attention_mask(visible: torch.Tensor) -> torch.Tensor:
+    """Boolean mask ``(C + Q, C + Q)`` (True = may attend) from ``visible`` ``(Q, C)`` bool."""
+    q, c = visible.shape
+    dev = visible.device
+    mask = torch.zeros(c + q, c + q, dtype=torch.bool, device=dev)
+    mask[:c, :c] = torch.ones(c, c, dtype=torch.bool, device=dev).tril()  # causal context
+    mask[c:, :c] = visible
+    mask[c:, c:] = torch.eye(q, dtype=torch.bool, device=dev)  # each query sees itself only
+    return mask
 
 
 def with_keep(mask: torch.Tensor, keep: torch.Tensor | None, n_context: int) -> torch.Tensor:
@@ -94,36 +99,19 @@ class Block(nn.Module):
         )
         return self._finish(x, y), k, v
 
-    def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The block's keys and values of ``x`` ``(B, T, E)`` alone: what the last layer's context
-        tokens are needed for."""
-        b, t, e = x.shape
-        kv = F.linear(self.ln1(x), self.qkv.weight[e:], self.qkv.bias[e:])
-        k, v = (z.view(b, t, self.n_head, e // self.n_head).transpose(1, 2) for z in kv.split(e, dim=-1))
-        return k, v
-
     def forward_queries(
-        self,
-        x: torch.Tensor,
-        k_ctx: torch.Tensor,
-        v_ctx: torch.Tensor,
-        keep: torch.Tensor | None = None,
-        visible: torch.Tensor | None = None,
+        self, x: torch.Tensor, k_ctx: torch.Tensor, v_ctx: torch.Tensor, keep: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Query tokens ``(B, Q, E)`` against the context's keys and values: each sees the context steps
-        its row of ``visible`` ``(Q, C)`` allows (all where None) that ``keep`` ``(B, C)`` keeps, and itself."""
+        """Query tokens ``(B, Q, E)`` against cached context keys/values; each sees all context (its kept
+        steps, ``keep`` ``(B, C)``) and itself."""
         q, k, v = self._heads(x)
         n_q, c = x.shape[1], k_ctx.shape[2]
-        seen = torch.ones(n_q, c, dtype=torch.bool, device=x.device) if visible is None else visible
-        mask = torch.cat([seen, torch.eye(n_q, dtype=torch.bool, device=x.device)], dim=1)  # (Q, C + Q)
+        mask = torch.cat(
+            [torch.ones(n_q, c, dtype=torch.bool, device=x.device), torch.eye(n_q, dtype=torch.bool, device=x.device)],
+            dim=1,
+        )  # (Q, C + Q)
         mask = with_keep(mask, keep, c)
-        y = F.scaled_dot_product_attention(
-            q,
-            torch.cat([k_ctx, k], 2),
-            torch.cat([v_ctx, v], 2),
-            attn_mask=mask,
-            dropout_p=self.dropout if self.training else 0.0,
-        )
+        y = F.scaled_dot_product_attention(q, torch.cat([k_ctx, k], 2), torch.cat([v_ctx, v], 2), attn_mask=mask)
         return self._finish(x, y)
 
 
@@ -151,34 +139,14 @@ class ContextQueryTransformer(nn.Module):
             raise ValueError(f"context of {c} steps exceeds the model's max_context {self.max_context}")
         if visible.shape != (q, c):
             raise ValueError(f"visible mask {tuple(visible.shape)} must be (queries, context) = {(q, c)}")
-        return self._queries(self._context(context, keep), query, keep, visible)
-
-    def _context(self, context: torch.Tensor, keep: torch.Tensor | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per-layer keys and values ``(B, n_head, C, E / n_head)`` of the context (its kept steps)."""
-        c = context.shape[1]
-        x = self.drop(self.ctx_in(context) + self.pos(torch.arange(c, device=context.device)))  # (B, C, E)
-        causal = torch.ones(c, c, dtype=torch.bool, device=context.device).tril()
-        mask = None if keep is None else with_keep(causal, keep, c)
-        cache = []
-        for i, blk in enumerate(self.blocks):
-            if i == len(self.blocks) - 1:  # the last layer's context outputs are never read
-                cache.append(blk.keys_values(x))
-            else:
-                x, k, v = blk(x, mask, is_causal=keep is None)
-                cache.append((k, v))
-        return cache
-
-    def _queries(
-        self,
-        cache: list[tuple[torch.Tensor, torch.Tensor]],
-        query: torch.Tensor,
-        keep: torch.Tensor | None,
-        visible: torch.Tensor | None,
-    ) -> torch.Tensor:
-        x = self.drop(self.query_in(query) + self.pos.weight[self.max_context])  # (B, Q, E)
-        for blk, (k, v) in zip(self.blocks, cache, strict=True):
-            x = blk.forward_queries(x, k, v, keep, visible)
-        return self.ln_f(x)  # (B, Q, E)
+        pos_c = self.pos(torch.arange(c, device=context.device))  # (C, E)
+        pos_q = self.pos.weight[self.max_context]  # (E,)
+        x = torch.cat([self.ctx_in(context) + pos_c, self.query_in(query) + pos_q], dim=1)  # (B, C+Q, E)
+        x = self.drop(x)
+        mask = with_keep(attention_mask(visible), keep, c)
+        for blk in self.blocks:
+            x = blk(x, mask)[0]
+        return self.ln_f(x[:, c:])  # (B, Q, E)
 
     @torch.no_grad()
     def encode_context(
@@ -186,14 +154,25 @@ class ContextQueryTransformer(nn.Module):
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-layer keys and values of the context. Context tokens never attend to queries, so this
         cache is exact: deployment encodes a context once and then scores one query per step."""
-        return self._context(context, keep)
+        c = context.shape[1]
+        x = self.ctx_in(context) + self.pos(torch.arange(c, device=context.device))  # (B, C, E)
+        causal = torch.ones(c, c, dtype=torch.bool, device=context.device).tril()
+        mask = None if keep is None else with_keep(causal, keep, c)
+        cache = []
+        for blk in self.blocks:
+            x, k, v = blk(x, mask, is_causal=keep is None)
+            cache.append((k, v))
+        return cache
 
     @torch.no_grad()
     def query_cached(
         self, cache: list[tuple[torch.Tensor, torch.Tensor]], query: torch.Tensor, keep: torch.Tensor | None = None
     ) -> torch.Tensor:
         """Hidden states ``(B, Q, E)`` of queries that see the whole cached context (its kept steps)."""
-        return self._queries(cache, query, keep, None)
+        x = self.query_in(query) + self.pos.weight[self.max_context]  # (B, Q, E)
+        for blk, (k, v) in zip(self.blocks, cache, strict=True):
+            x = blk.forward_queries(x, k, v, keep)
+        return self.ln_f(x)
 
 
 def _init(m: nn.Module) -> None:
