@@ -201,11 +201,9 @@ def _hf_step(model_cfg: ModelConfig, batch: int) -> Callable[[], None] | None:
 
 
 def bench_pretraining(
-    sizes: dict[str, tuple[ModelConfig, TrainConfig, int]], min_seconds: float, bf16: bool | None = None
+    sizes: dict[str, tuple[ModelConfig, TrainConfig, int]], min_seconds: float, bf16: bool
 ) -> list[dict[str, Any]]:
-    """``bf16``: time the bf16 autocast step too (default: where this CPU computes bf16 natively; an
-    emulated one is some 29x slower than fp32 and would take minutes a row to say so)."""
-    bf16 = native_bf16(torch.device("cpu")) if bf16 is None else bf16
+    """``bf16``: time the bf16 autocast step too (NaN where not)."""
     rows = []
     for name, (mc, tc, n_queries) in sizes.items():
         t_ours = _timeit(_ours_step(mc, tc.batch_size, n_queries), min_seconds, 2)
@@ -327,7 +325,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         sizes = {"laptop": (lap.model, lap.train, lap.data.queries_per_context)}
         if not tiny:
             sizes["paper"] = (pap.model, pap.train, pap.env.horizon + 1)
-        res["pretrain"] = bench_pretraining(sizes, 0.1 if tiny else 2.0, bf16=True if tiny else None)
+        # an emulated bf16 (no AVX512-BF16 / AMX) is some 29x slower than fp32: minutes a row to say so
+        res["pretrain"] = bench_pretraining(sizes, 0.1 if tiny else 2.0, tiny or native_bf16(torch.device("cpu")))
     if "deploy" not in skip:
         res["deploy"] = bench_deploy(4 if tiny else 20, 2 if tiny else 12, 1 if tiny else 4)
     if "sac" not in skip:
@@ -356,15 +355,12 @@ def format_report(res: dict[str, Any]) -> str:
             f"(in-process generator alone {d['contexts_per_s_in_process']:.0f}/s)"
         )
     for r in res.get("pretrain", []):
+        bf16 = f"ours in bf16 autocast {r['ours_bf16_step_ms']:.1f} ms/step, x{r['speedup_bf16']:.2f}"
         out.append(
             f"pretrain {r['size']:6s} ({r['layers']}x{r['width']}, batch {r['batch']}): "
             f"ours {r['ours_step_ms']:.1f} ms/step ({r['ours_samples_per_s']:.0f} samples/s), "
             f"HF GPT2Model {r['hf_gpt2_step_ms']:.1f} ms/step, x{r['speedup']:.2f}; "
-            + (
-                f"ours in bf16 autocast {r['ours_bf16_step_ms']:.1f} ms/step, x{r['speedup_bf16']:.2f}"
-                if not math.isnan(r["ours_bf16_step_ms"])
-                else "bf16 not timed (this CPU emulates it)"
-            )
+            f"{'bf16 not timed (this CPU emulates it)' if math.isnan(r['ours_bf16_step_ms']) else bf16}"
         )
     if "deploy" in res:
         d = res["deploy"]
