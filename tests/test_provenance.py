@@ -67,3 +67,22 @@ def test_reevaluation_rows_carry_the_contexts_behavior_and_the_goals_optimum():
     want = registry.get("darkroom").optimal_return(np.array([[9, 9], [3, 4]]), cfg.env).mean()
     assert (row.algo, row.quality, row.n, row.mean, row.behavior) == ("icpo", "high", 4, 4.0, 5.0)
     assert row.optimum == pytest.approx(want)
+
+
+def test_a_recorded_run_keeps_every_param_metric_step_and_artifact(tmp_path):
+    """``Tracker.record`` packs a run into as few store calls as MLflow allows; nothing may be lost."""
+    from icprl.config import TrackingConfig
+    from icprl.tracking.mlflow_store import Tracker
+
+    tr = Tracker(TrackingConfig(tracking_uri=f"sqlite:///{tmp_path / 'm.db'}"), "t")
+    params = {f"group.key_{i}": str(i) for i in range(214)}
+    history = [{"step": s, "train_loss": 1.0 / (s + 1), "val_loss": 2.0 / (s + 1)} for s in range(600)]
+    (tmp_path / "ck").mkdir()
+    (tmp_path / "ck" / "model.pt").write_text("weights")
+    rid = tr.record("r", {"kind": "train"}, params, {"best_step": 7.0}, history, artifacts=[(tmp_path / "ck", "ck")])
+    run = tr.client.get_run(rid)
+    assert run.info.status == "FINISHED" and run.data.params == params and run.data.tags["kind"] == "train"
+    assert run.data.metrics["best_step"] == 7.0 and run.data.metrics["val_loss"] == 2.0 / 600
+    steps = tr.client.get_metric_history(rid, "train_loss")
+    assert sorted((m.step, m.value) for m in steps) == [(s, 1.0 / (s + 1)) for s in range(600)]
+    assert [f.path for f in tr.client.list_artifacts(rid, "ck")] == ["ck/model.pt"]

@@ -61,11 +61,7 @@ def log_report(
                 run_tags = {**base, **r.tags}
                 if r.train_job is not None and r.train_job in train_ids:
                     run_tags["train_run_id"] = train_ids[r.train_job]
-                rid = tr.start(r.name, run_tags, {**params, **r.params}, run)
-                if r.history:
-                    tr.history(rid, r.history)
-                tr.metrics(rid, r.metrics)
-                tr.finish(rid)
+                tr.record(r.name, run_tags, {**params, **r.params}, r.metrics, r.history or (), run)
             for name, text in report.tables.items():
                 (out / name).write_text(text)
                 tr.artifact(run, out / name)
@@ -87,15 +83,8 @@ def _train_runs(
     """One child run per (algo, seed) fit: loss curves, best-step metrics, the checkpoint folder."""
     ids = {}
     for (algo, seed), ck in checkpoints.items():
-        rid = tr.start(
-            f"train-{algo}-s{seed}",
-            {**tags, "kind": "train", "algo": algo, "seed": str(seed), "checkpoint": str(ck)},
-            {**params, "algo": algo, "seed": str(seed)},
-            parent=parent,
-        )
         local_ck = storage.local(ck)  # an object-store checkpoint: this node's copy
         ckpt = checkpoint.read(local_ck)
-        tr.history(rid, ckpt["history"])
         figures = {
             "best_val_loss": ckpt["best_val_loss"],
             "best_step": ckpt["best_step"],
@@ -103,9 +92,15 @@ def _train_runs(
         }
         # a fit's mean optimizer-step time and its Train worker's peak memory (checkpoints of older icprl lack them)
         figures |= {k: ckpt[k] for k in ("step_seconds", "peak_rss_mb") if k in ckpt}
-        tr.metrics(rid, figures)
-        tr.artifact(rid, local_ck, "checkpoint")
-        tr.finish(rid)
+        rid = tr.record(
+            f"train-{algo}-s{seed}",
+            {**tags, "kind": "train", "algo": algo, "seed": str(seed), "checkpoint": str(ck)},
+            {**params, "algo": algo, "seed": str(seed)},
+            figures,
+            ckpt["history"],
+            parent,
+            [(Path(local_ck), "checkpoint")],
+        )
         ids[(algo, seed)] = rid
     return ids
 

@@ -20,6 +20,9 @@ from icprl.config import TrackingConfig
 # MLflow's import (about 0.8 s) is not paid per worker process
 
 _BATCH = 100
+"""Params per ``log_batch`` call (MLflow's limit)."""
+_ENTRIES = 1000
+"""Params, metrics and tags per ``log_batch`` call (MLflow's limit)."""
 
 
 def artifact_location(tracking_uri: str) -> str | None:
@@ -51,6 +54,36 @@ class Tracker:
             self.params(run.info.run_id, params)
         return run.info.run_id
 
+    def record(
+        self,
+        name: str,
+        tags: Mapping[str, str],
+        params: Mapping[str, str],
+        metrics: Mapping[str, float],
+        history: Iterable[Mapping[str, float]] = (),
+        parent: str | None = None,
+        artifacts: Iterable[tuple[Path, str | None]] = (),
+    ) -> str:
+        """A finished run in as few store calls as MLflow allows: its params (at most 100 a call), its
+        ``metrics`` (step 0) and its ``history`` (a row per step, ``step`` its step) share calls of at
+        most 1000 entries. Each call reloads the run with everything logged to it so far (the SQL store's
+        check that it is active), which made a run of our 214 params and a loss curve cost 5-7 calls.
+        ``artifacts`` are ``(path, folder)`` pairs, logged before the run ends."""
+        run = self.start(name, tags, parent=parent)
+        now = int(time.time() * 1000)
+        values = [Metric(k, float(v), now, 0) for k, v in metrics.items()]
+        values += [Metric(k, float(v), now, int(r["step"])) for r in history for k, v in r.items() if k != "step"]
+        items = [Param(k, str(v)) for k, v in params.items()]
+        while items or values:
+            batch, items = items[:_BATCH], items[_BATCH:]
+            room = _ENTRIES - len(batch)
+            these, values = values[:room], values[room:]
+            self.client.log_batch(run, params=batch, metrics=these)
+        for path, folder in artifacts:
+            self.artifact(run, path, folder)
+        self.finish(run)
+        return run
+
     def params(self, run_id: str, params: Mapping[str, str]) -> None:
         items = [Param(k, str(v)) for k, v in params.items()]
         for i in range(0, len(items), _BATCH):
@@ -61,12 +94,6 @@ class Tracker:
         items = [Metric(k, float(v), now, step) for k, v in values.items()]
         for i in range(0, len(items), _BATCH):
             self.client.log_batch(run_id, metrics=items[i : i + _BATCH])
-
-    def history(self, run_id: str, rows: Iterable[Mapping[str, float]], step_key: str = "step") -> None:
-        now = int(time.time() * 1000)
-        items = [Metric(k, float(v), now, int(r[step_key])) for r in rows for k, v in r.items() if k != step_key]
-        for i in range(0, len(items), 1000):
-            self.client.log_batch(run_id, metrics=items[i : i + 1000])
 
     def tags(self, run_id: str, tags: Mapping[str, str]) -> None:
         self.client.log_batch(run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
