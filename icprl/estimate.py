@@ -146,8 +146,8 @@ def sweep_seconds(
     costs: list[StudyCost], cpus: int, fit_cpus: float, cached_experts: set[str], packed: bool = False
 ) -> dict[str, float]:
     """``{"data": ..., "experts": ..., "trials": ..., "report": ..., "total": ...}`` in seconds. ``packed``
-    (``pack_fits``): the trials are dealt round-robin into one pack per slot, each paying
-    ``FIT_STARTUP`` once."""
+    (``pack_fits``): every fit in turn in one trial, which pays ``FIT_STARTUP`` once, their
+    evaluations side by side on ``concurrent`` evaluation actors."""
     concurrent = max(1, int(cpus // max(fit_cpus, 1e-9)))
     todo: dict[str, int] = {}
     for c in costs:
@@ -158,10 +158,9 @@ def sweep_seconds(
     experts = rounds * (max(todo.values()) / SAC_STEPS_PER_S) if todo else 0.0
     trials = [t.seconds for c in costs for t in c.trials]
     slots = [0.0] * concurrent
-    if packed:  # runtime.trials.packs: the k-th trial of the sweep's order goes to pack k mod slots
-        for k, sec in enumerate(trials):
-            slots[k % concurrent] += sec - FIT_STARTUP
-        slots = [x + FIT_STARTUP if x else x for x in slots]
+    if packed and trials:  # runtime.trials.packs: one pack
+        evals = sum(t.eval_seconds for c in costs for t in c.trials)
+        slots = [FIT_STARTUP + sum(trials) - len(trials) * FIT_STARTUP - evals + evals / concurrent]
     else:  # greedy: each trial goes to the slot that frees first (what Tune's FIFO queue does)
         for sec in sorted(trials, reverse=True):
             i = slots.index(min(slots))

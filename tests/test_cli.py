@@ -168,9 +168,15 @@ def test_estimate_grows_with_the_plan(in_tmp):
     assert 60 < smoke["total"] < 20 * 60 < laptop["total"]
     assert longer["trials"] > smoke["trials"] and longer["data"] == smoke["data"]
     assert cli.estimate_seconds(cli.build(["--preset", "smoke"]), 4)["trials"] < smoke["trials"]
-    # the smoke preset packs its 12 fits into 2 (pack_fits): two Train start-ups instead of twelve
+    # the smoke preset packs its 12 fits into one trial (pack_fits): one Train start-up instead of twelve,
+    # its fits in turn (on 2 CPUs, unpacked, two at a time) and their evaluations two at a time
     unpacked = cli.estimate_seconds(cli.build(["--preset", "smoke", "--set", "pack_fits=false"]), 2)
-    assert unpacked["trials"] - smoke["trials"] == pytest.approx(10 * estimate.FIT_STARTUP / 2, rel=0.05)
+    plan = cli.build(["--preset", "smoke"])
+    trials = [t for c in cli.costs(plan) for t in c.trials]
+    fits = sum(t.seconds - estimate.FIT_STARTUP - t.eval_seconds for t in trials)
+    evals = sum(t.eval_seconds for t in trials)
+    assert smoke["trials"] == pytest.approx(estimate.FIT_STARTUP + fits + evals / 2)
+    assert unpacked["trials"] == pytest.approx((12 * estimate.FIT_STARTUP + fits + evals) / 2, rel=0.1)
 
 
 def test_locations_resolve_against_the_base(tmp_path, monkeypatch):

@@ -92,9 +92,9 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
 
 @pytest.mark.slow
 def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path):
-    """The smoke preset packs its fits (``pack_fits``): DarkRoom I-PRL's three jobs go into two packs
-    on 2 CPUs, (dpt, icpo) and (dp2t). The first pack's process dies after both fits; its retry trains
-    nothing, evaluates both from their checkpoints, and the tables equal an unpacked sweep's."""
+    """The smoke preset packs its fits (``pack_fits``): DarkRoom I-PRL's three jobs go into one trial.
+    Its process dies after the fits; its retry trains nothing, evaluates all three from their
+    checkpoints, and the tables equal an unpacked sweep's."""
     repo = fresh_copy(tmp_path / "repo")
     env = {**job_env(), "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
     base = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl"]
@@ -105,7 +105,7 @@ def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path):
     (log,) = re.findall(r"Ray's own output: (\S+)", out)
     ray_log = Path(log).read_text()
     assert "crash_after_fit: killing the trial process" in ray_log
-    for algo in ("dpt", "icpo"):
+    for algo in ("dpt", "dp2t", "icpo"):
         assert f"[darkroom_iprl {algo} seed 0] reusing the finished fit" in ray_log
     store = repo / "icprl_store"
     # each packed fit's checkpoint moved to its own run's folder, as a lone fit leaves it; the pack's is gone

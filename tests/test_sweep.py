@@ -141,13 +141,12 @@ def test_trials_refuse_a_fit_without_train_workers():
         trials.run_trials([batch])
 
 
-def test_packs_deal_jobs_round_robin_into_one_pack_per_slot():
+def test_packs_put_every_job_in_one_trial_in_order():
     grid = [{"run_name": f"r{i}"} for i in range(5)]
-    assert trials.packs(grid, 2, pack=False) == [[g] for g in grid]
-    dealt = trials.packs(grid, 2, pack=True)
-    assert [[g["run_name"] for g in p] for p in dealt] == [["r0", "r2", "r4"], ["r1", "r3"]]
-    assert trials.packs(grid[:1], 2, pack=True) == [grid[:1]]
-    assert len(trials.packs(grid, 8, pack=True)) == 5  # never an empty pack
+    assert trials.packs(grid, pack=False) == [[g] for g in grid]
+    assert trials.packs(grid, pack=True) == [grid]
+    assert trials.packs(grid[:1], pack=True) == [grid[:1]]
+    assert trials.packs([], pack=True) == []  # never an empty pack
 
 
 def test_studies_report_in_the_order_their_remote_work_is_done():

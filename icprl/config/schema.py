@@ -412,6 +412,6 @@ class ExperimentConfig:
     storage: str = "icprl_store"
     """Root for datasets, checkpoints and Ray results (a shared path on a cluster)."""
     pack_fits: bool = False
-    """Deal a sweep's fits into as many packs as run at once, each one TorchTrainer that trains its jobs in
-    turn on one worker group, so Train's start-up (about 16 s of CPU a fit, docs/architecture.md) is paid
-    once per pack. For sweeps of many short fits (the smoke preset); the results are the same."""
+    """Run a sweep's fits in one trial: one TorchTrainer that trains them in turn on one worker group, so
+    Train's start-up (about 16 s of CPU a fit, docs/architecture.md) is paid once, and their evaluations
+    side by side. For sweeps of many short fits (the smoke preset); the results are the same."""

@@ -63,7 +63,7 @@ class TrialTiming:
     fit_seconds: float | None
     """``TorchTrainer.fit()`` from call to return: Train's start-up and end, then the worker's fit."""
     eval_seconds: float
-    """The evaluation call on its evaluation actor, from call to result."""
+    """The evaluation's own seconds, as the study's ``evaluate`` measured them on its evaluation actor."""
     worker_seconds: float | None = None
     """The worker's own fit: opening its data, building the model, steps and validation."""
     steps_seconds: float | None = None

@@ -1,4 +1,4 @@
-"""Evaluation on Ray: a sweep's evaluation actors (one per concurrent trial) and one-CPU tasks."""
+"""Evaluation on Ray: a sweep's evaluation actors (one per trial slot) and one-CPU tasks."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ _evaluated_on: str | None = None
 
 @ray.remote(num_cpus=0, max_restarts=1, scheduling_strategy="DEFAULT")
 class Evaluator:
-    """A sweep's evaluation actor: one per concurrent trial, alive for the whole Tune run, so the
+    """A sweep's evaluation actor: one per trial slot, alive for the whole Tune run, so the
     process that deploys a checkpoint (torch and the study modules imported) serves every trial
     instead of a new one-CPU task process per trial (about 5 s of start-up CPU each, measured on the
     smoke sweep on 2 cores). It books no CPU: a trial evaluates after its fit has released its

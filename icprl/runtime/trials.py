@@ -122,7 +122,7 @@ def _trial(
     fail_trial: tuple[str, ...] = (),
 ) -> None:
     """One Tune trial: fit its jobs (one (algorithm, seed) of one study, or a pack of several, in turn)
-    on one TorchTrainer, evaluate each on an evaluation actor, record each under
+    on one TorchTrainer, evaluate each on the trial's evaluation actors, record each under
     ``<storage>/trials/<run name>`` and report the evaluations' scalars to Tune.
 
     A retried trial (Tune's ``FailureConfig``) or a ``--resume``d one takes the checkpoint a job's fit
@@ -175,37 +175,39 @@ def _trial(
             print(f"[{specs[j['batch']].study.name} {j['algo']} seed {j['seed']}] crash_after_fit: killing the "
                   "trial process", flush=True)  # fmt: skip
             os._exit(1)
-    evaluation.use_actor(config["job"].get("evaluator"))
+    # every job's evaluation is submitted at once, dealt round-robin over the trial's evaluation actors
+    # (a pack's deployments run side by side), and each record is written as its result comes back
+    actors = config["job"]["evaluators"]
     scalars: dict[str, Any] = {}
+    pending = []
     try:
-        for j in pack:
-            spec = specs[j["batch"]]
-            cfg, name = cfgs[j["batch"]], j["run_name"]
-            t0 = time.perf_counter()
-            args = (cfg, done[name], spec.dataset, int(j["seed"]), *evaluation.split_args(cfg.eval.split))
-            ev = ray.get(evaluation.evaluate(spec.study.evaluate, *args))
-            fit_seconds, worker = timing.get(name, (None, dict.fromkeys(TIMING_KEYS)))
-            record = {
-                "job": (j["algo"], int(j["seed"])), "checkpoint": done[name], "eval": ev,
-                "evaluated_on": evaluation.evaluated_on(),
-                "timing": TrialTiming(fit_seconds, time.perf_counter() - t0, *(worker[k] for k in TIMING_KEYS)),
-                "deployed_as": deployment_key(spec.study.name, spec.dataset, spec.cfg_dict),
-            }  # fmt: skip
-            _write_trial(cfg.storage, name, record)
-            scalars = ev.scalars() if len(pack) == 1 else scalars
+        for k, j in enumerate(pack):
+            spec, cfg = specs[j["batch"]], cfgs[j["batch"]]
+            evaluation.use_actor(actors[k % len(actors)])
+            args = (cfg, done[j["run_name"]], spec.dataset, int(j["seed"]), *evaluation.split_args(cfg.eval.split))
+            pending.append((j, evaluation.evaluate(spec.study.evaluate, *args), evaluation.evaluated_on()))
     finally:
         evaluation.use_actor(None)
+    for j, ref, evaluated_on in pending:
+        spec, cfg, name = specs[j["batch"]], cfgs[j["batch"]], j["run_name"]
+        ev = ray.get(ref)
+        fit_seconds, worker = timing.get(name, (None, dict.fromkeys(TIMING_KEYS)))
+        record = {
+            "job": (j["algo"], int(j["seed"])), "checkpoint": done[name], "eval": ev, "evaluated_on": evaluated_on,
+            "timing": TrialTiming(fit_seconds, ev.seconds, *(worker[k] for k in TIMING_KEYS)),
+            "deployed_as": deployment_key(spec.study.name, spec.dataset, spec.cfg_dict),
+        }  # fmt: skip
+        _write_trial(cfg.storage, name, record)
+        scalars = ev.scalars() if len(pack) == 1 else scalars
     tune.report({"evaluated": len(pack), **scalars})
 
 
-def packs(grid: list[dict[str, Any]], slots: int, pack: bool) -> list[list[dict[str, Any]]]:
-    """The trials of a sweep: one job each, or with ``pack`` (``ExperimentConfig.pack_fits``) the jobs
-    dealt round-robin into ``slots`` packs (as many as run at once), so each slot starts one
-    TorchTrainer for all of its jobs. Jobs keep their order within a pack."""
+def packs(grid: list[dict[str, Any]], pack: bool) -> list[list[dict[str, Any]]]:
+    """The trials of a sweep: one job each, or with ``pack`` (``ExperimentConfig.pack_fits``) every job
+    in one trial, in order, so the sweep starts one TorchTrainer for all of its fits."""
     if not pack or len(grid) <= 1:
         return [[g] for g in grid]
-    n = max(1, min(slots, len(grid)))
-    return [grid[i::n] for i in range(n)]
+    return [list(grid)]
 
 
 def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list[Outcome]:
@@ -286,15 +288,16 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
                 "for different train.device, train.num_workers or train.cpus_per_worker"
             )
         trials = []
-        for p in packs(grid, concurrent, pack_fits):
+        for p in packs(grid, pack_fits):
             # a pack's Ray results folder: its first job's name, marked (no lone fit of that job clashes)
             run_name = p[0]["run_name"] if len(p) == 1 else f"{p[0]['run_name']}-pack{len(p)}"
             trials.append({"pack": p, "run_name": run_name})
             jobs_of[run_name] = [(names[g["run_name"]], *steps[g["run_name"]]) for g in p]
-        actor_names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(concurrent)]
+        n_eval = min(concurrent, len(grid))
+        actor_names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(n_eval)]
         evaluators = [Evaluator.options(name=n).remote() for n in actor_names]
         for k, t in enumerate(trials):  # trials launched one after another get different evaluators
-            t["evaluator"] = actor_names[k % concurrent]
+            t["evaluators"] = actor_names if len(trials) == 1 else [actor_names[k % n_eval]]
         specs = [
             _TrialSpec(b.cfg_dict, str(b.dataset), b.device, b.study, b.train.num_workers, b.train.cpus_per_worker,
                        b.resume, dict(b.provenance))
