@@ -160,7 +160,8 @@ def sweep_seconds(
     slots = [0.0] * concurrent
     if packed and trials:  # runtime.trials.packs: one pack
         evals = sum(t.eval_seconds for c in costs for t in c.trials)
-        slots = [FIT_STARTUP + sum(trials) - len(trials) * FIT_STARTUP - evals + evals / concurrent]
+        fits = sum(trials) - len(trials) * FIT_STARTUP - evals  # every fit's steps, one after another
+        slots = [FIT_STARTUP + fits + evals / concurrent]
     else:  # greedy: each trial goes to the slot that frees first (what Tune's FIFO queue does)
         for sec in sorted(trials, reverse=True):
             i = slots.index(min(slots))

@@ -61,7 +61,7 @@ def log_report(
                 run_tags = {**base, **r.tags}
                 if r.train_job is not None and r.train_job in train_ids:
                     run_tags["train_run_id"] = train_ids[r.train_job]
-                tr.record(r.name, run_tags, {**params, **r.params}, r.metrics, r.history or (), run)
+                tr.record(r.name, run_tags, {**params, **r.params}, r.metrics, r.history, run)
             for name, text in report.tables.items():
                 (out / name).write_text(text)
                 tr.artifact(run, out / name)

@@ -92,8 +92,8 @@ class Tracker:
     def metrics(self, run_id: str, values: Mapping[str, float], step: int = 0) -> None:
         now = int(time.time() * 1000)
         items = [Metric(k, float(v), now, step) for k, v in values.items()]
-        for i in range(0, len(items), _BATCH):
-            self.client.log_batch(run_id, metrics=items[i : i + _BATCH])
+        for i in range(0, len(items), _ENTRIES):
+            self.client.log_batch(run_id, metrics=items[i : i + _ENTRIES])
 
     def tags(self, run_id: str, tags: Mapping[str, str]) -> None:
         self.client.log_batch(run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
