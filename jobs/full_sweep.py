@@ -283,5 +283,20 @@ def _warn_local_storage(store: str, log) -> None:
         )
 
 
+def exit_now(code: int) -> None:
+    """End the process once a sweep has returned: the exit handlers (Ray's shutdown, MLflow's, logging's)
+    and a flush of the console run as at any exit, and the interpreter's own teardown of its modules is
+    skipped. That teardown (torch, Ray, pyarrow and MLflow loaded) took 2-4 s of a 2-minute smoke sweep
+    on 2 cores (docs/architecture.md) and leaves nothing behind that a sweep needs."""
+    import atexit
+    import logging
+
+    atexit._run_exitfuncs()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())

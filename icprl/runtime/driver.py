@@ -2,8 +2,9 @@
 
 Each study in turn gets its prerequisites (expert actors) and its dataset (Ray Data); then the
 trials of **all** of them run in one Ray Tune run; then all their baselines and shared deployments
-start (one-CPU tasks), and each study in turn waits for its own, writes its report and logs it to
-MLflow (from this process only). It names no study.
+start on the sweep's evaluation actors (the baselines already during the trials where those leave
+CPUs free), and each study in turn waits for its own, writes its report and logs it to MLflow (from
+this process only). It names no study.
 """
 
 from __future__ import annotations
@@ -150,20 +151,38 @@ def run_studies(
         prepared.append(_prepare(run))
     for i in range(len(runs)):
         stage(i, "trials")
+    pool = evaluation.EvaluatorPool()
+    try:
+        return _run_prepared(runs, prepared, pool, view, stage)
+    finally:
+        pool.close()
+
+
+def _run_prepared(
+    runs: Sequence[StudyRun], prepared: Sequence[_Prepared], pool: evaluation.EvaluatorPool,
+    view: TrialView | None, stage: Callable[[int, str], None],
+) -> list[StudyResult]:  # fmt: skip
     t_trials = time.perf_counter()
     batches, shared = share_fits([p.batch for p in prepared])
-    outcomes = run_trials(batches, view)
+    baselines: list[dict[Any, Any]] = []
+
+    def early(actors: list[str]) -> None:  # the baselines need no fit: they use the CPUs the trials leave
+        for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
+            baselines.append(submit_baselines(run, p.data.dataset, pool, _rotated(actors, i)))
+
+    outcomes = run_trials(batches, view, pool, early)
     t_trials = time.perf_counter() - t_trials
-    # every study's remaining remote work (shared fits deployed on other variants' data, baselines)
-    # is submitted now in study order (Ray starts it in that order), and the studies report in
-    # the order their work is done: the reports, single-threaded in this process, overlap the
-    # other studies' deployments and baselines on the other CPUs
+    # every study's remaining remote work (shared fits deployed on other variants' data, baselines
+    # not started early) is submitted now in study order (Ray starts it in that order) on the warm
+    # evaluation actors, and the studies report in the order their work is done: the reports,
+    # single-threaded in this process, overlap the other studies' deployments and baselines
     redeploys: dict[tuple[int, Job], Any] = {}
-    baselines, waits = [], {}
+    waits = {}
     for i, (run, p) in enumerate(zip(runs, prepared, strict=True)):
-        mine = deploy_shared(runs, prepared, outcomes, shared, only=i)
+        mine = deploy_shared(runs, prepared, outcomes, shared, only=i, pool=pool)
         redeploys |= mine
-        baselines.append(submit_baselines(run, p.data.dataset))
+        if len(baselines) <= i:
+            baselines.append(submit_baselines(run, p.data.dataset, pool, _rotated(pool.names, i)))
         waits[i] = [*baselines[i].values(), *mine.values()]
     results: dict[int, StudyResult] = {}
     for i in ready_order(waits):
@@ -192,6 +211,12 @@ def run_studies(
         )
         stage(i, "done")
     return [results[i] for i in range(len(runs))]
+
+
+def _rotated(actors: Sequence[str], i: int) -> list[str]:
+    """``actors`` starting at the ``i``-th (round-robin): study ``i``'s first baseline goes there."""
+    k = i % len(actors) if actors else 0
+    return [*actors[k:], *actors[:k]]
 
 
 def ready_order(waits: Mapping[int, Sequence[Any]]) -> Iterator[int]:
@@ -235,10 +260,12 @@ def share_fits(batches: Sequence[TrialBatch]) -> tuple[list[TrialBatch], list[di
 def deploy_shared(
     runs: Sequence[StudyRun], prepared: Sequence[_Prepared], outcomes: Sequence[Outcome],
     shared: Sequence[Mapping[Job, tuple[int, Job]]], only: int | None = None,
+    pool: evaluation.EvaluatorPool | None = None,
 ) -> dict[tuple[int, Job], Any]:  # fmt: skip
     """Each shared job's checkpoint (fitted by another batch of the sweep) deployed on this batch's
-    dataset, on one-CPU tasks, side by side: their refs by (batch, job), not awaited (batch ``only``'s
-    alone if given)."""
+    dataset, side by side, dealt over ``pool``'s evaluation actors (one-CPU tasks without one): their
+    refs by (batch, job), not awaited (batch ``only``'s alone if given)."""
+    pool = pool or evaluation.EvaluatorPool()
     refs: dict[tuple[int, Job], Any] = {}
     for i, mine in enumerate(shared):
         if only is not None and i != only:
@@ -247,7 +274,7 @@ def deploy_shared(
             ckpt = outcomes[lead].checkpoints[lead_job]
             cfg = runs[i].cfg
             args = (cfg, ckpt, prepared[i].data.dataset, job[1], *evaluation.split_args(cfg.eval.split))
-            refs[(i, job)] = evaluation.evaluate(runs[i].study.evaluate, *args)
+            refs[(i, job)] = pool.submit(len(refs), runs[i].study.evaluate, *args)
     return refs
 
 
@@ -272,9 +299,15 @@ def collect_shared(
     return out
 
 
-def submit_baselines(run: StudyRun, dataset: str) -> dict[Any, Any]:
-    """The study's baselines (DTS, ...), each a one-CPU task: their refs by key, not awaited."""
-    return {b.key: call_remote.remote(b.fn, *b.args) for b in run.study.baselines(run.cfg, dataset)}
+def submit_baselines(
+    run: StudyRun, dataset: str, pool: evaluation.EvaluatorPool | None = None, actors: Sequence[str] = ()
+) -> dict[Any, Any]:
+    """The study's baselines (DTS, ...), dealt over ``pool``'s evaluation ``actors`` (each a one-CPU task
+    without them): their refs by key, not awaited."""
+    base = run.study.baselines(run.cfg, dataset)
+    if pool is None or not actors:
+        return {b.key: call_remote.remote(b.fn, *b.args) for b in base}
+    return {b.key: pool.run(actors[k % len(actors)], b.fn, *b.args) for k, b in enumerate(base)}
 
 
 def collect_baselines(run: StudyRun, refs: Mapping[Any, Any]) -> dict[Any, Any]:

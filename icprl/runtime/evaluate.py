@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -46,19 +48,56 @@ class Evaluator:
         return _measured(fn(*args))
 
 
-def evaluate(fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
-    """``fn(*args)`` on this trial's evaluation actor, or on a one-CPU task outside a sweep (or
-    when that actor is gone): evaluation and baselines."""
+def evaluate(fn: Callable[..., Any], *args: Any, actor: str | None = None) -> ray.ObjectRef:
+    """``fn(*args)`` on the evaluation actor ``actor`` (default: this trial's), or on a one-CPU task
+    outside a sweep (or when that actor is gone): evaluation and baselines."""
     global _evaluated_on
-    if _eval_actor is not None:
+    name = actor or _eval_actor
+    if name is not None:
         try:
-            ref = ray.get_actor(_eval_actor).run.remote(fn, *args)
-            _evaluated_on = _eval_actor
+            ref = ray.get_actor(name).run.remote(fn, *args)
+            _evaluated_on = name
             return ref
         except ValueError:  # no such actor (not started by this sweep, or killed)
             pass
     _evaluated_on = "task"
     return call_remote.remote(fn, *args)
+
+
+class EvaluatorPool:
+    """A sweep's evaluation actors (:class:`Evaluator`), by name: started by the trial phase (one per
+    trial slot), and kept by their owner past it, so the sweep's baselines and shared deployments run
+    in processes that have imported torch and the studies already instead of new one-CPU task processes
+    (each pays several seconds of start-up CPU). :meth:`close` kills them."""
+
+    def __init__(self) -> None:
+        self._handles: dict[str, Any] = {}
+
+    @property
+    def names(self) -> list[str]:
+        return list(self._handles)
+
+    def ensure(self, n: int) -> list[str]:
+        """At least ``n`` actors (started now where fewer are up); all their names."""
+        while len(self._handles) < n:
+            name = f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{len(self._handles)}"
+            self._handles[name] = Evaluator.options(name=name).remote()
+        return self.names
+
+    def run(self, actor: str | None, fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
+        """``fn(*args)`` on the actor named ``actor`` (a one-CPU task for None)."""
+        handle = self._handles.get(actor) if actor is not None else None
+        return handle.run.remote(fn, *args) if handle is not None else evaluate(fn, *args, actor=actor)
+
+    def submit(self, k: int, fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
+        """``fn(*args)`` on the ``k``-th actor (round-robin), or on a one-CPU task when none is up."""
+        names = self.names
+        return self.run(names[k % len(names)] if names else None, fn, *args)
+
+    def close(self) -> None:
+        for h in self._handles.values():
+            ray.kill(h)
+        self._handles = {}
 
 
 def use_actor(name: str | None) -> None:

@@ -19,7 +19,7 @@ from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
 from icprl.runtime.cluster import cluster_cpus
-from icprl.runtime.evaluate import Evaluator
+from icprl.runtime.evaluate import EvaluatorPool
 from icprl.runtime.fit import FitJob, finished_checkpoint, fit_jobs
 from icprl.runtime.progress import (
     PlainDisplay,
@@ -210,7 +210,12 @@ def packs(grid: list[dict[str, Any]], pack: bool) -> list[list[dict[str, Any]]]:
     return [list(grid)]
 
 
-def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list[Outcome]:
+def run_trials(
+    batches: list[TrialBatch],
+    view: TrialView | None = None,
+    pool: EvaluatorPool | None = None,
+    early: Callable[[list[str]], None] | None = None,
+) -> list[Outcome]:
     """Run every job of every batch as a trial of **one** Ray Tune run (:func:`_trial`: a
     TorchTrainer fit, then its evaluation on a one-CPU task); return each batch's checkpoints and
     evaluations.
@@ -228,7 +233,12 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
 
     Fault injection for the tests, read in the driver's environment: ``ICPRL_CRASH_AFTER_FIT=
     <study>/<algo>/<seed>`` makes that trial's first attempt kill its own process right after its
-    fit; ``ICPRL_FAIL_TRIAL=<study>/<algo>/<seed>`` makes every attempt of it raise before its fit."""
+    fit; ``ICPRL_FAIL_TRIAL=<study>/<algo>/<seed>`` makes every attempt of it raise before its fit.
+
+    The evaluation actors come from ``pool`` (its owner keeps them for the work after the trials) or
+    from a pool of this call's own. When the trials leave trial slots free (fewer trials than slots: one
+    pack), ``early`` is called with the actors those slots would use, before the trials start, so the
+    caller can put work that needs no fit there (a sweep's baselines)."""
     if not batches:
         return []
     for b in batches:
@@ -294,8 +304,9 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
             trials.append({"pack": p, "run_name": run_name})
             jobs_of[run_name] = [(names[g["run_name"]], *steps[g["run_name"]]) for g in p]
         n_eval = min(concurrent, len(grid))
-        actor_names = [f"icprl-evaluator-{os.getpid()}-{time.time_ns()}-{i}" for i in range(n_eval)]
-        evaluators = [Evaluator.options(name=n).remote() for n in actor_names]
+        own = pool is None
+        pool = pool if pool is not None else EvaluatorPool()
+        actor_names = pool.ensure(n_eval)[:n_eval]
         for k, t in enumerate(trials):  # trials launched one after another get different evaluators
             t["evaluators"] = actor_names if len(trials) == 1 else [actor_names[k % n_eval]]
         specs = [
@@ -326,11 +337,15 @@ def run_trials(batches: list[TrialBatch], view: TrialView | None = None) -> list
             ),
         )
         display.trials_planned(len(grid), view.estimate)
+        if early is not None and len(trials) < concurrent:
+            # the slots no trial takes: a lone pack evaluates only once all its fits are done, so
+            # its second actor (and on) is free while it fits; trials of their own get new actors
+            early(pool.ensure(concurrent)[len(trials) : concurrent])
         try:
             results = tuner.fit()
         finally:
-            for e in evaluators:
-                ray.kill(e)
+            if own:
+                pool.close()
         missing = []
         for g in grid:
             b = batches[g["batch"]]
