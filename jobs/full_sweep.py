@@ -97,6 +97,15 @@ def search(plan: cli.Plan, logs: Path) -> int:
 def run(plan: cli.Plan, name: str, logs: Path) -> int:
     """The sweep: a local Ray (or the cluster), every study's data, one Tune run of all trials, MLflow."""
     # Ray, torch and MLflow load here, not at the top: --help and --dry-run answer without them
+    from icprl.tracking.background import ReportLogger
+
+    # the studies' reports go to MLflow from a process of their own (started with the trials)
+    with ReportLogger(log_file=None if plan.args.verbose else logs / "ray.log") as logger:
+        return _run(plan, name, logs, logger)
+
+
+def _run(plan: cli.Plan, name: str, logs: Path, logger) -> int:
+    """The sweep itself; ``logger`` (:class:`~icprl.tracking.background.ReportLogger`) logs its studies' reports."""
     from icprl import estimate, studies
     from icprl.app import provenance
     from icprl.app.console import Console
@@ -198,7 +207,9 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
         }
         try:
             view = progress.TrialView(console, labels, stages, est["trials"])
-            results = driver.run_studies(runs, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)))
+            results = driver.run_studies(
+                runs, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)), logger
+            )
             profile_md = _write_profile(results, logs, time.perf_counter() - t0, cpus)
             for v, result in zip(plan.variants, results, strict=True):
                 checked.append((v, result))

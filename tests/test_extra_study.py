@@ -1,6 +1,6 @@
 """Adding a study is one module and one registry entry: a minimal study defined here, registered, and
 run through the real sweep driver (Ray Data, a SAC expert actor, a Tune trial with a Train fit, an
-evaluation actor, a baseline task, MLflow), every hook of the protocol called for real."""
+evaluation actor, a baseline on an evaluation actor, MLflow), every hook of the protocol called for real."""
 
 from __future__ import annotations
 

@@ -86,3 +86,46 @@ def test_a_recorded_run_keeps_every_param_metric_step_and_artifact(tmp_path):
     steps = tr.client.get_metric_history(rid, "train_loss")
     assert sorted((m.step, m.value) for m in steps) == [(s, 1.0 / (s + 1)) for s in range(600)]
     assert [f.path for f in tr.client.list_artifacts(rid, "ck")] == ["ck/model.pt"]
+
+
+def test_reports_logged_in_the_background_process_arrive_whole_in_order_and_failures_come_back(tmp_path):
+    """``ReportLogger`` logs a study's report from a spawned process: the runs nest, each report's folder
+    is removed once logged, and a report that fails to log marks its
+    run FAILED and raises at the future, after the reports before it were logged."""
+    from mlflow.tracking import MlflowClient
+
+    from icprl.report.records import RunRecord, StudyReport
+    from icprl.tracking.background import ReportLogger
+    from icprl.tracking.log import open_sweep
+
+    cfg = dataclasses.replace(preset("smoke"), tracking=dataclasses.replace(preset("smoke").tracking,
+                              tracking_uri=f"sqlite:///{tmp_path / 'm.db'}"))  # fmt: skip
+    sweep = open_sweep(cfg.tracking, cfg.tracking.experiment, "sweep", "k", {}, resume=False)
+    folders = []
+    for k in range(2):
+        folders.append(tmp_path / f"report{k}")
+        folders[-1].mkdir()
+        (folders[-1] / "fig.png").write_bytes(b"png")
+    runs = (RunRecord("summary-icpo-high", {"kind": "summary", "algo": "icpo"}, {"return_mean": 3.5}),)
+    good = StudyReport("darkroom_iprl", "darkroom", "iprl", "darkroom_iprl", "h", (), {}, runs,
+                       {"results.md": "| a |"}, (folders[0] / "fig.png",))  # fmt: skip
+    # a checkpoint that does not exist: its train run cannot be logged
+    bad = dataclasses.replace(good, run_name="broken", checkpoints={("dpt", 0): str(tmp_path / "nowhere")},
+                              figures=(folders[1] / "fig.png",))  # fmt: skip
+    log = tmp_path / "logs" / "ray.log"
+    with ReportLogger(log_file=log) as logger:
+        first = logger.submit(good, cfg, {"variant": "default"}, sweep, 12.5, folders[0])
+        second = logger.submit(bad, cfg, {}, sweep, None, folders[1])
+        run_id, seconds = first.result()
+        with pytest.raises(Exception, match="nowhere"):
+            second.result()
+    assert seconds > 0 and not folders[0].exists() and not folders[1].exists()
+    client = MlflowClient(tracking_uri=cfg.tracking.tracking_uri)
+    study = client.get_run(run_id)
+    assert study.info.status == "FINISHED" and study.data.tags["mlflow.parentRunId"] == sweep
+    assert study.data.metrics["study_seconds"] == 12.5 and study.data.params["train.beta"] == str(cfg.train.beta)
+    assert {f.path for f in client.list_artifacts(run_id)} >= {"fig.png", "results.md"}
+    (child,) = client.search_runs([study.info.experiment_id], f"tags.mlflow.parentRunId = '{run_id}'")
+    assert child.data.metrics["return_mean"] == 3.5 and child.info.run_name == "summary-icpo-high"
+    (broken,) = client.search_runs([study.info.experiment_id], "attributes.run_name = 'broken'")
+    assert broken.info.status == "FAILED"

@@ -3,17 +3,20 @@
 Each study in turn gets its prerequisites (expert actors) and its dataset (Ray Data); then the
 trials of **all** of them run in one Ray Tune run; then all their baselines and shared deployments
 start on the sweep's evaluation actors (the baselines already during the trials where those leave
-CPUs free), and each study in turn waits for its own, writes its report and logs it to MLflow (from
-this process only). It names no study.
+CPUs free), and each study in turn waits for its own and writes its report, which the sweep's report
+logger (one process, :mod:`icprl.tracking.background`) logs to MLflow meanwhile. It names no study.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, wait
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +34,7 @@ from icprl.runtime.progress import TrialView
 from icprl.runtime.trials import Outcome, TrialBatch, run_trials
 from icprl.store import io, storage
 from icprl.studies.base import Context, DataPlan, Say, Study
-from icprl.tracking.log import log_report
+from icprl.tracking.background import ReportLogger
 
 
 @dataclass(frozen=True)
@@ -140,27 +143,37 @@ def _prepare(run: StudyRun) -> _Prepared:
 
 
 def run_studies(
-    runs: Sequence[StudyRun], view: TrialView | None = None, on_stage: Callable[[int, str], None] | None = None
+    runs: Sequence[StudyRun],
+    view: TrialView | None = None,
+    on_stage: Callable[[int, str], None] | None = None,
+    logger: ReportLogger | None = None,
 ) -> list[StudyResult]:
     """Run several studies as one sweep (trials shown through ``view``: :func:`run_trials`).
-    ``on_stage(i, stage)`` hears when study ``i`` enters ``data``, ``trials``, ``logging``, ``done``."""
+    ``on_stage(i, stage)`` hears when study ``i`` enters ``data``, ``trials``, ``logging``, ``done``.
+    The reports go to MLflow through ``logger`` (default: a :class:`ReportLogger` of this call's own),
+    whose process starts with the trials; every report is logged before this returns."""
     stage = on_stage or (lambda i, s: None)
-    prepared = []
-    for i, run in enumerate(runs):
-        stage(i, "data")
-        prepared.append(_prepare(run))
-    for i in range(len(runs)):
-        stage(i, "trials")
+    own = logger is None
+    logger = logger if logger is not None else ReportLogger()
     pool = evaluation.EvaluatorPool()
     try:
-        return _run_prepared(runs, prepared, pool, view, stage)
+        prepared = []
+        for i, run in enumerate(runs):
+            stage(i, "data")
+            prepared.append(_prepare(run))
+        for i in range(len(runs)):
+            stage(i, "trials")
+        logger.start()  # its imports beside the fits, which leave a CPU free on a laptop
+        return _run_prepared(runs, prepared, pool, logger, view, stage)
     finally:
         pool.close()
+        if own:
+            logger.close()
 
 
 def _run_prepared(
     runs: Sequence[StudyRun], prepared: Sequence[_Prepared], pool: evaluation.EvaluatorPool,
-    view: TrialView | None, stage: Callable[[int, str], None],
+    logger: ReportLogger, view: TrialView | None, stage: Callable[[int, str], None],
 ) -> list[StudyResult]:  # fmt: skip
     t_trials = time.perf_counter()
     batches, shared = share_fits([p.batch for p in prepared])
@@ -184,7 +197,25 @@ def _run_prepared(
         if len(baselines) <= i:
             baselines.append(submit_baselines(run, p.data.dataset, pool, _rotated(pool.names, i)))
         waits[i] = [*baselines[i].values(), *mine.values()]
-    results: dict[int, StudyResult] = {}
+    # each report is built here and logged by the logger's process, in the order they are built, while
+    # this process builds the next one
+    logged: dict[int, tuple[Future, Callable[[str, float], StudyResult]]] = {}
+    try:
+        return _report(runs, prepared, outcomes, shared, redeploys, baselines, waits, logger, stage, t_trials, logged)
+    except BaseException:
+        wait([f for f, _ in logged.values()])  # nothing is left writing the store when the error goes up
+        raise
+
+
+def _report(
+    runs: Sequence[StudyRun], prepared: Sequence[_Prepared], outcomes: Sequence[Outcome],
+    shared: Sequence[Mapping[Job, tuple[int, Job]]], redeploys: Mapping[tuple[int, Job], Any],
+    baselines: Sequence[Mapping[Any, Any]], waits: Mapping[int, Sequence[Any]], logger: ReportLogger,
+    stage: Callable[[int, str], None], t_trials: float,
+    logged: dict[int, tuple[Future, Callable[[str, float], StudyResult]]],
+) -> list[StudyResult]:  # fmt: skip
+    """Each study's report as its remote work is done (:func:`ready_order`), handed to ``logger``
+    (``logged``: its future, and what makes the study's result of it)."""
     for i in ready_order(waits):
         run, p = runs[i], prepared[i]
         stage(i, "logging")
@@ -193,24 +224,40 @@ def _run_prepared(
         checkpoints, evals, timings = collect_shared(i, runs, outcomes, shared, redeploys)
         done = collect_baselines(run, baselines[i])
         t_report = time.perf_counter()
-        with tempfile.TemporaryDirectory(prefix="icprl-report-") as out:
-            ctx = Context(
-                run.cfg, run.variant, d.plan, d.dataset, d.manifest, d.experts, checkpoints, evals,
-                done, Path(out), run.say,
-            )  # fmt: skip
-            report = run.study.report(ctx)
-            seconds = time.perf_counter() - p.t0
-            run_id = log_report(report, run.cfg, run.tags, run.tags.get("sweep_run_id"), seconds)
-        fits = tuple(fit_profile(job[0], job[1], timings[job]) for job in sorted(checkpoints))
-        prof = StudyProfile(
-            run.study.name, run.variant, d.experts_seconds, d.data_seconds, fits, t_report - t_base,
-            time.perf_counter() - t_report,
+        out = Path(tempfile.mkdtemp(prefix="icprl-report-"))  # removed by the logger once logged
+        ctx = Context(
+            run.cfg, run.variant, d.plan, d.dataset, d.manifest, d.experts, checkpoints, evals,
+            done, out, run.say,
         )  # fmt: skip
-        results[i] = StudyResult(
-            report, run_id, d.dataset, seconds, checkpoints, evals, p.seconds, d.experts, prof, t_trials
-        )
+        try:
+            report = run.study.report(ctx)
+        except BaseException:
+            shutil.rmtree(out, ignore_errors=True)
+            raise
+        seconds = time.perf_counter() - p.t0
+        fut = logger.submit(report, run.cfg, run.tags, run.tags.get("sweep_run_id"), seconds, out)
+        fits = tuple(fit_profile(job[0], job[1], timings[job]) for job in sorted(checkpoints))
+        built = time.perf_counter() - t_report
+        logged[i] = (fut, partial(
+            _result, run, p, report, seconds, fits, t_report - t_base, built, checkpoints, evals, t_trials
+        ))  # fmt: skip
+    results: dict[int, StudyResult] = {}
+    for i, (fut, result) in logged.items():  # in the order they were logged
+        results[i] = result(*fut.result())
         stage(i, "done")
     return [results[i] for i in range(len(runs))]
+
+
+def _result(
+    run: StudyRun, p: _Prepared, report: StudyReport, seconds: float, fits: tuple[Any, ...], waited: float,
+    built: float, checkpoints: Mapping[Job, str], evals: Mapping[Job, Evaluation], t_trials: float, run_id: str,
+    log_seconds: float,
+) -> StudyResult:  # fmt: skip
+    """A study's result once its report is logged (``run_id``; the logging took ``log_seconds``)."""
+    d = p.data
+    took = built + log_seconds
+    prof = StudyProfile(run.study.name, run.variant, d.experts_seconds, d.data_seconds, fits, waited, took)
+    return StudyResult(report, run_id, d.dataset, seconds, checkpoints, evals, p.seconds, d.experts, prof, t_trials)
 
 
 def _rotated(actors: Sequence[str], i: int) -> list[str]:

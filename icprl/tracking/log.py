@@ -1,7 +1,8 @@
 """The one place MLflow runs are made from results: a study's report (its run, a train run per fit,
 its evaluation, summary and expert runs, tables, figures) and the sweep's run around them.
 
-Everything is logged from the driver process (results come back from Ray first), so many workers
+Everything is logged from the driver process or, for a sweep's study reports, from its report logger
+(:mod:`icprl.tracking.background`), one at a time (results come back from Ray first), so many workers
 never write one SQLite file at once. Nesting across processes uses the ``mlflow.parentRunId`` tag.
 """
 

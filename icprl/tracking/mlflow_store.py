@@ -1,7 +1,8 @@
 """MLflow behind one small class: runs, params, metrics, histories, tags and artifacts.
 
-All logging happens in the driver process (results come back from Ray tasks first), so many workers
-never write one SQLite file at once. Nesting across processes uses the ``mlflow.parentRunId`` tag.
+All logging happens in one process at a time, the driver or its report logger
+(:mod:`icprl.tracking.background`), never in Ray's workers (results come back from Ray first), so many
+processes never write one SQLite file at once. Nesting across processes uses the ``mlflow.parentRunId`` tag.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from mlflow.tracking import MlflowClient
 
 from icprl.config import TrackingConfig
 
-# only the driver imports this package (Ray Train workers and evaluation actors never log), so
+# only the driver and its report logger import this package (Ray Train workers and evaluation actors never log), so
 # MLflow's import (about 0.8 s) is not paid per worker process
 
 _BATCH = 100

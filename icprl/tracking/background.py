@@ -1,0 +1,108 @@
+"""A sweep's study reports logged to MLflow in a process of their own (:class:`ReportLogger`).
+
+A study's MLflow logging (its run, a train run per fit, its evaluation and summary runs: about 100 ms
+a run in the SQL store, most of it Python) took about 60 % of its report's time in the driver, and
+the reports run one after another in the driver after the trials, beside nothing on the other CPU once
+the last deployment is done. One logging process, fed in order, keeps the rule that one process
+writes the store (the driver writes nothing to MLflow while it runs), and lets the driver build the
+next study's figures meanwhile.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import shutil
+import time
+from collections.abc import Mapping
+from concurrent.futures import Future, ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from icprl.report.records import StudyReport
+
+
+def _start(log_file: str | None) -> None:
+    """The process's start: its output and MLflow's log lines into ``log_file`` (the sweep's log, as the
+    driver's are while a sweep runs), and the imports logging a report needs, before the first report."""
+    if log_file is not None:
+        import logging
+        import sys
+
+        Path(log_file).parent.mkdir(parents=True, exist_ok=True)
+        out = open(log_file, "a", buffering=1, encoding="utf-8")  # noqa: SIM115 - the process's stdout until it ends
+        sys.stdout = sys.stderr = out
+        handler = logging.StreamHandler(out)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s [report logger]: %(message)s"))
+        logging.captureWarnings(True)
+        for name in ("", "mlflow", "alembic", "py.warnings"):
+            lg = logging.getLogger(name)
+            lg.handlers = [handler]
+            lg.propagate = name == ""
+    import icprl.tracking.log  # noqa: F401
+
+
+def _log(report: StudyReport, cfg: Any, tags: Mapping[str, str], parent: str | None, seconds: float | None):
+    from icprl.tracking.log import log_report
+
+    t0 = time.perf_counter()
+    run_id = log_report(report, cfg, tags, parent, seconds)
+    return run_id, time.perf_counter() - t0
+
+
+class ReportLogger:
+    """``submit(report, ...)`` logs ``report`` like :func:`icprl.tracking.log.log_report`, in one
+    background process (spawned: the driver holds Ray's threads), in the order submitted; the future
+    gives the study run's id and the seconds the logging took. ``inline=True`` logs in this process
+    instead, at the call. The process's output and MLflow's log lines go to ``log_file`` where given.
+    Use as a context manager, or :meth:`close`."""
+
+    def __init__(self, inline: bool = False, log_file: Path | None = None) -> None:
+        self._pool: ProcessPoolExecutor | None = None
+        self._inline = inline
+        self._log_file = None if log_file is None else str(log_file)
+
+    def start(self) -> None:
+        """Start the process now (imports included: about 3 s of CPU) rather than at the first report: a
+        sweep starts it with its trials, whose fits leave a CPU free on a laptop."""
+        if self._pool is None and not self._inline:
+            self._pool = ProcessPoolExecutor(
+                1, mp_context=multiprocessing.get_context("spawn"), initializer=_start, initargs=(self._log_file,)
+            )
+            self._pool.submit(int)  # the process starts at the first submit
+
+    def submit(
+        self, report: StudyReport, cfg: Any, tags: Mapping[str, str], parent: str | None, seconds: float | None,
+        remove: Path | None = None,
+    ) -> Future:  # fmt: skip
+        """Log ``report``; ``remove`` (the folder of its files) is deleted once it is logged."""
+
+        def cleanup(_: Future) -> None:
+            if remove is not None:
+                shutil.rmtree(remove, ignore_errors=True)
+
+        self.start()
+        if self._pool is None:
+            fut: Future = Future()
+            try:
+                fut.set_result(_log(report, cfg, tags, parent, seconds))
+            except Exception as e:  # noqa: BLE001 - handed to the caller through the future
+                fut.set_exception(e)
+        else:
+            fut = self._pool.submit(_log, report, cfg, tags, parent, seconds)
+        fut.add_done_callback(cleanup)
+        return fut
+
+    def close(self) -> None:
+        """Wait for what was submitted, then end the process."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=False)
+            self._pool = None
+
+    def __enter__(self) -> ReportLogger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is not None and self._pool is not None:  # an error or Ctrl-C: drop what has not started
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self.close()
