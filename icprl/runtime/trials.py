@@ -338,9 +338,11 @@ def run_trials(
         )
         display.trials_planned(len(grid), view.estimate)
         if early is not None and len(trials) < concurrent:
-            # the slots no trial takes: a lone pack evaluates only once all its fits are done, so
-            # its second actor (and on) is free while it fits; trials of their own get new actors
-            early(pool.ensure(concurrent)[len(trials) : concurrent])
+            # the slots no trial takes, at most as many as the trials' own actors: a lone pack evaluates
+            # only once all its fits are done, so its second actor (and on) is free while it fits;
+            # unpacked trials with slots to spare get that many new actors
+            spare = min(concurrent - len(trials), n_eval)
+            early(pool.ensure(len(trials) + spare)[len(trials) : len(trials) + spare])
         try:
             results = tuner.fit()
         finally:

@@ -52,23 +52,22 @@ def _log(report: StudyReport, cfg: Any, tags: Mapping[str, str], parent: str | N
 class ReportLogger:
     """``submit(report, ...)`` logs ``report`` like :func:`icprl.tracking.log.log_report`, in one
     background process (spawned: the driver holds Ray's threads), in the order submitted; the future
-    gives the study run's id and the seconds the logging took. ``inline=True`` logs in this process
-    instead, at the call. The process's output and MLflow's log lines go to ``log_file`` where given.
-    Use as a context manager, or :meth:`close`."""
+    gives the study run's id and the seconds the logging took. The process's output and MLflow's log
+    lines go to ``log_file`` where given. Use as a context manager, or :meth:`close`."""
 
-    def __init__(self, inline: bool = False, log_file: Path | None = None) -> None:
+    def __init__(self, log_file: Path | None = None) -> None:
         self._pool: ProcessPoolExecutor | None = None
-        self._inline = inline
         self._log_file = None if log_file is None else str(log_file)
 
-    def start(self) -> None:
+    def start(self) -> ProcessPoolExecutor:
         """Start the process now (imports included: about 3 s of CPU) rather than at the first report: a
         sweep starts it with its trials, whose fits leave a CPU free on a laptop."""
-        if self._pool is None and not self._inline:
+        if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 1, mp_context=multiprocessing.get_context("spawn"), initializer=_start, initargs=(self._log_file,)
             )
             self._pool.submit(int)  # the process starts at the first submit
+        return self._pool
 
     def submit(
         self, report: StudyReport, cfg: Any, tags: Mapping[str, str], parent: str | None, seconds: float | None,
@@ -80,15 +79,7 @@ class ReportLogger:
             if remove is not None:
                 shutil.rmtree(remove, ignore_errors=True)
 
-        self.start()
-        if self._pool is None:
-            fut: Future = Future()
-            try:
-                fut.set_result(_log(report, cfg, tags, parent, seconds))
-            except Exception as e:  # noqa: BLE001 - handed to the caller through the future
-                fut.set_exception(e)
-        else:
-            fut = self._pool.submit(_log, report, cfg, tags, parent, seconds)
+        fut = self.start().submit(_log, report, cfg, tags, parent, seconds)
         fut.add_done_callback(cleanup)
         return fut
 
