@@ -14,7 +14,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import Future, wait
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -29,7 +29,6 @@ from icprl.report.records import Evaluation, Job, StudyReport, TrialTiming
 from icprl.runtime import data, experts
 from icprl.runtime import evaluate as evaluation
 from icprl.runtime.cluster import resolve_device
-from icprl.runtime.evaluate import call_remote
 from icprl.runtime.progress import TrialView
 from icprl.runtime.trials import Outcome, TrialBatch, run_trials
 from icprl.store import io, storage
@@ -167,6 +166,7 @@ def run_studies(
         return _run_prepared(runs, prepared, pool, logger, view, stage)
     finally:
         pool.close()
+        logger.wait()  # on an error too: nothing handed over is still writing the store when it goes up
         if own:
             logger.close()
 
@@ -200,22 +200,6 @@ def _run_prepared(
     # each report is built here and logged by the logger's process, in the order they are built, while
     # this process builds the next one
     logged: dict[int, tuple[Future, Callable[[str, float], StudyResult]]] = {}
-    try:
-        return _report(runs, prepared, outcomes, shared, redeploys, baselines, waits, logger, stage, t_trials, logged)
-    except BaseException:
-        wait([f for f, _ in logged.values()])  # nothing is left writing the store when the error goes up
-        raise
-
-
-def _report(
-    runs: Sequence[StudyRun], prepared: Sequence[_Prepared], outcomes: Sequence[Outcome],
-    shared: Sequence[Mapping[Job, tuple[int, Job]]], redeploys: Mapping[tuple[int, Job], Any],
-    baselines: Sequence[Mapping[Any, Any]], waits: Mapping[int, Sequence[Any]], logger: ReportLogger,
-    stage: Callable[[int, str], None], t_trials: float,
-    logged: dict[int, tuple[Future, Callable[[str, float], StudyResult]]],
-) -> list[StudyResult]:  # fmt: skip
-    """Each study's report as its remote work is done (:func:`ready_order`), handed to ``logger``
-    (``logged``: its future, and what makes the study's result of it)."""
     for i in ready_order(waits):
         run, p = runs[i], prepared[i]
         stage(i, "logging")
@@ -351,10 +335,9 @@ def submit_baselines(
 ) -> dict[Any, Any]:
     """The study's baselines (DTS, ...), dealt over ``pool``'s evaluation ``actors`` (each a one-CPU task
     without them): their refs by key, not awaited."""
+    pool = pool or evaluation.EvaluatorPool()
     base = run.study.baselines(run.cfg, dataset)
-    if pool is None or not actors:
-        return {b.key: call_remote.remote(b.fn, *b.args) for b in base}
-    return {b.key: pool.run(actors[k % len(actors)], b.fn, *b.args) for k, b in enumerate(base)}
+    return {b.key: pool.run(actors[k % len(actors)] if actors else None, b.fn, *b.args) for k, b in enumerate(base)}
 
 
 def collect_baselines(run: StudyRun, refs: Mapping[Any, Any]) -> dict[Any, Any]:

@@ -48,15 +48,14 @@ class Evaluator:
         return _measured(fn(*args))
 
 
-def evaluate(fn: Callable[..., Any], *args: Any, actor: str | None = None) -> ray.ObjectRef:
-    """``fn(*args)`` on the evaluation actor ``actor`` (default: this trial's), or on a one-CPU task
-    outside a sweep (or when that actor is gone): evaluation and baselines."""
+def evaluate(fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
+    """``fn(*args)`` on this trial's evaluation actor, or on a one-CPU task outside a sweep (or
+    when that actor is gone): evaluation and baselines."""
     global _evaluated_on
-    name = actor or _eval_actor
-    if name is not None:
+    if _eval_actor is not None:
         try:
-            ref = ray.get_actor(name).run.remote(fn, *args)
-            _evaluated_on = name
+            ref = ray.get_actor(_eval_actor).run.remote(fn, *args)
+            _evaluated_on = _eval_actor
             return ref
         except ValueError:  # no such actor (not started by this sweep, or killed)
             pass
@@ -85,9 +84,9 @@ class EvaluatorPool:
         return self.names
 
     def run(self, actor: str | None, fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
-        """``fn(*args)`` on the actor named ``actor`` (a one-CPU task for None)."""
+        """``fn(*args)`` on this pool's actor named ``actor``, or on a one-CPU task (None, or not one of its)."""
         handle = self._handles.get(actor) if actor is not None else None
-        return handle.run.remote(fn, *args) if handle is not None else evaluate(fn, *args, actor=actor)
+        return handle.run.remote(fn, *args) if handle is not None else call_remote.remote(fn, *args)
 
     def submit(self, k: int, fn: Callable[..., Any], *args: Any) -> ray.ObjectRef:
         """``fn(*args)`` on the ``k``-th actor (round-robin), or on a one-CPU task when none is up."""

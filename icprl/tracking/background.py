@@ -14,7 +14,7 @@ import multiprocessing
 import shutil
 import time
 from collections.abc import Mapping
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,7 @@ class ReportLogger:
     def __init__(self, log_file: Path | None = None) -> None:
         self._pool: ProcessPoolExecutor | None = None
         self._log_file = None if log_file is None else str(log_file)
+        self._handed: list[Future] = []
 
     def start(self) -> ProcessPoolExecutor:
         """Start the process now (imports included: about 3 s of CPU) rather than at the first report: a
@@ -81,7 +82,13 @@ class ReportLogger:
 
         fut = self.start().submit(_log, report, cfg, tags, parent, seconds)
         fut.add_done_callback(cleanup)
+        self._handed.append(fut)
         return fut
+
+    def wait(self) -> None:
+        """Until everything submitted is logged or has failed (its error stays with its future)."""
+        wait(self._handed)
+        self._handed = []
 
     def close(self) -> None:
         """Wait for what was submitted, then end the process."""
