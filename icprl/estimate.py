@@ -162,7 +162,7 @@ def sweep_seconds(
         evals = sum(t.eval_seconds for c in costs for t in c.trials)
         fits = sum(trials) - len(trials) * FIT_STARTUP - evals  # every fit's steps, one after another
         slots = [FIT_STARTUP + fits + evals / concurrent]
-    else:  # greedy: each trial goes to the slot that frees first (what Tune's FIFO queue does)
+    else:  # longest first, each to the slot that frees first (runtime.trials.longest_first, then Tune's FIFO queue)
         for sec in sorted(trials, reverse=True):
             i = slots.index(min(slots))
             slots[i] += sec

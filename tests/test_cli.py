@@ -71,6 +71,10 @@ BAD = {
     "set-literal": (["--set", "env.start=corner"], "env.start takes one of 'random', 'origin', got 'corner'"),
     "set-form": (["--set", "train.lr"], "--set 'train.lr': expected dotted.key=value"),
     "set-range": (["--set", "train.num_workers=0"], "train.num_workers = 0: a sweep's fits need at least one"),
+    "val-rows": (
+        ["--studies", "darkroom_tprl", "--set", "tprl.train.val_rows=-1"],
+        "tprl.train.val_rows = -1: must be >= 0 (0: every validation row)",
+    ),
     "teacher": (["--set", "data.teacher=mistake(2)"], "data.teacher: mistake(2) in 'mistake(2)': expected a flip"),
     "teacher-setting": (
         ["--studies", "darkroom_iprl", "--set", "eval.teacher=myopic(0.9)"],

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import pytest
 import torch
 
-from icprl.config import ModelConfig
+from icprl.config import ModelConfig, TrainConfig
 from icprl.models import transformer as tfm
 from icprl.pretrain import checkpoint
-from icprl.pretrain.fit import mean_loss
+from icprl.pretrain.fit import fit_module, mean_loss, spaced_rows
 from icprl.runtime.cluster import resolve_device
 from icprl.studies import darkroom_iprl
 
@@ -113,3 +114,34 @@ def test_bf16_autocast_fit_trains_and_keeps_fp32_weights(smoke_cfg, smoke_datase
         from icprl.pretrain.fit import autocast
 
         autocast("fp16", torch.device("cpu"))
+
+
+class _Rows(NamedTuple):
+    x: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.x.shape[0]
+
+
+def test_capped_validation_scores_evenly_spaced_rows_and_projects_the_split():
+    """``train.val_rows = 4`` of 10 validation rows whose loss is their value: rows 0, 3, 6, 9, so the
+    validation loss is their mean, 4.5; the whole split's pass is projected at 10 / 4 of the timed one."""
+    assert spaced_rows(10, 4).tolist() == [0, 3, 6, 9] and spaced_rows(5, 5).tolist() == [0, 1, 2, 3, 4]
+    w = torch.nn.Parameter(torch.zeros(()))
+
+    def loss(_, b: _Rows, training: bool) -> torch.Tensor:
+        return (b.x.float() + w).mean()
+
+    core = torch.nn.Linear(1, 1)
+    core.w = w
+    val = _Rows(torch.arange(10))
+    for cap, want in ((4, 4.5), (0, 4.5), (10, 4.5), (2, 4.5)):  # 0 and 10: every row; 2: rows 0 and 9
+        tc = TrainConfig(lr=0.0, batch_size=2, max_steps=1, eval_every=1, patience=1, val_rows=cap)
+        _, summary, hist = fit_module(core, loss, val, val, tc, 0, torch.device("cpu"), lambda *a: None)
+        assert hist[0]["val_loss"] == pytest.approx(want)
+        scored = cap if 0 < cap < 10 else 10
+        assert summary["val_seconds_full"] == pytest.approx(summary["val_seconds"] * 10 / scored)
+    tc = TrainConfig(lr=0.0, batch_size=2, max_steps=1, eval_every=1, patience=1, val_rows=3)
+    _, _, hist = fit_module(core, loss, val, _Rows(torch.tensor([0, 0, 5, 1, 9])), tc, 0, torch.device("cpu"),
+                            lambda *a: None)  # fmt: skip
+    assert hist[0]["val_loss"] == pytest.approx((0 + 5 + 9) / 3)  # rows 0, 2, 4

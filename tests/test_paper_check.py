@@ -3,6 +3,7 @@ and its pure parts (what it asserts, how it extrapolates) with figures worked ou
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -55,6 +56,15 @@ def test_projection_formulas_by_hand():
     assert p["data_core_seconds"] == pytest.approx(5 * 1056 / 113 * 2)
     assert p["fit_seconds_max"] == pytest.approx(150 + 500 + 270)
     assert scale.study_seconds(p, 4) == pytest.approx(p["data_core_seconds"] / 4 + 2 * 920)
+    # the validation timed on 4 of the split's 10 rows (train.val_rows): its pass over the split is 10 / 4 of
+    # the 10 s, 25 s, in the projection; what the check's own pass took, 10 s, leaves the fit's other time
+    capped = scale.FitFigures("icpo", 0, 1, 2, 1.5, 10.0, 40.0, 900.0, 0.5, 1000, val_seconds_full=25.0)
+    p = scale.project(dataclasses.replace(f, fits=[capped]), preset("paper"), cpus=2)
+    assert p["fit_seconds_max"] == pytest.approx(150 + 10 * 25 * 5 + 270)
+    # ICRG: three stages of one pass each in the check, ``val_seconds`` their sum (10 s): 30 validations of 10 / 3 s
+    icrg = scale.FitFigures("icrg", 0, 3, 6, 1.0, 10.0, 40.0, 900.0, 0.5, 1000)
+    p = scale.project(dataclasses.replace(f, fits=[icrg]), preset("paper"), cpus=2)
+    assert p["fit_seconds_max"] == pytest.approx(3 * 100 * 1.0 + 30 * (10 / 3) * 5 + (40 - 6 - 10) * 10)
 
 
 @pytest.mark.slow

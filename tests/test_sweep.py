@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
 
-from icprl.config import QUALITIES, TrackingConfig, TrainConfig
+from icprl import studies
+from icprl.config import QUALITIES, TrackingConfig, TrainConfig, preset, to_dict
 from icprl.report import figures, tables
 from icprl.report.records import ResultRow
 from icprl.report.summaries import Curve, regret_rows
@@ -147,6 +148,23 @@ def test_packs_put_every_job_in_one_trial_in_order():
     assert trials.packs(grid, pack=True) == [grid]
     assert trials.packs(grid[:1], pack=True) == [grid[:1]]
     assert trials.packs([], pack=True) == []  # never an empty pack
+
+
+def test_unpacked_trials_start_longest_first_as_the_estimate_schedules_them():
+    """The laptop DarkRoom studies: T-PRL's three ICRG fits (three stages on 400-token sequences) go
+    ahead of its DP²T fits and of I-PRL's, whose ties keep the sweep's order."""
+    cfg = to_dict(preset("laptop"))
+    batches = [
+        trials.TrialBatch(cfg, [], "nowhere", "cpu", studies.get(name), TrainConfig(), {}, print)
+        for name in ("darkroom_iprl", "darkroom_tprl")
+    ]
+    grid = [{"batch": 0, "algo": a, "seed": s, "run_name": f"i-{a}-{s}"} for a in ("dpt", "icpo") for s in (0, 1)]
+    grid += [{"batch": 1, "algo": a, "seed": s, "run_name": f"t-{a}-{s}"} for a in ("dp2t", "icrg") for s in (0, 1)]
+    order = [g["run_name"] for g in trials.longest_first(grid, batches)]
+    assert order[:4] == ["t-icrg-0", "t-icrg-1", "t-dp2t-0", "t-dp2t-1"], order
+    seconds = {(t.algo, t.seed): t.seconds for t in studies.get("darkroom_iprl").cost(preset("laptop")).trials}
+    rest = sorted(grid[:4], key=lambda g: -seconds[(g["algo"], g["seed"])])  # sorted() is stable: ties in order
+    assert order[4:] == [g["run_name"] for g in rest]
 
 
 def test_studies_report_in_the_order_their_remote_work_is_done():

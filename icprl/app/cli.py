@@ -226,6 +226,8 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
     for key in ("max_steps", "batch_size", "eval_every"):
         if getattr(tc, key) < 1:
             return f"{info.train_field}.{key} = {getattr(tc, key)}: must be >= 1"
+    if tc.val_rows < 0:
+        return f"{info.train_field}.val_rows = {tc.val_rows}: must be >= 0 (0: every validation row)"
     if not _algos(v):
         return f"{info.algo_field}: empty; the study has no algorithm to run"
     if study.startswith("metaworld"):

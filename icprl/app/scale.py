@@ -12,7 +12,10 @@ Extrapolated (to the preset before the cut, upper bounds: every fit to ``max_ste
 
   data  = generation seconds (the manifest's) x r(all splits) x cluster CPUs / N CPUs
   fit   = stages x max_steps x t_step + stages x (max_steps / eval_every) x t_val x r(val)
-          + (fit seconds - steps x t_step - validations x t_val) x r(train)   [opening, labelling]
+          + (fit seconds - steps x t_step - t_val') x r(train)   [opening, labelling]
+
+where t_val is a stage's pass over the check's validation split, timed on ``val_rows`` of its rows and
+scaled by the split's rows / those, and t_val' what the check's passes (one per stage) took.
   study = experts + data + ceil(fits / N) x fit, for N workers of the measured kind (CPU here)
 """
 
@@ -50,6 +53,13 @@ class FitFigures:
     peak_rss_mb: float
     best_val_loss: float
     parameters: int
+    val_seconds_full: float = float("nan")
+    """A validation pass over the whole split: ``val_seconds`` scaled by split rows / rows scored
+    (``TrainConfig.val_rows``); ``val_seconds`` where every row was scored."""
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.val_seconds_full):
+            self.val_seconds_full = self.val_seconds
 
 
 @dataclass
@@ -135,6 +145,7 @@ def measure(name: str, cfg: ExperimentConfig, full: ExperimentConfig, result: An
                 algo, seed, stages, int(c["steps"]), float(c.get("step_seconds", float("nan"))),
                 float(c.get("val_seconds", float("nan"))), float(c["seconds"]),
                 float(c.get("peak_rss_mb", float("nan"))), float(c["best_val_loss"]), _count(state),
+                float(c.get("val_seconds_full", c.get("val_seconds", float("nan")))),
             )
         )  # fmt: skip
     evals = list(result.evals.values())
@@ -168,10 +179,11 @@ def project(f: StudyFigures, full: ExperimentConfig, cpus: int) -> dict[str, flo
     fit_s = []
     for x in f.fits:
         validations = x.stages * (f.max_steps / f.eval_every)
-        overhead = max(0.0, x.seconds - x.steps * x.step_seconds - x.stages * x.val_seconds)
+        # the check validates once per stage, and ``val_seconds`` sums the stages' passes
+        overhead = max(0.0, x.seconds - x.steps * x.step_seconds - x.val_seconds)
         fit_s.append(
             x.stages * f.max_steps * x.step_seconds
-            + validations * (x.val_seconds / x.stages) * ratio("val")
+            + validations * (x.val_seconds_full / x.stages) * ratio("val")
             + overhead * ratio("train")
         )
     out = {
@@ -199,14 +211,14 @@ def table(figs: Sequence[StudyFigures], driver_rss_mb: float, cpus: int) -> str:
     lines = [
         f"Paper check on {cpus} CPUs (no GPU): driver peak RSS {driver_rss_mb:.0f} MiB.",
         "",
-        "| study | rows (train/val/test) | on disk | generation | fits | step s (paper model, CPU) | val pass s "
-        "| Train worker peak RSS | evaluator peak RSS |",
+        "| study | rows (train/val/test) | on disk | generation | fits | step s (paper model, CPU) "
+        "| val pass s (the val split) | Train worker peak RSS | evaluator peak RSS |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for f in figs:
         rows = "; ".join(f"{t} {v.get('train', 0)}/{v.get('val', 0)}/{v.get('test', 0)}" for t, v in f.rows.items())
         steps = ", ".join(f"{x.algo} {x.step_seconds:.2f}" for x in f.fits)
-        vals = ", ".join(f"{x.algo} {x.val_seconds:.1f}" for x in f.fits)
+        vals = ", ".join(f"{x.algo} {x.val_seconds_full:.1f}" for x in f.fits)
         rss = max((x.peak_rss_mb for x in f.fits), default=float("nan"))
         lines.append(
             f"| {f.study} | {rows} | {bytes_text(f.bytes)} | {estimate.duration(f.generation_seconds)} | {len(f.fits)} "

@@ -153,16 +153,23 @@ generation runs about 6 pairs/s on 2 cores (laptop sweep), so the paper's 5000 p
 pretraining tasks alone would take half an hour. Its rows, bytes and time are extrapolated by 1/0.1."""
 
 
+CHECK_VAL_ROWS = 256
+"""Validation rows each fit of :func:`check` scores (``TrainConfig.val_rows``): a pass costs the same
+per row, so the check times 256 and projects the split (the whole splits' passes summed to about
+1,120 s over the 12 fits of the check in docs/scale.md, Meta-World T-PRL's ICRG 450 s alone)."""
+
+
 def check(cfg: ExperimentConfig) -> ExperimentConfig:
     """``cfg`` as a check of its own size: every study's data at ``cfg``'s size *per task* (contexts
     or pairs per task, horizons, queries; Meta-World T-PRL at :data:`CHECK_PAIR_FRACTION` of its pairs)
     and its models at full size, but on a few tasks (DarkRoom 4 pretraining + 1 validation + 1
     held-out goal; 1000 + 100 bandit problems and 4 held-out ones; Meta-World 1 + 1 + 1 tasks whose
-    SAC experts train for 300 steps), each fit for 2 optimizer steps and one validation pass, and
-    deployed on one context per held-out task and quality for one episode, one seed. What it
-    measures (rows, bytes, times, memory) is what the full preset needs per task and per step."""
+    SAC experts train for 300 steps), each fit for 2 optimizer steps and one validation pass (of
+    :data:`CHECK_VAL_ROWS` rows), and deployed on one context per held-out task and quality for one
+    episode, one seed. What it measures (rows, bytes, times, memory) is what the full preset needs per
+    task and per step."""
     r = dataclasses.replace
-    steps = {"max_steps": 2, "eval_every": 2, "patience": 1}
+    steps = {"max_steps": 2, "eval_every": 2, "patience": 1, "val_rows": CHECK_VAL_ROWS}
     m, t, mt = cfg.metaworld, cfg.tprl, cfg.metaworld_tprl
     return r(
         cfg,

@@ -94,6 +94,11 @@ class TrainConfig:
     """Validation (on held-apart *pretraining* tasks) every this many steps."""
     patience: int = 5
     """Stop after this many validations without improvement; the best checkpoint is kept."""
+    val_rows: int = field(default=0, metadata={NEUTRAL: True})
+    """Score at most this many rows of the validation split per validation, evenly spaced through it
+    (0: every row, the default; at 0 it leaves fit names unchanged). The paper check (``--check``) sets
+    256: a pass costs the same per row, and the check projects the whole split's pass from them
+    (``val_seconds_full``)."""
     beta: float = 1.0
     """ICPO inverse temperature beta (eq. 9)."""
     lam: float = 0.1

@@ -97,6 +97,9 @@ def fit_module(
     ``val_data``; returns the best state dict, a summary and the validation history."""
     t0 = time.perf_counter()
     policy = wrap(core) if wrap else core
+    val_all = len(val_data)
+    if 0 < tc.val_rows < val_all:  # evenly spaced, so every task of an ordered split keeps its share
+        val_data = select_rows(val_data, spaced_rows(val_all, tc.val_rows))
     opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(seed * 1000 + rank)
     best_val, best_step, best_state, bad = float("inf"), 0, copy.deepcopy(core.state_dict()), 0
@@ -144,9 +147,15 @@ def fit_module(
         "val_seconds": val_time / max(n_val, 1),
         "steps_seconds_total": step_time,
         "val_seconds_total": val_time,
+        "val_seconds_full": val_time / max(n_val, 1) * val_all / max(len(val_data), 1),
         "peak_rss_mb": peak_rss_mb(),
     }
     return {k: v.cpu() for k, v in best_state.items()}, summary, history
+
+
+def spaced_rows(n: int, k: int) -> torch.Tensor:
+    """``k`` distinct row indices of ``0..n-1`` (``k <= n``), evenly spaced, the first and last among them."""
+    return torch.linspace(0, n - 1, k).round().long()
 
 
 @torch.no_grad()

@@ -292,6 +292,7 @@ def train_icrg(
         "step_seconds": sum(s["step_seconds"] * s["steps"] for s in (r_sum, v_sum, p_sum))
         / max(1.0, r_sum["steps"] + v_sum["steps"] + p_sum["steps"]),
         "val_seconds": r_sum["val_seconds"] + v_sum["val_seconds"] + p_sum["val_seconds"],
+        "val_seconds_full": sum(s["val_seconds_full"] for s in (r_sum, v_sum, p_sum)),
         "steps_seconds_total": sum(s["steps_seconds_total"] for s in (r_sum, v_sum, p_sum)),
         "val_seconds_total": sum(s["val_seconds_total"] for s in (r_sum, v_sum, p_sum)),
         "peak_rss_mb": loop.peak_rss_mb(),

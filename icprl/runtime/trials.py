@@ -210,6 +210,19 @@ def packs(grid: list[dict[str, Any]], pack: bool) -> list[list[dict[str, Any]]]:
     return [list(grid)]
 
 
+def longest_first(grid: list[dict[str, Any]], batches: list[TrialBatch]) -> list[dict[str, Any]]:
+    """``grid``'s jobs by their study's estimated trial seconds (:meth:`Study.cost`), longest first;
+    ties keep the sweep's order. Tune starts trials in grid order as slots free up, so the long fits
+    (ICRG's three stages) start first and the short ones fill in beside them, instead of the last long
+    fit running alone at the end: the schedule :func:`icprl.estimate.sweep_seconds` assumes."""
+    seconds: dict[tuple[int, str, int], float] = {}
+    for i in sorted({g["batch"] for g in grid}):
+        b = batches[i]
+        for t in b.study.cost(from_dict(ExperimentConfig, b.cfg_dict)).trials:
+            seconds[(i, t.algo, int(t.seed))] = t.seconds
+    return sorted(grid, key=lambda g: -seconds.get((g["batch"], g["algo"], int(g["seed"])), 0.0))
+
+
 def run_trials(
     batches: list[TrialBatch],
     view: TrialView | None = None,
@@ -292,6 +305,8 @@ def run_trials(
         outcomes.append(Outcome(checkpoints, evals, timings))
     if grid:
         concurrent = max(1, int(slots // fit_cost))
+        if not pack_fits:
+            grid = longest_first(grid, batches)
         if pack_fits and len({(b.device, b.train.num_workers, b.train.cpus_per_worker) for b in batches}) > 1:
             raise ValueError(
                 "pack_fits packs every study's fits onto the same Train workers: the studies of this sweep ask "
