@@ -151,8 +151,9 @@ def test_packs_put_every_job_in_one_trial_in_order():
 
 
 def test_unpacked_trials_start_longest_first_as_the_estimate_schedules_them():
-    """The laptop DarkRoom studies: T-PRL's three ICRG fits (three stages on 400-token sequences) go
-    ahead of its DP²T fits and of I-PRL's, whose ties keep the sweep's order."""
+    """The laptop DarkRoom studies: T-PRL's ICRG fits (three stages on 400-token sequences, about 27
+    min each by the estimate) go ahead of its DP²T fits (5.5 min) and of I-PRL's (2.9-3.0 min: a tie in
+    whole minutes, so they keep the sweep's order, as the smoke preset's 34 s fits do)."""
     cfg = to_dict(preset("laptop"))
     batches = [
         trials.TrialBatch(cfg, [], "nowhere", "cpu", studies.get(name), TrainConfig(), {}, print)
@@ -162,9 +163,11 @@ def test_unpacked_trials_start_longest_first_as_the_estimate_schedules_them():
     grid += [{"batch": 1, "algo": a, "seed": s, "run_name": f"t-{a}-{s}"} for a in ("dp2t", "icrg") for s in (0, 1)]
     order = [g["run_name"] for g in trials.longest_first(grid, batches)]
     assert order[:4] == ["t-icrg-0", "t-icrg-1", "t-dp2t-0", "t-dp2t-1"], order
-    seconds = {(t.algo, t.seed): t.seconds for t in studies.get("darkroom_iprl").cost(preset("laptop")).trials}
-    rest = sorted(grid[:4], key=lambda g: -seconds[(g["algo"], g["seed"])])  # sorted() is stable: ties in order
-    assert order[4:] == [g["run_name"] for g in rest]
+    assert order[4:] == ["i-dpt-0", "i-dpt-1", "i-icpo-0", "i-icpo-1"], order
+    smoke = to_dict(preset("smoke"))
+    small = [trials.TrialBatch(smoke, [], "nowhere", "cpu", studies.get("darkroom_iprl"), TrainConfig(), {}, print)]
+    grid = [{"batch": 0, "algo": a, "seed": 0, "run_name": a} for a in ("dpt", "dp2t", "icpo")]
+    assert trials.longest_first(grid, small) == grid  # ICPO's estimate is 0.01 s longer: the same minute
 
 
 def test_studies_report_in_the_order_their_remote_work_is_done():

@@ -211,16 +211,17 @@ def packs(grid: list[dict[str, Any]], pack: bool) -> list[list[dict[str, Any]]]:
 
 
 def longest_first(grid: list[dict[str, Any]], batches: list[TrialBatch]) -> list[dict[str, Any]]:
-    """``grid``'s jobs by their study's estimated trial seconds (:meth:`Study.cost`), longest first;
-    ties keep the sweep's order. Tune starts trials in grid order as slots free up, so the long fits
-    (ICRG's three stages) start first and the short ones fill in beside them, instead of the last long
-    fit running alone at the end: the schedule :func:`icprl.estimate.sweep_seconds` assumes."""
+    """``grid``'s jobs by their study's estimated trial time (:meth:`Study.cost`) in whole minutes,
+    longest first; ties (the estimate is no finer than that) keep the sweep's order. Tune starts trials
+    in grid order as slots free up, so the long fits (ICRG's three stages) start first and the short
+    ones fill in beside them, instead of the last long fit running alone at the end: the schedule
+    :func:`icprl.estimate.sweep_seconds` assumes."""
     seconds: dict[tuple[int, str, int], float] = {}
     for i in sorted({g["batch"] for g in grid}):
         b = batches[i]
         for t in b.study.cost(from_dict(ExperimentConfig, b.cfg_dict)).trials:
             seconds[(i, t.algo, int(t.seed))] = t.seconds
-    return sorted(grid, key=lambda g: -seconds.get((g["batch"], g["algo"], int(g["seed"])), 0.0))
+    return sorted(grid, key=lambda g: -round(seconds.get((g["batch"], g["algo"], int(g["seed"])), 0.0) / 60))
 
 
 def run_trials(
