@@ -13,10 +13,10 @@ Extrapolated (to the preset before the cut, upper bounds: every fit to ``max_ste
   data  = generation seconds (the manifest's) x r(all splits) x cluster CPUs / N CPUs
   fit   = stages x max_steps x t_step + stages x (max_steps / eval_every) x t_val x r(val)
           + (fit seconds - steps x t_step - t_val') x r(train)   [opening, labelling]
+  study = experts + data + ceil(fits / N) x fit, for N workers of the measured kind (CPU here)
 
 where t_val is a stage's pass over the check's validation split, timed on ``val_rows`` of its rows and
 scaled by the split's rows / those, and t_val' what the check's passes (one per stage) took.
-  study = experts + data + ceil(fits / N) x fit, for N workers of the measured kind (CPU here)
 """
 
 from __future__ import annotations
