@@ -107,6 +107,38 @@ class _SumCore(torch.nn.Module):
     def forward(self, tokens, obs, action):
         return obs[..., 0] + tokens[:, :, 0] + 10 * action.float()
 
+    def encode_context(self, tokens):
+        return tokens
+
+    rewards_cached = forward
+
+
+def test_cached_rewards_equal_one_joint_pass_per_trajectory():
+    """reward_labels encodes each conditioning pair once and scores every query trajectory against
+    it; that must be R_psi's joint (context + queries) pass, across chunks of rows."""
+    torch.manual_seed(0)
+    size, h, n = 5, 7, 9
+    core = RewardEstimator(GridCodec(size, 5), h, ModelConfig(n_layer=2, n_head=2, n_embd=16)).eval()
+
+    def traj():
+        return dpairs.Traj(torch.randint(0, size, (n, h, 2)).float(), torch.randint(0, 5, (n, h)),
+                           torch.randint(0, size, (n, h, 2)).float())  # fmt: skip
+
+    t1, t2, t3 = traj(), traj(), traj()
+    z = torch.zeros(n, h)
+    b = dpairs.PairBatch(*t1, *t2, *t3, torch.randint(0, 2, (n,)), z, z, z, z, z)
+    pos, neg = b.ordered()
+    with torch.no_grad():
+        tokens = core.context_tokens(tuple(pos), tuple(neg))
+        joint = {k: core(tokens, t.obs, t.action) for k, t in (("pos", pos), ("neg", neg), ("t3", t3), ("t1", t1))}
+    (r3, r1), gauge = reward_labels.score(core, b, (t3, t1), gauge=True, chunk=4)
+    torch.testing.assert_close(r3, joint["t3"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(r1, joint["t1"], atol=1e-5, rtol=1e-5)
+    own = torch.cat([joint["pos"], joint["neg"]], 1).mean(1, keepdim=True)
+    torch.testing.assert_close(gauge, own, atol=1e-5, rtol=1e-5)
+    (gauged,) = reward_labels.label_rewards(core, b, (t3,), "pair")
+    torch.testing.assert_close(gauged, joint["t3"] - own, atol=1e-5, rtol=1e-5)
+
 
 def test_pair_gauge_removes_the_per_context_offset():
     b, _ = _toy_pairs(np.array([[0, 0], [4, 4]]), 6, 3)

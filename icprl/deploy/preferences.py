@@ -9,7 +9,7 @@ import torch
 
 from icprl.datasets.loader import select_rows
 from icprl.datasets.pairs import PairBatch
-from icprl.models.reward_labels import estimate_rewards
+from icprl.models.reward_labels import estimate_rewards, score
 from icprl.models.tprl import RewardEstimator
 
 
@@ -36,8 +36,7 @@ def preference_metrics(
                 continue
             ctx = select_rows(b, torch.full((len(others),), int(c)))
             tgt = select_rows(b, others)
-            r1 = estimate_rewards(reward, ctx, tgt.traj(1)).sum(1)
-            r2 = estimate_rewards(reward, ctx, tgt.traj(2)).sum(1)
+            r1, r2 = (r.sum(1) for r in score(reward, ctx, (tgt.traj(1), tgt.traj(2)))[0])
             pred = (r1 > r2).long()
             true1, true2 = tgt.reward_1.sum(1), tgt.reward_2.sum(1)
             strict = (true1 != true2) & true1.isfinite() & true2.isfinite()  # NaN: a brought pair's unknown rewards

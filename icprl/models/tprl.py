@@ -106,6 +106,18 @@ class RewardEstimator(nn.Module):
         visible = full_visible(query.shape[1], tokens.shape[1], tokens.device)
         return self.head(self.net(tokens, query, visible))[..., 0]
 
+    def encode_context(self, tokens: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The context's per-layer keys and values, for :meth:`rewards_cached` (no gradients)."""
+        return self.net.encode_context(tokens)
+
+    @torch.no_grad()
+    def rewards_cached(self, cache, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward`'s rewards from an encoded context: its queries see only the context and
+        themselves, so this equals the joint pass up to rounding, and one context serves many
+        query trajectories."""
+        query = torch.cat([self.codec.state(obs), self.codec.action(action)], -1)
+        return self.head(self.net.query_cached(cache, query))[..., 0]
+
 
 class ValueNet(nn.Module):
     """DIT's Q (``with_action=True``) or V transformer over a reward-labelled context trajectory."""
