@@ -86,6 +86,11 @@ def test_a_recorded_run_keeps_every_param_metric_step_and_artifact(tmp_path):
     steps = tr.client.get_metric_history(rid, "train_loss")
     assert sorted((m.step, m.value) for m in steps) == [(s, 1.0 / (s + 1)) for s in range(600)]
     assert [f.path for f in tr.client.list_artifacts(rid, "ck")] == ["ck/model.pt"]
+    # a record that fails on the way (here its artifact is gone) ends its run FAILED, not RUNNING
+    with pytest.raises(OSError):
+        tr.record("gone", {"kind": "train"}, params, {"best_step": 1.0}, artifacts=[(tmp_path / "no.pt", None)])
+    (failed,) = tr.client.search_runs([tr.experiment_id], "tags.`mlflow.runName` = 'gone'")
+    assert failed.info.status == "FAILED"
 
 
 def test_reports_logged_in_the_background_process_arrive_whole_in_order_and_failures_come_back(tmp_path):

@@ -69,19 +69,25 @@ class Tracker:
         ``metrics`` (step 0) and its ``history`` (a row per step, ``step`` its step) share calls of at
         most 1000 entries. Each call reloads the run with everything logged to it so far (the SQL store's
         check that it is active), which made a run of our 214 params and a loss curve cost 5-7 calls.
-        ``artifacts`` are ``(path, folder)`` pairs, logged before the run ends."""
+        ``artifacts`` are ``(path, folder)`` pairs, logged before the run ends. A call that fails on
+        the way (a bad value, a missing artifact) ends the run FAILED before it raises, so no run is
+        left RUNNING in the UI."""
         run = self.start(name, tags, parent=parent)
-        now = int(time.time() * 1000)
-        values = [Metric(k, float(v), now, 0) for k, v in metrics.items()]
-        values += [Metric(k, float(v), now, int(r["step"])) for r in history for k, v in r.items() if k != "step"]
-        items = [Param(k, str(v)) for k, v in params.items()]
-        while items or values:
-            batch, items = items[:_BATCH], items[_BATCH:]
-            room = _ENTRIES - len(batch)
-            these, values = values[:room], values[room:]
-            self.client.log_batch(run, params=batch, metrics=these)
-        for path, folder in artifacts:
-            self.artifact(run, path, folder)
+        try:
+            now = int(time.time() * 1000)
+            values = [Metric(k, float(v), now, 0) for k, v in metrics.items()]
+            values += [Metric(k, float(v), now, int(r["step"])) for r in history for k, v in r.items() if k != "step"]
+            items = [Param(k, str(v)) for k, v in params.items()]
+            while items or values:
+                batch, items = items[:_BATCH], items[_BATCH:]
+                room = _ENTRIES - len(batch)
+                these, values = values[:room], values[room:]
+                self.client.log_batch(run, params=batch, metrics=these)
+            for path, folder in artifacts:
+                self.artifact(run, path, folder)
+        except BaseException:
+            self.finish(run, "FAILED")
+            raise
         self.finish(run)
         return run
 
