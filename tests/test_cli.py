@@ -244,6 +244,33 @@ def test_paper_tables_are_methods_by_quality_and_regret_by_h():
     assert "| dpt | 1054 [1054, 1055] iqm 1054 |" in text and "| expert | 1214 |" in text and "e+0" not in text
 
 
+def test_console_eta_paces_the_plan_by_the_trials_finished(monkeypatch):
+    """Trials of unequal plans (ICRG's 30 min beside DP²T's 6): the ETA is the plan scaled by the
+    finished trials' time over their plan, not the mean time per trial; a trial past the plan keeps it
+    at least at that trial's own steps left."""
+    from icprl.app import console as console_mod
+
+    now = [0.0]
+    monkeypatch.setattr(console_mod.time, "perf_counter", lambda: now[0])
+    c = Console(io.StringIO(), interactive=False, heartbeat=0)
+    plan = {"icrg 0": 1800.0, "icrg 1": 1800.0, "dp2t 0": 360.0, "dp2t 1": 360.0}
+    c.trials_planned(4, 2520.0, plan)  # the estimate: two ICRG side by side, then the two DP²T
+    assert c.eta() == "42 min"
+    for name in ("icrg 0", "icrg 1"):
+        c.trial_started(name, 100, ())
+    now[0] = 600.0
+    assert c.eta() == "32 min"  # no trial finished: the plan less the time gone
+    now[0] = 2160.0  # both ICRG fits took 1.2x their plan
+    c.trial_finished("icrg 0")
+    c.trial_finished("icrg 1")
+    assert c.eta() == "14 min"  # 2520 s x 1.2 - 2160 s; the mean per trial would say 36 min
+    c.trial_started("dp2t 0", 50, ())
+    c.trial_result("dp2t 0", 10, 1.0)
+    now[0] = 3600.0  # far past the paced plan: dp2t 0 has done 10 of its 50 steps in 1440 s
+    assert c.eta() == "1.6 h"
+    c.close()
+
+
 def test_console_plain_lines_name_each_trial_and_the_eta():
     buf = io.StringIO()
     c = Console(buf, interactive=False, heartbeat=0)

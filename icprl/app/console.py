@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import IO, Any
 
@@ -43,7 +44,11 @@ class _Sweep:
     failed: int = 0
     started: float = 0.0
     estimate: float = 0.0
-    """Seconds the plan's estimate gives the trial phase (before any trial has finished)."""
+    """Seconds the plan's estimate gives the trial phase."""
+    planned: dict[str, float] = field(default_factory=dict)
+    """The plan's seconds of each trial, by name (the ETA's pace)."""
+    paced: list[tuple[float, float]] = field(default_factory=list)
+    """(planned, taken) seconds of every finished trial the plan priced."""
     trials: dict[str, _Trial] = field(default_factory=dict)
 
 
@@ -112,9 +117,10 @@ class Console:
                 self.progress.update(task, info=stage)
 
     # ------------------------------------------------------------------------------------ trials
-    def trials_planned(self, total: int, estimate: float) -> None:
+    def trials_planned(self, total: int, estimate: float, planned: Mapping[str, float] | None = None) -> None:
         with self._lock:
             self._sweep.total, self._sweep.estimate, self._sweep.started = total, estimate, time.perf_counter()
+            self._sweep.planned = dict(planned or {})
             if self.progress is not None:
                 self._sweep_task = self.progress.add_task("sweep: trials", total=total, info="")
             elif total and self.heartbeat > 0:
@@ -156,6 +162,8 @@ class Console:
             s = self._sweep
             s.done, s.failed = s.done + (what == "finished"), s.failed + (what != "finished")
             took = f" in {duration(time.perf_counter() - t.started)}" if t else ""
+            if t is not None and what == "finished" and s.planned.get(name, 0) > 0:
+                s.paced.append((s.planned[name], time.perf_counter() - t.started))
             msg = (
                 f"trial {what}: {name}{took}" + (f", {text}" if text else "") + f" ({s.done + s.failed}/{s.total} done)"
             )
@@ -175,10 +183,21 @@ class Console:
         return f"{stage}{loss}"
 
     def eta(self) -> str:
-        """Time left for the trials: the plan's estimate until one finished, then the pace so far."""
+        """Time left for the trials. With each trial's planned seconds: the plan's estimate scaled by the
+        pace of the trials finished so far (their time taken over their planned time), less the time
+        gone; trials of very different lengths (ICRG's three stages beside a DP²T fit) then count for
+        what they are. Without them: the estimate until one finished, then the mean time per trial."""
         s = self._sweep
         ended = s.done + s.failed
         elapsed = time.perf_counter() - s.started
+        if s.planned:
+            pace = sum(took for _, took in s.paced) / sum(plan for plan, _ in s.paced) if s.paced else 1.0
+            now = time.perf_counter()
+            # a trial past its plan: at least its own steps left at its own rate
+            running = [
+                (now - t.started) * (t.total - t.done_steps) / t.done_steps for t in s.trials.values() if t.done_steps
+            ]
+            return duration(max([s.estimate * pace - elapsed, *running]))
         left = s.estimate - elapsed if ended == 0 else elapsed / ended * (s.total - ended)
         return duration(left)
 

@@ -3,7 +3,7 @@ failure (the job's live console, or plain lines), fed by a Tune callback in the 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, Protocol
 
 from ray.tune import Callback as TuneCallback
@@ -22,7 +22,7 @@ class TrialsFailed(RuntimeError):
 class Display(Protocol):
     """What the sweep tells about its trials (:class:`icprl.console.Console` in the job)."""
 
-    def trials_planned(self, total: int, estimate: float) -> None: ...
+    def trials_planned(self, total: int, estimate: float, planned: Mapping[str, float] | None = None) -> None: ...
     def trial_started(self, name: str, max_steps: int, stages: tuple[str, ...]) -> None: ...
     def trial_result(self, name: str, step: int, val_loss: float | None, stage: str = "") -> None: ...
     def trial_finished(self, name: str, text: str = "") -> None: ...
@@ -37,7 +37,7 @@ class PlainDisplay:
     def __init__(self, say: Callable[[str], None] = print):
         self.say = say
 
-    def trials_planned(self, total: int, estimate: float) -> None:
+    def trials_planned(self, total: int, estimate: float, planned: Mapping[str, float] | None = None) -> None:
         self.say(f"trials: {total} to run")
 
     def trial_started(self, name: str, max_steps: int, stages: tuple[str, ...]) -> None:

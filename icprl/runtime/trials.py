@@ -216,12 +216,19 @@ def longest_first(grid: list[dict[str, Any]], batches: list[TrialBatch]) -> list
     in grid order as slots free up, so the long fits (ICRG's three stages) start first and the short
     ones fill in beside them, instead of the last long fit running alone at the end: the schedule
     :func:`icprl.estimate.sweep_seconds` assumes."""
+    seconds = planned_seconds(grid, batches)
+    return sorted(grid, key=lambda g: -round(seconds.get(g["run_name"], 0.0) / 60))
+
+
+def planned_seconds(grid: list[dict[str, Any]], batches: list[TrialBatch]) -> dict[str, float]:
+    """Each of ``grid``'s jobs' estimated seconds (:meth:`Study.cost`), by run name."""
     seconds: dict[tuple[int, str, int], float] = {}
     for i in sorted({g["batch"] for g in grid}):
         b = batches[i]
         for t in b.study.cost(from_dict(ExperimentConfig, b.cfg_dict)).trials:
             seconds[(i, t.algo, int(t.seed))] = t.seconds
-    return sorted(grid, key=lambda g: -round(seconds.get((g["batch"], g["algo"], int(g["seed"])), 0.0) / 60))
+    key = {g["run_name"]: (g["batch"], g["algo"], int(g["seed"])) for g in grid}
+    return {name: seconds[k] for name, k in key.items() if k in seconds}
 
 
 def run_trials(
@@ -352,7 +359,8 @@ def run_trials(
                 verbose=0,
             ),
         )
-        display.trials_planned(len(grid), view.estimate)
+        planned = planned_seconds(grid, batches)
+        display.trials_planned(len(grid), view.estimate, {names[n]: sec for n, sec in planned.items()})
         if early is not None and len(trials) < concurrent:
             # the slots no trial takes, at most as many as the trials' own actors: a lone pack evaluates
             # only once all its fits are done, so its second actor (and on) is free while it fits;
