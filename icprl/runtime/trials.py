@@ -210,13 +210,15 @@ def packs(grid: list[dict[str, Any]], pack: bool) -> list[list[dict[str, Any]]]:
     return [list(grid)]
 
 
-def longest_first(grid: list[dict[str, Any]], batches: list[TrialBatch]) -> list[dict[str, Any]]:
+def longest_first(
+    grid: list[dict[str, Any]], batches: list[TrialBatch], seconds: dict[str, float] | None = None
+) -> list[dict[str, Any]]:
     """``grid``'s jobs by their study's estimated trial time (:meth:`Study.cost`) in whole minutes,
     longest first; ties (the estimate is no finer than that) keep the sweep's order. Tune starts trials
     in grid order as slots free up, so the long fits (ICRG's three stages) start first and the short
     ones fill in beside them, instead of the last long fit running alone at the end: the schedule
-    :func:`icprl.estimate.sweep_seconds` assumes."""
-    seconds = planned_seconds(grid, batches)
+    :func:`icprl.estimate.sweep_seconds` assumes. ``seconds``: :func:`planned_seconds`, if at hand."""
+    seconds = planned_seconds(grid, batches) if seconds is None else seconds
     return sorted(grid, key=lambda g: -round(seconds.get(g["run_name"], 0.0) / 60))
 
 
@@ -313,8 +315,15 @@ def run_trials(
         outcomes.append(Outcome(checkpoints, evals, timings))
     if grid:
         concurrent = max(1, int(slots // fit_cost))
+        # every job priced once (the estimate's model): the trial order and the console's ETA
+        every = [
+            {"batch": i, "algo": j[0], "seed": j[1], "run_name": b.names[j]}
+            for i, b in enumerate(batches)
+            for j in b.jobs
+        ]
+        priced = planned_seconds(every, batches)
         if not pack_fits:
-            grid = longest_first(grid, batches)
+            grid = longest_first(grid, batches, priced)
         if pack_fits and len({(b.device, b.train.num_workers, b.train.cpus_per_worker) for b in batches}) > 1:
             raise ValueError(
                 "pack_fits packs every study's fits onto the same Train workers: the studies of this sweep ask "
@@ -359,8 +368,10 @@ def run_trials(
                 verbose=0,
             ),
         )
-        planned = planned_seconds(grid, batches)
-        display.trials_planned(len(grid), view.estimate, {names[n]: sec for n, sec in planned.items()})
+        # the estimate priced every job; under --resume only the grid's run, so it is scaled by their share
+        planned = {names[g["run_name"]]: priced[g["run_name"]] for g in grid if g["run_name"] in priced}
+        share = sum(planned.values()) / sum(priced.values()) if sum(priced.values()) > 0 else 1.0
+        display.trials_planned(len(grid), view.estimate * share, planned)
         if early is not None and len(trials) < concurrent:
             # the slots no trial takes, at most as many as the trials' own actors: a lone pack evaluates
             # only once all its fits are done, so its second actor (and on) is free while it fits;
