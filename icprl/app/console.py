@@ -185,15 +185,18 @@ class Console:
     def eta(self) -> str:
         """Time left for the trials. With each trial's planned seconds: the plan's estimate scaled by the
         pace of the trials finished so far (their time taken over their planned time), less the time
-        gone; trials of very different lengths (ICRG's three stages beside a DP²T fit) then count for
-        what they are. Without them: the estimate until one finished, then the mean time per trial."""
+        gone, and at least the longest running trial's steps left at its own rate (a trial past the
+        plan, or a first trial far slower than planned). Trials of very different lengths (ICRG's three
+        stages beside a DP²T fit) then count for what they are. Without planned seconds: the estimate
+        until one finished, then the mean time per trial."""
         s = self._sweep
         ended = s.done + s.failed
         elapsed = time.perf_counter() - s.started
         if s.planned:
             pace = sum(took for _, took in s.paced) / sum(plan for plan, _ in s.paced) if s.paced else 1.0
             now = time.perf_counter()
-            # a trial past its plan: at least its own steps left at its own rate
+            # no less than any running trial's own steps left at its own rate (its max_steps: early
+            # stopping can only shorten it)
             running = [
                 (now - t.started) * (t.total - t.done_steps) / t.done_steps for t in s.trials.values() if t.done_steps
             ]
