@@ -155,18 +155,26 @@ def test_unpacked_trials_start_longest_first_as_the_estimate_schedules_them():
     min each by the estimate) go ahead of its DP²T fits (5.5 min) and of I-PRL's (2.9-3.0 min: a tie in
     whole minutes, so they keep the sweep's order, as the smoke preset's 34 s fits do)."""
     cfg = to_dict(preset("laptop"))
+
+    def batch(c: dict, name: str, algos: tuple[str, ...], seeds: tuple[int, ...], tag: str) -> trials.TrialBatch:
+        jobs = [(a, s) for a in algos for s in seeds]
+        names = {j: f"{tag}{j[0]}-{j[1]}" for j in jobs}
+        return trials.TrialBatch(c, jobs, "nowhere", "cpu", studies.get(name), TrainConfig(), names, print)
+
     batches = [
-        trials.TrialBatch(cfg, [], "nowhere", "cpu", studies.get(name), TrainConfig(), {}, print)
-        for name in ("darkroom_iprl", "darkroom_tprl")
+        batch(cfg, "darkroom_iprl", ("dpt", "icpo"), (0, 1), "i-"),
+        batch(cfg, "darkroom_tprl", ("dp2t", "icrg"), (0, 1), "t-"),
     ]
-    grid = [{"batch": 0, "algo": a, "seed": s, "run_name": f"i-{a}-{s}"} for a in ("dpt", "icpo") for s in (0, 1)]
-    grid += [{"batch": 1, "algo": a, "seed": s, "run_name": f"t-{a}-{s}"} for a in ("dp2t", "icrg") for s in (0, 1)]
+    grid = [
+        {"batch": i, "algo": j[0], "seed": j[1], "run_name": b.names[j]} for i, b in enumerate(batches) for j in b.jobs
+    ]
     order = [g["run_name"] for g in trials.longest_first(grid, batches)]
     assert order[:4] == ["t-icrg-0", "t-icrg-1", "t-dp2t-0", "t-dp2t-1"], order
     assert order[4:] == ["i-dpt-0", "i-dpt-1", "i-icpo-0", "i-icpo-1"], order
-    smoke = to_dict(preset("smoke"))
-    small = [trials.TrialBatch(smoke, [], "nowhere", "cpu", studies.get("darkroom_iprl"), TrainConfig(), {}, print)]
-    grid = [{"batch": 0, "algo": a, "seed": 0, "run_name": a} for a in ("dpt", "dp2t", "icpo")]
+    planned = trials.planned_seconds(batches)  # the console's ETA reads the same prices
+    assert planned["t-icrg-0"] > 4 * planned["t-dp2t-0"] > 4 * planned["i-dpt-0"] > 0, planned
+    small = [batch(to_dict(preset("smoke")), "darkroom_iprl", ("dpt", "dp2t", "icpo"), (0,), "")]
+    grid = [{"batch": 0, "algo": a, "seed": 0, "run_name": f"{a}-0"} for a in ("dpt", "dp2t", "icpo")]
     assert trials.longest_first(grid, small) == grid  # ICPO's estimate is 0.01 s longer: the same minute
 
 

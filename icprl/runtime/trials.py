@@ -218,19 +218,17 @@ def longest_first(
     in grid order as slots free up, so the long fits (ICRG's three stages) start first and the short
     ones fill in beside them, instead of the last long fit running alone at the end: the schedule
     :func:`icprl.estimate.sweep_seconds` assumes. ``seconds``: :func:`planned_seconds`, if at hand."""
-    seconds = planned_seconds(grid, batches) if seconds is None else seconds
+    seconds = planned_seconds(batches) if seconds is None else seconds
     return sorted(grid, key=lambda g: -round(seconds.get(g["run_name"], 0.0) / 60))
 
 
-def planned_seconds(grid: list[dict[str, Any]], batches: list[TrialBatch]) -> dict[str, float]:
-    """Each of ``grid``'s jobs' estimated seconds (:meth:`Study.cost`), by run name."""
-    seconds: dict[tuple[int, str, int], float] = {}
-    for i in sorted({g["batch"] for g in grid}):
-        b = batches[i]
-        for t in b.study.cost(from_dict(ExperimentConfig, b.cfg_dict)).trials:
-            seconds[(i, t.algo, int(t.seed))] = t.seconds
-    key = {g["run_name"]: (g["batch"], g["algo"], int(g["seed"])) for g in grid}
-    return {name: seconds[k] for name, k in key.items() if k in seconds}
+def planned_seconds(batches: list[TrialBatch]) -> dict[str, float]:
+    """Every job's estimated seconds (:meth:`Study.cost`, the estimate's model), by run name."""
+    out: dict[str, float] = {}
+    for b in batches:
+        cost = {(t.algo, int(t.seed)): t.seconds for t in b.study.cost(from_dict(ExperimentConfig, b.cfg_dict)).trials}
+        out.update({b.names[j]: cost[(j[0], int(j[1]))] for j in b.jobs if (j[0], int(j[1])) in cost})
+    return out
 
 
 def run_trials(
@@ -315,13 +313,7 @@ def run_trials(
         outcomes.append(Outcome(checkpoints, evals, timings))
     if grid:
         concurrent = max(1, int(slots // fit_cost))
-        # every job priced once (the estimate's model): the trial order and the console's ETA
-        every = [
-            {"batch": i, "algo": j[0], "seed": j[1], "run_name": b.names[j]}
-            for i, b in enumerate(batches)
-            for j in b.jobs
-        ]
-        priced = planned_seconds(every, batches)
+        priced = planned_seconds(batches)  # once, for the trial order and the console's ETA
         if not pack_fits:
             grid = longest_first(grid, batches, priced)
         if pack_fits and len({(b.device, b.train.num_workers, b.train.cpus_per_worker) for b in batches}) > 1:
