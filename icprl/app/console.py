@@ -161,9 +161,10 @@ class Console:
             t = self._sweep.trials.pop(name, None)
             s = self._sweep
             s.done, s.failed = s.done + (what == "finished"), s.failed + (what != "finished")
-            took = f" in {duration(time.perf_counter() - t.started)}" if t else ""
+            taken = time.perf_counter() - t.started if t else 0.0
+            took = f" in {duration(taken)}" if t else ""
             if t is not None and what == "finished" and s.planned.get(name, 0) > 0:
-                s.paced.append((s.planned[name], time.perf_counter() - t.started))
+                s.paced.append((s.planned[name], taken))
             msg = (
                 f"trial {what}: {name}{took}" + (f", {text}" if text else "") + f" ({s.done + s.failed}/{s.total} done)"
             )

@@ -362,7 +362,8 @@ def run_trials(
         )
         # the estimate priced every job; under --resume only the grid's run, so it is scaled by their share
         planned = {names[g["run_name"]]: priced[g["run_name"]] for g in grid if g["run_name"] in priced}
-        share = sum(planned.values()) / sum(priced.values()) if sum(priced.values()) > 0 else 1.0
+        every = sum(priced.values())
+        share = sum(planned.values()) / every if every > 0 else 1.0
         display.trials_planned(len(grid), view.estimate * share, planned)
         if early is not None and len(trials) < concurrent:
             # the slots no trial takes, at most as many as the trials' own actors: a lone pack evaluates
