@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
+import time
 
 import numpy as np
 import pyarrow as pa
@@ -141,6 +143,31 @@ def test_ray_data_path_matches_local_path(tmp_path, smoke_cfg, smoke_dataset, lo
     assert io.content_hash(out) == io.content_hash(smoke_dataset)
     assert ray_data.build_at(plan, tmp_path) == out  # reused, not rebuilt
     assert not list(tmp_path.glob(".tmp-*"))
+
+
+@ray.remote(num_cpus=1)
+def _pid() -> int:
+    return os.getpid()
+
+
+@ray.remote(num_cpus=1)
+class _Holder:
+    def ping(self) -> int:
+        return 1
+
+
+def test_an_idle_worker_outlives_actors_that_hold_every_cpu(local_ray):
+    """Ray keeps only as many idle workers as there are free CPUs by default: while the SAC experts' two
+    actors held a laptop's 2 CPUs, it killed the DarkRoom data's workers and the Meta-World data paid two
+    new ones. Our local Ray keeps one idle worker per CPU, so the next tasks run in the same processes."""
+    first = set(ray.get([_pid.remote() for _ in range(2)]))
+    holders = [_Holder.remote() for _ in range(2)]
+    ray.get([h.ping.remote() for h in holders])
+    time.sleep(3)  # Ray kills idle workers beyond its limit once they have been idle for 1 s
+    for h in holders:
+        ray.kill(h)
+    again = set(ray.get([_pid.remote() for _ in range(2)]))
+    assert again & first, (first, again)
 
 
 def test_online_share_contexts_look_like_an_online_window(tmp_path, smoke_cfg):

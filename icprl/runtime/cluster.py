@@ -43,8 +43,16 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
         # One machine has no node that can be drained: Train's preemption watcher (an actor process
         # per fit, polling for node drains) only costs start-up CPU here. Clusters keep it.
         env["env_vars"]["RAY_TRAIN_ENABLE_PREEMPTION_WATCHER"] = "0"
+        # Idle workers: Ray keeps as many as there are free CPUs, so while the SAC experts' actors hold
+        # both CPUs of a laptop it killed the Ray Data workers of the DarkRoom data, and the Meta-World
+        # data started two new ones (a process start and its imports: about 6 s of CPU each). Up to
+        # one idle worker per CPU stays, to be reused (docs/architecture.md).
+        idle = {"num_workers_soft_limit": int(num_cpus or os.cpu_count() or 1)}
         # "local": a new Ray of our own, even where `ray start` left a cluster running on this machine
-        ray.init(address="local", num_cpus=num_cpus, runtime_env=env, include_dashboard=False, log_to_driver=True)
+        ray.init(
+            address="local", num_cpus=num_cpus, runtime_env=env, include_dashboard=False, log_to_driver=True,
+            _system_config=idle,
+        )  # fmt: skip
 
 
 def cluster_cpus() -> int:
