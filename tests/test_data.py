@@ -170,6 +170,24 @@ def test_an_idle_worker_outlives_actors_that_hold_every_cpu(local_ray):
     assert again & first, (first, again)
 
 
+@ray.remote(num_cpus=1)
+def _env(names: tuple[str, ...]) -> dict[str, str | None]:
+    return {n: os.environ.get(n) for n in names}
+
+
+def test_local_workers_inherit_our_variables_without_a_runtime_env(local_ray, monkeypatch):
+    """A local Ray's workers get the variables through the environment it starts with (a runtime_env
+    started each worker through Ray's runtime-env setup: twice the CPU); this process keeps its own."""
+    seen = ray.get(_env.remote(("OMP_NUM_THREADS", "PYTHONHASHSEED", "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER")))
+    assert seen == {"OMP_NUM_THREADS": "1", "PYTHONHASHSEED": "0", "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0"}
+    assert not ray.get_runtime_context().runtime_env.get("env_vars")
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    monkeypatch.delenv("PYTHONHASHSEED", raising=False)
+    with cluster._environment({"OMP_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}):
+        assert (os.environ["OMP_NUM_THREADS"], os.environ["PYTHONHASHSEED"]) == ("1", "0")
+    assert os.environ["OMP_NUM_THREADS"] == "7" and "PYTHONHASHSEED" not in os.environ
+
+
 def test_online_share_contexts_look_like_an_online_window(tmp_path, smoke_cfg):
     """``data.online_share``: that share of each pretraining task's contexts pairs two mixture draws and
     crosses a reset; the rest, the held-out contexts and (at 0) the dataset's name are eq. 2's."""
