@@ -145,6 +145,43 @@ def test_ray_data_path_matches_local_path(tmp_path, smoke_cfg, smoke_dataset, lo
     assert not list(tmp_path.glob(".tmp-*"))
 
 
+def _max_overlap(spans: list[tuple[float, float]]) -> int:
+    running = peak = 0
+    for _, step in sorted([(a, 1) for a, _ in spans] + [(b, -1) for _, b in spans]):
+        running += step
+        peak = max(peak, running)
+    return peak
+
+
+def test_ray_data_runs_at_most_workers_shards_at_once(tmp_path, local_ray):
+    """One task more than ``workers`` is submitted (it waits in Ray's queue, not on the driver), and each
+    asks for its share of the CPUs, so ``workers=1`` on two CPUs still generates one shard at a time."""
+    log = tmp_path / "spans"
+    log.mkdir()
+
+    def make(i: int) -> pa.Table:
+        start = time.time()
+        time.sleep(0.3)
+        (log / f"{i}").write_text(json.dumps([os.getpid(), start, time.time()]))
+        return pa.table({"shard": [i]})
+
+    for workers in (1, 2):
+        for f in log.iterdir():
+            f.unlink()
+        out = ray_data.build_tables(
+            f"w{workers}",
+            tmp_path / "data",
+            {"t": list(range(6))},
+            make,
+            lambda c, s: {"schema_version": schema.SCHEMA_VERSION, "row_counts": c},
+            workers,
+        )
+        assert io.read_manifest(out)["row_counts"] == {"t": 6}
+        spans = [json.loads(f.read_text()) for f in log.iterdir()]
+        assert len(spans) == 6 and len({pid for pid, _, _ in spans}) <= workers, spans
+        assert _max_overlap([(a, b) for _, a, b in spans]) == workers, spans
+
+
 @ray.remote(num_cpus=1)
 def _pid() -> int:
     return os.getpid()

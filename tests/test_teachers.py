@@ -97,6 +97,20 @@ def test_equal_ties_close_pairs_and_skip_drops_pairs_that_clear_no_threshold():
         tt.labels(tt.parse("equal(0.1)"), u_a, u_b, np.random.default_rng(0))
 
 
+def test_label_counts_add_over_shards_to_the_statistics_of_the_whole():
+    # one flip, one tie, one skip, one pair whose noiseless label is a tie (not decided), two right
+    y = np.array([1.0, 0.5, np.nan, 0.0, 1.0, 0.0], np.float32)
+    c = np.array([0.0, 1.0, 1.0, 0.5, 1.0, 0.0], np.float32)
+    assert tt.label_counts(y, c) == {"pairs": 6, "decided": 3, "flips": 1, "ties": 1, "skips": 1}
+    assert tt.label_stats(y, c) == {"pairs": 6, "flip_rate": 1 / 3, "tie_fraction": 1 / 6, "skip_fraction": 1 / 6}
+    rng = np.random.default_rng(0)
+    y = rng.choice([0.0, 0.5, 1.0, np.nan], size=(300, 7)).astype(np.float32)
+    c = rng.choice([0.0, 0.5, 1.0], size=(300, 7)).astype(np.float32)
+    parts = [tt.label_counts(y[a:b], c[a:b]) for a, b in ((0, 10), (10, 11), (11, 300))]
+    summed = {k: sum(p[k] for p in parts) for k in parts[0]}
+    assert tt.stats_of_counts(summed) == tt.label_stats(y, c)
+
+
 def test_a_tie_weighs_both_orders_of_eq_9_and_dts_counts_half_a_win_each():
     la, lb = torch.tensor([[-0.5]]), torch.tensor([[-2.0]])
     a_wins = icpo_loss(la, lb, torch.ones(1, 1), 2.0, 0.5)

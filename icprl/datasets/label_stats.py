@@ -15,29 +15,29 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from icprl.store import schema, storage
-from icprl.tasks.teachers import label_stats
-
-
-def _flat(t: Any, name: str) -> np.ndarray:
-    return np.asarray(schema.column_numpy(t, name), np.float64).reshape(t.num_rows, -1)
+from icprl.tasks.teachers import label_counts, stats_of_counts
 
 
 def table_stats(files: Iterable[str | Path]) -> dict[str, dict[str, float]]:
-    """Per split, the label statistics of a table's Parquet files (empty where it has no clean labels)."""
-    by_split: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    """Per split, the label statistics of a table's Parquet files (empty where it has no clean labels),
+    summed file by file as counts (no table is held whole)."""
+    by_split: dict[str, dict[str, int]] = {}
     for f in files:
         fs, path = storage.filesystem(str(f))
         file = pq.ParquetFile(path, filesystem=fs)
         if schema.CLEAN_LABEL not in file.schema_arrow.names:
             return {}
         t = file.read(columns=["split", "label", schema.CLEAN_LABEL])
-        splits = np.asarray(t.column("split").to_pylist())
-        y, c = _flat(t, "label"), _flat(t, schema.CLEAN_LABEL)
-        for s in np.unique(splits):
-            ys, cs = by_split.setdefault(str(s), ([], []))
-            ys.append(y[splits == s])
-            cs.append(c[splits == s])
-    return {s: label_stats(np.concatenate(ys), np.concatenate(cs)) for s, (ys, cs) in sorted(by_split.items())}
+        splits = t.column("split").to_numpy(zero_copy_only=False)
+        y, c = schema.column_numpy(t, "label"), schema.column_numpy(t, schema.CLEAN_LABEL)
+        names = np.unique(splits)
+        for s in names:
+            rows = slice(None) if len(names) == 1 else splits == s
+            counts = label_counts(y[rows], c[rows])
+            total = by_split.setdefault(str(s), dict.fromkeys(counts, 0))
+            for k, v in counts.items():
+                total[k] += v
+    return {s: stats_of_counts(n) for s, n in sorted(by_split.items())}
 
 
 def dataset_stats(folder: str | Path, tables: Iterable[str]) -> dict[str, Any]:

@@ -29,6 +29,12 @@ def build_tables(
     commit the dataset atomically; return its ref (:mod:`icprl.store.storage`). A complete dataset of the
     same hash is reused as is. On an object store the write tasks upload their shards themselves."""
 
+    # Each task asks for its share of the CPUs, so at most ``workers`` run at once, and one task more than
+    # that is submitted: it waits in Ray's own queue and starts the moment a CPU frees. Submitted only
+    # when a task ended, it waited on Ray Data's executor in the driver: 0.34-0.37 s between two shards
+    # of a worker with both CPUs generating, 0.23 s with the task queued (docs/results.md)
+    task_cpus = max(1.0, cluster_cpus() / workers)
+
     def write(tmp: Path | str) -> dict[str, int]:
         counts: dict[str, int] = {}
         # Ray Data reserves half of the CPUs for each operator by default; with 2 CPUs that left the
@@ -44,12 +50,14 @@ def build_tables(
                 generate,
                 batch_size=1,
                 batch_format="pyarrow",
-                num_cpus=1,
-                compute=ray.data.TaskPoolStrategy(size=workers),
+                num_cpus=task_cpus,
+                compute=ray.data.TaskPoolStrategy(size=workers + 1),
             )
             # the same pool size and CPUs as the generator's, so Ray Data fuses the two: each shard is
             # written by the task that made it, without a trip through the object store to a writer
-            rows.write_parquet(storage.join(tmp, table), concurrency=workers, ray_remote_args={"num_cpus": 1})
+            rows.write_parquet(
+                storage.join(tmp, table), concurrency=workers + 1, ray_remote_args={"num_cpus": task_cpus}
+            )
             counts[table] = 0
             for f in storage.files(storage.join(tmp, table), ".parquet"):
                 fs, path = storage.filesystem(f)

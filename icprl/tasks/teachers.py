@@ -205,23 +205,40 @@ def executed(label: np.ndarray, action_a: np.ndarray, action_b: np.ndarray) -> n
     return np.where(np.asarray(label) == 0.0, action_b, action_a)
 
 
+def label_counts(label: np.ndarray, clean: np.ndarray) -> dict[str, int]:
+    """What :func:`label_stats` is made of, as counts that add over shards: ``pairs``, ``decided``
+    (labelled, untied, noiseless label not a tie), ``flips`` (of those, labelled the other way),
+    ``ties`` and ``skips``."""
+    y, c = np.asarray(label).ravel(), np.asarray(clean).ravel()
+    if y.shape != c.shape:
+        raise ValueError(f"label and clean label counts differ: {y.size} vs {c.size}")
+    skipped = np.isnan(y)
+    tie = y == 0.5  # NaN compares unequal, so a skipped pair is never a tie
+    decided = ~(skipped | tie | (c == 0.5))
+    return {
+        "pairs": int(y.size),
+        "decided": int(np.count_nonzero(decided)),
+        "flips": int(np.count_nonzero(decided & (y != c))),
+        "ties": int(np.count_nonzero(tie)),
+        "skips": int(np.count_nonzero(skipped)),
+    }
+
+
+def stats_of_counts(counts: dict[str, int]) -> dict[str, float]:
+    """:func:`label_stats` from (summed) :func:`label_counts`."""
+    n = counts["pairs"]
+    return {
+        "pairs": int(n),
+        "flip_rate": counts["flips"] / max(counts["decided"], 1),
+        "tie_fraction": counts["ties"] / max(n, 1),
+        "skip_fraction": counts["skips"] / max(n, 1),
+    }
+
+
 def label_stats(label: np.ndarray, clean: np.ndarray) -> dict[str, float]:
     """What a teacher did, against the noiseless labels: ``flip_rate`` (of the labelled, untied pairs whose
     noiseless label is not a tie, the share labelled the other way), ``tie_fraction``, ``skip_fraction``."""
-    y, c = np.asarray(label, np.float64).ravel(), np.asarray(clean, np.float64).ravel()
-    if y.shape != c.shape:
-        raise ValueError(f"label and clean label counts differ: {y.size} vs {c.size}")
-    n = y.size
-    skipped = np.isnan(y)
-    tie = ~skipped & (y == 0.5)
-    decided = ~skipped & ~tie & (c != 0.5)
-    flips = int((y[decided] != c[decided]).sum())
-    return {
-        "pairs": int(n),
-        "flip_rate": flips / max(int(decided.sum()), 1),
-        "tie_fraction": float(tie.sum()) / max(n, 1),
-        "skip_fraction": float(skipped.sum()) / max(n, 1),
-    }
+    return stats_of_counts(label_counts(label, clean))
 
 
 def pair(pretrain: str, deploy: str, setting: str, scale_known: bool = True) -> tuple[Teacher, Teacher]:
