@@ -6,7 +6,7 @@ model of this kind of machine and of Ray's fixed costs:
 
 - one optimiser step, on one torch thread: ``STEP_OVERHEAD * n_layer + FLOPs / FLOPS``, with
   ``FLOPs = 6 B T (12 L d^2) + 6 B L T^2 d`` (weights and attention, forward and backward). The two
-  constants fit the bench's two measured steps (``python -m icprl.bench``: 4 x 32 at batch 64 and
+  constants fit the bench's two measured steps (``python -m icprl.app.bench``: 4 x 32 at batch 64 and
   126 tokens, 110 ms; 6 x 256 at batch 32 and 201 tokens, 2,016 ms);
 - each fit pays ``FIT_STARTUP`` seconds of Ray Train start-up (measured on the smoke sweep: a
   controller, a worker and helper actors, about 24 s of CPU on 2 cores) and its evaluation;

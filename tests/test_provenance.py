@@ -134,3 +134,19 @@ def test_reports_logged_in_the_background_process_arrive_whole_in_order_and_fail
     assert child.data.metrics["return_mean"] == 3.5 and child.info.run_name == "summary-icpo-high"
     (broken,) = client.search_runs([study.info.experiment_id], "attributes.run_name = 'broken'")
     assert broken.info.status == "FAILED"
+
+
+def test_the_report_logger_opens_the_store_when_it_starts(tmp_path):
+    """A sweep starts its logger with the trials and the logger opens the MLflow store then (1.3 s of
+    the first report's logging, after the trials, before): the experiment exists before any report."""
+    from mlflow.tracking import MlflowClient
+
+    from icprl.tracking.background import ReportLogger
+
+    tracking = dataclasses.replace(
+        preset("smoke").tracking, tracking_uri=f"sqlite:///{tmp_path / 'm.db'}", experiment="opened-early"
+    )
+    logger = ReportLogger()
+    logger.start(tracking)
+    logger.close()  # waits for the process's work: the store's opening
+    assert MlflowClient(tracking_uri=tracking.tracking_uri).get_experiment_by_name("opened-early") is not None

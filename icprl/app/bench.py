@@ -1,4 +1,4 @@
-"""Benchmarks of every stage, side by side in one run: ``python -m icprl.bench [--tiny] [--out FILE]``.
+"""Benchmarks of every stage, side by side in one run: ``python -m icprl.app.bench [--tiny] [--out FILE]``.
 
 Prints a table and writes JSON. Ratios are what matter; absolute times depend on the machine.
 Stages: environment steps (vectorised vs a plain Python loop), I-PRL data generation on 1 and 2 Ray
@@ -122,7 +122,6 @@ def bench_data(contexts_per_task: int, n_shards: int) -> dict[str, Any]:
                 plan.digest, root, {"iprl": specs}, lambda s: build.run_spec(plan, s), plan.manifest, workers=workers
             )
             rates[workers] = n_contexts / (time.perf_counter() - t0)
-    ray.shutdown()
     one_process = n_contexts / _timeit(lambda: [build.run_spec(plan, s) for s in specs], 0.0, 1)
     return {
         "contexts": n_contexts,
@@ -315,11 +314,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "tiny": tiny,
         }
     }
+    try:  # one local Ray for the stages that use it (data, sac, memory): a start and end is 7 s here
+        _stages(res, tiny, skip)
+    finally:
+        ray.shutdown()
+    if args.mlflow_uri:
+        res["e2e"] = e2e_from_mlflow(args.mlflow_uri)
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    print(format_report(res))
+    return res
+
+
+def _stages(res: dict[str, Any], tiny: bool, skip: set[str]) -> None:
+    """Every stage not in ``skip``, its figures into ``res``."""
     if "env" not in skip:
         res["env"] = bench_env((1, 100, 10_000), 0.05 if tiny else 0.5)
-    if "data" not in skip:
-        paper = preset("paper").data
-        res["data"] = bench_data(2, 8) if tiny else bench_data(paper.contexts_per_task, paper.n_shards)
     if "pretrain" not in skip:
         lap, pap = preset("laptop"), preset("paper")
         sizes = {"laptop": (lap.model, lap.train, lap.data.queries_per_context)}
@@ -329,15 +338,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res["pretrain"] = bench_pretraining(sizes, 0.1 if tiny else 2.0, tiny or native_bf16(torch.device("cpu")))
     if "deploy" not in skip:
         res["deploy"] = bench_deploy(4 if tiny else 20, 2 if tiny else 12, 1 if tiny else 4)
+    # the stages with Ray last: its processes stay up from the first to the end
+    if "data" not in skip:
+        paper = preset("paper").data
+        res["data"] = bench_data(2, 8) if tiny else bench_data(paper.contexts_per_task, paper.n_shards)
     if "sac" not in skip:
         res["sac"] = bench_sac(150 if tiny else 1500)
     if "memory" not in skip:
         res["memory"] = bench_memory((2,) if tiny else (100, 1000), 2 if tiny else 50)
-    if args.mlflow_uri:
-        res["e2e"] = e2e_from_mlflow(args.mlflow_uri)
-    Path(args.out).write_text(json.dumps(res, indent=2))
-    print(format_report(res))
-    return res
 
 
 def format_report(res: dict[str, Any]) -> str:

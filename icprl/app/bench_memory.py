@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import ray
 import torch
 
 from icprl import studies
@@ -44,35 +43,32 @@ def bench_memory(contexts: tuple[int, ...], steps: int) -> list[dict[str, Any]]:
 
     lap = preset("laptop")
     out = []
-    cluster.init_ray(num_cpus=2)
-    try:
-        with tempfile.TemporaryDirectory() as root:
-            for n in contexts:
-                cfg = dataclasses.replace(
-                    lap,
-                    data=dataclasses.replace(lap.data, contexts_per_task=n, calibration_episodes=500),
-                    train=dataclasses.replace(lap.train, max_steps=steps, eval_every=steps),
-                    storage=root,
-                )
-                ds = build.write_local(build.plan(cfg.env, cfg.data), Path(root) / "datasets")
-                disk = sum(f.stat().st_size for f in Path(ds).rglob("*.parquet"))
-                ck = fit_policy(cfg, studies.get("darkroom_iprl"), "icpo", 0, ds, "cpu", 1, f"bench-memory-{n}")
-                c = checkpoint.read(storage.local(ck))
-                loaded = subprocess.run(
-                    [sys.executable, "-c", _IN_MEMORY, str(ds)], capture_output=True, text=True, check=True
-                )
-                out.append(
-                    {
-                        "contexts_per_task": n,
-                        "contexts": int(sum(io_rows(ds).values())),
-                        "parquet_mb": disk / 2**20,
-                        "train_worker_peak_rss_mb": float(c["peak_rss_mb"]),
-                        "step_ms": 1000 * float(c["step_seconds"]),
-                        "in_memory_loader_peak_rss_mb": float(loaded.stdout.split()[-1]),
-                    }
-                )
-    finally:
-        ray.shutdown()
+    cluster.init_ray(num_cpus=2)  # kept up: the bench shuts it down after its last stage
+    with tempfile.TemporaryDirectory() as root:
+        for n in contexts:
+            cfg = dataclasses.replace(
+                lap,
+                data=dataclasses.replace(lap.data, contexts_per_task=n, calibration_episodes=500),
+                train=dataclasses.replace(lap.train, max_steps=steps, eval_every=steps),
+                storage=root,
+            )
+            ds = build.write_local(build.plan(cfg.env, cfg.data), Path(root) / "datasets")
+            disk = sum(f.stat().st_size for f in Path(ds).rglob("*.parquet"))
+            ck = fit_policy(cfg, studies.get("darkroom_iprl"), "icpo", 0, ds, "cpu", 1, f"bench-memory-{n}")
+            c = checkpoint.read(storage.local(ck))
+            loaded = subprocess.run(
+                [sys.executable, "-c", _IN_MEMORY, str(ds)], capture_output=True, text=True, check=True
+            )
+            out.append(
+                {
+                    "contexts_per_task": n,
+                    "contexts": int(sum(io_rows(ds).values())),
+                    "parquet_mb": disk / 2**20,
+                    "train_worker_peak_rss_mb": float(c["peak_rss_mb"]),
+                    "step_ms": 1000 * float(c["step_seconds"]),
+                    "in_memory_loader_peak_rss_mb": float(loaded.stdout.split()[-1]),
+                }
+            )
     base = out[0]["train_worker_peak_rss_mb"]
     for r in out:
         r["vs_first"] = r["train_worker_peak_rss_mb"] / base

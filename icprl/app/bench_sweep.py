@@ -38,7 +38,6 @@ def bench_sac(steps: int) -> dict[str, Any]:
     task = ray.remote(num_cpus=1)(_sac_steps)
     one = ray.get(task.remote(steps, 0))
     two = ray.get([task.remote(steps, 1), task.remote(steps, 2)])
-    ray.shutdown()
     return {
         "steps": steps,
         "one_actor_steps_per_s": one,

@@ -1,4 +1,4 @@
-"""Where a sweep's wall time went (``profile.md`` of every sweep, ``python -m icprl.bench --profile-sweep``).
+"""Where a sweep's wall time went (``profile.md`` of every sweep, ``python -m icprl.app.bench --profile-sweep``).
 
 Per study: its experts and dataset (wall time, one study after another), then per fit what its Tune
 trial saw and what its Train worker measured: Train's start-up and end (controller, placement group,

@@ -162,7 +162,7 @@ def run_studies(
             prepared.append(_prepare(run))
         for i in range(len(runs)):
             stage(i, "trials")
-        logger.start()  # its imports beside the fits, which leave a CPU free on a laptop
+        logger.start(runs[0].cfg.tracking if runs else None)  # its imports beside the fits: a laptop has a CPU free
         return _run_prepared(runs, prepared, pool, logger, view, stage)
     finally:
         pool.close()

@@ -41,6 +41,14 @@ def _start(log_file: str | None) -> None:
     import icprl.tracking.log  # noqa: F401
 
 
+def _open_store(tracking: Any, experiment: str) -> None:
+    """MLflow's SQL store opened once for this process (MLflow caches it per URI): 1.3 s of the first
+    report's logging on a laptop, paid while the trials run instead of after them."""
+    from icprl.tracking.mlflow_store import Tracker
+
+    Tracker(tracking, experiment)
+
+
 def _log(report: StudyReport, cfg: Any, tags: Mapping[str, str], parent: str | None, seconds: float | None):
     from icprl.tracking.log import log_report
 
@@ -60,14 +68,18 @@ class ReportLogger:
         self._log_file = None if log_file is None else str(log_file)
         self._handed: list[Future] = []
 
-    def start(self) -> ProcessPoolExecutor:
+    def start(self, tracking: Any = None) -> ProcessPoolExecutor:
         """Start the process now (imports included: about 3 s of CPU) rather than at the first report: a
-        sweep starts it with its trials, whose fits leave a CPU free on a laptop."""
+        sweep starts it with its trials, whose fits leave a CPU free on a laptop. With ``tracking`` (a
+        config's :class:`~icprl.config.TrackingConfig`) it opens that MLflow store and experiment too."""
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 1, mp_context=multiprocessing.get_context("spawn"), initializer=_start, initargs=(self._log_file,)
             )
-            self._pool.submit(int)  # the process starts at the first submit
+            # the process starts at the first submit; an error opening the store comes back with the first report
+            self._pool.submit(int) if tracking is None else self._pool.submit(
+                _open_store, tracking, tracking.experiment
+            )
         return self._pool
 
     def submit(
