@@ -41,12 +41,12 @@ def _start(log_file: str | None) -> None:
     import icprl.tracking.log  # noqa: F401
 
 
-def _open_store(tracking: Any, experiment: str) -> None:
-    """MLflow's SQL store opened once for this process (MLflow caches it per URI): 1.3 s of the first
-    report's logging on a laptop, paid while the trials run instead of after them."""
+def _open_store(tracking: Any) -> None:
+    """MLflow's SQL store and ``tracking``'s experiment opened once for this process (MLflow caches the
+    store per URI): 1.3 s of the first report's logging on a laptop, paid while the trials run."""
     from icprl.tracking.mlflow_store import Tracker
 
-    Tracker(tracking, experiment)
+    Tracker(tracking, tracking.experiment)
 
 
 def _log(report: StudyReport, cfg: Any, tags: Mapping[str, str], parent: str | None, seconds: float | None):
@@ -76,10 +76,11 @@ class ReportLogger:
             self._pool = ProcessPoolExecutor(
                 1, mp_context=multiprocessing.get_context("spawn"), initializer=_start, initargs=(self._log_file,)
             )
-            # the process starts at the first submit; an error opening the store comes back with the first report
-            self._pool.submit(int) if tracking is None else self._pool.submit(
-                _open_store, tracking, tracking.experiment
-            )
+            # the process starts at the first submit; a store that fails to open fails the first report too
+            if tracking is None:
+                self._pool.submit(int)
+            else:
+                self._pool.submit(_open_store, tracking)
         return self._pool
 
     def submit(
