@@ -18,14 +18,22 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
 
-from icprl.app import cli  # noqa: E402
+if TYPE_CHECKING:
+    from icprl.app import cli
+
+# icprl loads inside the functions, not here: the report logger's process (spawned) runs this file's
+# top level again, and ``icprl.app.cli`` (every study, torch, Meta-World, MLflow, Ray Tune) cost it
+# about 8 s of CPU at the start of the trials
 
 STUDY_CLOCK = re.compile(r"^\s*\[\s*\d+s\]\s*")
 """A study's own lines start with its own clock (``[  12s] data: ...``); the console shows the sweep's."""
 
 
 def main(argv: list[str] | None = None) -> int:
+    from icprl.app import cli
+
     try:
         plan = cli.build(argv, __doc__)
     except cli.UsageError as e:
@@ -48,7 +56,7 @@ def search(plan: cli.Plan, logs: Path) -> int:
     import ray
 
     from icprl import estimate, studies
-    from icprl.app import provenance
+    from icprl.app import cli, provenance
     from icprl.config import field_at
     from icprl.runtime import cluster, driver
     from icprl.runtime import output as runtime_log
@@ -107,7 +115,7 @@ def run(plan: cli.Plan, name: str, logs: Path) -> int:
 def _run(plan: cli.Plan, name: str, logs: Path, logger) -> int:
     """The sweep itself; ``logger`` (:class:`~icprl.tracking.background.ReportLogger`) logs its studies' reports."""
     from icprl import estimate, studies
-    from icprl.app import provenance
+    from icprl.app import cli, provenance
     from icprl.app.console import Console
     from icprl.report import tables
     from icprl.report.records import ResultRow, StudyReport

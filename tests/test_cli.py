@@ -288,3 +288,20 @@ def test_console_plain_lines_name_each_trial_and_the_eta():
     assert len(lines) == 4 and "trial started: darkroom_iprl icpo seed 0 (1 of 2)" in lines[0]
     assert "trial finished: darkroom_iprl icpo seed 0 in 0s, best val loss 1.2000 (1/2 done)" in lines[2]
     assert "ERROR: trial FAILED: darkroom_tprl icrg seed 0" in lines[3] and "error.txt" in lines[3]
+
+
+def test_what_a_process_imports_before_it_needs_it():
+    """The studies load without Meta-World or SB3 (the Train controller, a DarkRoom trial's workers and the
+    evaluators of other studies never build an environment), and the report logger's process, which runs
+    ``jobs/full_sweep.py``'s top level again (multiprocessing's spawn), loads no icprl there."""
+    probe = (
+        "import runpy, sys\n"
+        "runpy.run_path(sys.argv[1], run_name='__mp_main__')\n"
+        "assert not [m for m in sys.modules if m.startswith('icprl')], 'full_sweep.py top level loaded icprl'\n"
+        "import icprl.studies\n"
+        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'metaworld', 'stable_baselines3', 'mujoco'})\n"
+        "assert not heavy, heavy\n"
+    )
+    p = subprocess.run([sys.executable, "-c", probe, str(ROOT / "jobs" / "full_sweep.py")], capture_output=True,
+                       text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]

@@ -70,7 +70,9 @@ def test_ml1_goals_are_drawn_once_per_machine_and_redrawn_when_unreadable(tmp_pa
     def no_ml1(*a, **k):
         raise AssertionError("ML1 drawn again")
 
-    monkeypatch.setattr(mw.metaworld, "ML1", no_ml1)
+    import metaworld  # the module ml1_goals loads (lazily) when it draws
+
+    monkeypatch.setattr(metaworld, "ML1", no_ml1)
     np.testing.assert_array_equal(mw.ml1_goals("reach-v3", 0, tmp_path), fresh)  # read back, not drawn
     monkeypatch.undo()
     f.write_bytes(b"half a file")

@@ -18,6 +18,7 @@ import ray
 import torch
 from mlflow.tracking import MlflowClient
 from stable_baselines3 import SAC
+from stable_baselines3.common.logger import Logger
 
 from icprl.runtime import cluster
 
@@ -27,6 +28,7 @@ def _sac_steps(steps: int, seed: int) -> float:
     torch.set_num_threads(1)
     env = gym.make("Meta-World/MT1", env_name="reach-v3", seed=seed, max_episode_steps=150)
     model = SAC("MlpPolicy", env, seed=seed, learning_starts=100, device="cpu", verbose=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))  # not an empty /tmp/SB3-<time> folder per learn()
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     return steps / (time.perf_counter() - t0)

@@ -22,16 +22,17 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from stable_baselines3 import SAC
-from stable_baselines3.common.logger import Logger
 
 from icprl.config import MetaWorldConfig, SACConfig, config_hash, to_dict
 from icprl.store import io, schema, storage
 from icprl.tasks import metaworld_reach as mw
+
+if TYPE_CHECKING:  # SB3 (with pandas: 0.7 s) loads where an expert trains or loads, not with the studies
+    from stable_baselines3 import SAC
 
 MODEL_FILE, ACTORS_FILE, HISTORY_FILE = "sac_final.zip", "actors.pt", "history.json"
 
@@ -190,6 +191,9 @@ def train_expert(
     )
     env = mw.make_env(m.env_name, task, m.horizon)
     eval_envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(sc.eval_episodes)]
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.logger import Logger
+
     model = SAC(
         "MlpPolicy",
         env,
@@ -345,6 +349,8 @@ class Expert:
     def load(cls, path: str | Path) -> Expert:
         path = storage.local(path, last=io.MANIFEST)  # an object-store expert: this node's copy
         manifest = io.read_manifest(path)
+        from stable_baselines3 import SAC
+
         model = SAC.load(path / MODEL_FILE, device="cpu")
         actors = {}
         for frac, state in torch.load(path / ACTORS_FILE, map_location="cpu", weights_only=False).items():

@@ -20,11 +20,13 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import metaworld
 import numpy as np
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
 from icprl.store import storage
+
+# Meta-World (with MuJoCo and its GL bindings: 1.1 s of import) loads at the first environment or
+# goal drawn, not with this module: every process that loads the studies imports it, and most (the
+# Train controller, a DarkRoom trial's workers) never build an environment
 
 ML1_TASKS = 50
 """ML1 draws 50 training goals per environment; our tasks are taken from them."""
@@ -53,6 +55,8 @@ def ml1_goals(env_name: str, split_seed: int, cache: Path | None = None) -> np.n
             return kept
     except (OSError, ValueError, EOFError):
         pass
+    import metaworld
+
     ml1 = metaworld.ML1(env_name, seed=split_seed)
     vecs = np.array([pickle.loads(t.data)["rand_vec"] for t in ml1.train_tasks], dtype=np.float64)
     out = vecs[np.random.default_rng(split_seed).permutation(len(vecs))]
@@ -84,6 +88,8 @@ def make_env(env_name: str, task: np.ndarray, horizon: int, goal_visible: bool =
 
 
 def _new_class(env_name: str) -> type:
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
     if env_name not in ALL_V3_ENVIRONMENTS:
         raise ValueError(f"unknown Meta-World environment {env_name!r}")
     return ALL_V3_ENVIRONMENTS[env_name]
@@ -94,9 +100,11 @@ def _new(env_name: str) -> Any:
 
 
 def _set_up(env: Any, env_name: str, task: np.ndarray, horizon: int, goal_visible: bool) -> gym.Env:
+    import metaworld
+
     data = {
         "rand_vec": np.asarray(task, dtype=np.float64),
-        "env_cls": ALL_V3_ENVIRONMENTS[env_name],
+        "env_cls": _new_class(env_name),
         "partially_observable": not goal_visible,
     }
     env.set_task(metaworld.Task(env_name=env_name, data=pickle.dumps(data)))
