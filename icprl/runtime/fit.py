@@ -38,6 +38,9 @@ class FitJob(NamedTuple):
     run_name: str | None = None
     """Where a packed fit moves this job's checkpoint: ``ray_results/<run_name>/``, as a lone fit of the
     job would have left it (so ``--resume``, the store's ``ls`` and ``gc`` see no difference)."""
+    marker: str | None = None
+    """A file the Train worker writes, in a packed fit, with the job's checkpoint ref once the checkpoint
+    is in its own folder, while the pack's later jobs still train (:mod:`icprl.runtime.pack`)."""
 
 
 def _train_loop(config: dict[str, Any]) -> None:
@@ -59,7 +62,10 @@ def _train_loop(config: dict[str, Any]) -> None:
         tag = f"[{study.name} {job['algo']} seed {job['seed']}]"
         tags = extra if job["index"] is None else {**extra, PACK_JOB: job["index"]}
 
-        def report(metrics: dict[str, float], ckpt: dict[str, Any] | None, tag=tag, tags=tags, job=job) -> None:
+        reported: list[Any] = []  # rank 0: the checkpoint this job reported, as Train persisted it
+
+        def report(metrics: dict[str, float], ckpt: dict[str, Any] | None, tag=tag, tags=tags, job=job,
+                   reported=reported) -> None:  # fmt: skip
             metrics = {**metrics, **tags}
             if rank == 0 and "val_loss" in metrics:
                 print(
@@ -75,10 +81,19 @@ def _train_loop(config: dict[str, Any]) -> None:
                     kept = {"provenance": job["provenance"], "dataset": job["dataset"]}
                     checkpoint.save({**ckpt, **kept}, Path(d))
                 ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(d) if rank == 0 else None)
+            if rank == 0:
+                reported.append(ray.train.get_checkpoint())  # a synchronous report: persisted by now
 
         wrap = ray.train.torch.prepare_model if world > 1 else None
         dataset = storage.local(job["dataset"], last=io.MANIFEST)
         study.fit(cfg, job["algo"], job["seed"], dataset, device, report, rank, wrap)
+        if rank == 0 and job["own"] is not None and reported:
+            # a packed job's checkpoint goes to its own folder now, and says so, so that its deployment
+            # starts beside the pack's next fits (Train keeps only the path, which nothing reads again)
+            ref = _ref(config["store"], reported[-1].path)
+            ref = storage.move_tree(ref, storage.join(job["own"], storage.name(ref)))
+            if job["marker"] is not None:
+                storage.write_bytes(job["marker"], ref.encode())
 
 
 def _ref(store: str, path: str) -> str:
@@ -99,7 +114,8 @@ def fit_jobs(
     """One TorchTrainer fit that trains ``jobs`` one after another on the same worker group (so Train's
     start-up and end are paid once); returns each job's checkpoint ref and the metrics of its last
     report (its summary: steps, timing figures, best validation loss). Checkpoints and Ray results go
-    under the first job's storage; a packed job's checkpoint is then moved to its own ``run_name``.
+    under the first job's storage; a packed job's checkpoint moves to its own ``run_name`` as the job
+    ends, and its ``marker`` (if any) is written then.
 
     Inside a Tune trial, pass ``[TuneReportCallback()]`` so every report reaches Tune as a result.
     ``indices`` (a pack's fit: each job's index in its pack) tag every report of a job (:data:`PACK_JOB`);
@@ -112,11 +128,15 @@ def fit_jobs(
         raise ValueError(f"indices {list(indices)} must name the {len(jobs)} jobs once each")
     store = jobs[0].cfg.storage
     results = storage.join(storage.root(store), "ray_results")
+    packed = indices is not None
     loop_config = {
         "device": device,
+        "store": str(store),
         "jobs": [
             {"cfg": to_dict(j.cfg), "study": j.study, "algo": j.algo, "seed": j.seed, "dataset": str(j.dataset),
-             "provenance": dict(j.provenance), "index": None if indices is None else int(indices[i])}
+             "provenance": dict(j.provenance), "index": int(indices[i]) if packed else None,
+             "own": storage.join(results, j.run_name) if packed and j.run_name is not None else None,
+             "marker": j.marker if packed else None}
             for i, j in enumerate(jobs)
         ],
     }  # fmt: skip
@@ -149,8 +169,9 @@ def fit_jobs(
     out = []
     for i, j in zip(indices, jobs, strict=True):
         ref, metrics = found[int(i)]
-        if j.run_name is not None:
-            ref = storage.move_tree(ref, storage.join(results, j.run_name, storage.name(ref)))
+        if j.run_name is not None:  # the worker moved it as the job ended; if not, it moves now
+            dest = storage.join(results, j.run_name, storage.name(ref))
+            ref = dest if storage.exists(dest) else storage.move_tree(ref, dest)
         out.append((ref, metrics))
     if all(j.run_name is not None for j in jobs):  # the pack's own folder: Ray's state of a finished run
         storage.delete(storage.join(results, run_name))

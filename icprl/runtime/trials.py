@@ -4,23 +4,22 @@ evaluation actor, recorded under ``<storage>/trials/<run name>`` so a ``--resume
 from __future__ import annotations
 
 import os
-import pickle
 import time
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import ray
 from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
-from icprl.config import ExperimentConfig, config_hash, from_dict, hash_view
+from icprl.config import ExperimentConfig, from_dict
 from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
 from icprl.runtime.cluster import cluster_cpus
 from icprl.runtime.evaluate import EvaluatorPool
 from icprl.runtime.fit import FitJob, finished_checkpoint, fit_jobs
+from icprl.runtime.pack import EarlyDeployments
 from icprl.runtime.progress import (
     PlainDisplay,
     TrialsFailed,
@@ -30,49 +29,12 @@ from icprl.runtime.progress import (
     study_label,
     trial_label,
 )
+from icprl.runtime.trial_records import TRIAL_RESULT, deployment_key, read_trial, trial_dir, write_trial
 from icprl.store import storage
 from icprl.studies.base import Study
 
-TRIAL_RESULT = "trial.pkl"
-"""A finished trial's checkpoint path and evaluation, under ``<storage>/trials/<run name>/``."""
-
-
 TRIAL_MEMORY = 256 * 2**20
 """Bytes of Ray's ``memory`` resource one trial's driver books (it holds one evaluation record)."""
-
-
-def trial_dir(store: str | Path, run_name: str) -> str:
-    return storage.join(storage.root(store), "trials", run_name)
-
-
-def read_trial(store: str | Path, run_name: str) -> dict[str, Any] | None:
-    """A finished trial's record, or None (missing, or cut short by a kill before its rename)."""
-    f = storage.join(trial_dir(store, run_name), TRIAL_RESULT)
-    try:
-        rec = pickle.loads(storage.read_bytes(f))
-    except Exception:  # noqa: BLE001 - missing or unreadable: the trial runs again
-        return None
-    # a record of an older icprl (its evaluation a plain dict) is run again
-    return rec if isinstance(rec, dict) and isinstance(rec.get("eval"), Evaluation) else None
-
-
-def deployment_key(study: str, dataset: str, cfg_dict: Mapping[str, Any]) -> str:
-    """What a trial's evaluation depends on beyond its fit: the study that deploys it, the dataset it
-    deploys on and the whole config. Variants that share a fit (same run name: they differ in
-    ``eval.teacher`` or in the ``online`` section, or are ``darkroom_iprl`` and ``darkroom_iprl_online``)
-    differ here, so a ``--resume`` reuses another variant's fit but never its evaluation. Which other
-    algorithms and seeds the sweep runs (``algos`` at any level, ``seeds``) and where it logs (``tracking``)
-    do not change one fit's evaluation, and nor does whether fits were packed (``pack_fits``), so they are
-    left out."""
-    drop = {"algos", "seeds", "tracking", "pack_fits"}
-    view = hash_view(ExperimentConfig, dict(cfg_dict))  # a setting added later, at its default, changes nothing
-    cfg = {k: ({n: x for n, x in v.items() if n != "algos"} if isinstance(v, Mapping) else v)
-           for k, v in view.items() if k not in drop}  # fmt: skip
-    return config_hash(study, dataset, cfg)
-
-
-def _write_trial(store: str | Path, run_name: str, record: dict[str, Any]) -> None:
-    storage.write_bytes(storage.join(trial_dir(store, run_name), TRIAL_RESULT), pickle.dumps(record))
 
 
 class TrialBatch(NamedTuple):
@@ -147,19 +109,38 @@ def _trial(
         else:
             todo.append((j, marker))
     timing: dict[str, tuple[float | None, dict[str, Any]]] = {}
+    # each job's evaluation goes to the trial's evaluation actors, dealt round-robin (a pack's deployments
+    # run side by side): a fit found in storage at once, a packed job's as its fit ends (EarlyDeployments)
+    actors = config["job"]["evaluators"]
+    pending: dict[int, tuple[Any, str | None, str]] = {}  # k -> (result ref, actor, the checkpoint deployed)
+
+    def submit(k: int, ckpt: str) -> None:
+        j = pack[k]
+        spec, cfg = specs[j["batch"]], cfgs[j["batch"]]
+        evaluation.use_actor(actors[k % len(actors)])
+        try:
+            args = (cfg, ckpt, spec.dataset, int(j["seed"]), *evaluation.split_args(cfg.eval.split))
+            pending[k] = (evaluation.evaluate(spec.study.evaluate, *args), evaluation.evaluated_on(), ckpt)
+        finally:
+            evaluation.use_actor(None)
+
+    for k, j in enumerate(pack):
+        if j["run_name"] in done:
+            submit(k, done[j["run_name"]])
     if todo:
         first = specs[todo[0][0]["batch"]]
+        indices = [pack.index(j) for j, _ in todo] if len(pack) > 1 else None
         jobs = [
             FitJob(cfgs[j["batch"]], specs[j["batch"]].study, j["algo"], int(j["seed"]), specs[j["batch"]].dataset,
-                   dict(specs[j["batch"]].provenance), j["run_name"])
-            for j, _ in todo
+                   dict(specs[j["batch"]].provenance), j["run_name"], marker if indices is not None else None)
+            for j, marker in todo
         ]  # fmt: skip
         t0 = time.perf_counter()
-        indices = [pack.index(j) for j, _ in todo] if len(pack) > 1 else None
-        fitted = fit_jobs(
-            jobs, first.device, first.workers, config["job"]["run_name"], [TuneReportCallback()], first.worker_cpus,
-            indices=indices,
-        )  # fmt: skip
+        with EarlyDeployments([(pack.index(j), m) for j, m in todo] if indices is not None else [], submit):
+            fitted = fit_jobs(
+                jobs, first.device, first.workers, config["job"]["run_name"], [TuneReportCallback()],
+                first.worker_cpus, indices=indices,
+            )  # fmt: skip
         wall = time.perf_counter() - t0
         # Train's start-up and end, paid once by a pack, shared evenly by its jobs
         own = [float(m.get("seconds") or 0.0) for _, m in fitted]
@@ -167,37 +148,31 @@ def _trial(
         for ((j, marker), (ckpt, metrics)), s in zip(zip(todo, fitted, strict=True), own, strict=True):
             done[j["run_name"]] = ckpt
             fit_seconds = wall if indices is None else s + overhead
-            timing[j["run_name"]] = (fit_seconds, {k: metrics.get(k) for k in TIMING_KEYS})
-            storage.write_bytes(marker, ckpt.encode())
+            timing[j["run_name"]] = (fit_seconds, {key: metrics.get(key) for key in TIMING_KEYS})
+            if indices is None or not storage.exists(marker):  # a packed job's: written by its Train worker
+                storage.write_bytes(marker, ckpt.encode())
         crashing = [j for j, marker in todo if j["run_name"] in crash_after_fit]
         if crashing:
             j = crashing[0]
             print(f"[{specs[j['batch']].study.name} {j['algo']} seed {j['seed']}] crash_after_fit: killing the "
                   "trial process", flush=True)  # fmt: skip
             os._exit(1)
-    # every job's evaluation is submitted at once, dealt round-robin over the trial's evaluation actors
-    # (a pack's deployments run side by side), and each record is written as its result comes back
-    actors = config["job"]["evaluators"]
+    # the rest (all of an unpacked trial's; a job Train fitted again after a worker failed), then each
+    # record as it comes back
+    for k, j in enumerate(pack):
+        if k not in pending or pending[k][2] != done[j["run_name"]]:
+            submit(k, done[j["run_name"]])
     scalars: dict[str, Any] = {}
-    pending = []
-    try:
-        for k, j in enumerate(pack):
-            spec, cfg = specs[j["batch"]], cfgs[j["batch"]]
-            evaluation.use_actor(actors[k % len(actors)])
-            args = (cfg, done[j["run_name"]], spec.dataset, int(j["seed"]), *evaluation.split_args(cfg.eval.split))
-            pending.append((j, evaluation.evaluate(spec.study.evaluate, *args), evaluation.evaluated_on()))
-    finally:
-        evaluation.use_actor(None)
-    for j, ref, evaluated_on in pending:
-        spec, cfg, name = specs[j["batch"]], cfgs[j["batch"]], j["run_name"]
+    for k, j in enumerate(pack):
+        (ref, evaluated_on, _), spec, cfg, name = pending[k], specs[j["batch"]], cfgs[j["batch"]], j["run_name"]
         ev = ray.get(ref)
         fit_seconds, worker = timing.get(name, (None, dict.fromkeys(TIMING_KEYS)))
         record = {
             "job": (j["algo"], int(j["seed"])), "checkpoint": done[name], "eval": ev, "evaluated_on": evaluated_on,
-            "timing": TrialTiming(fit_seconds, ev.seconds, *(worker[k] for k in TIMING_KEYS)),
+            "timing": TrialTiming(fit_seconds, ev.seconds, *(worker[key] for key in TIMING_KEYS)),
             "deployed_as": deployment_key(spec.study.name, spec.dataset, spec.cfg_dict),
         }  # fmt: skip
-        _write_trial(cfg.storage, name, record)
+        write_trial(cfg.storage, name, record)
         scalars = ev.scalars() if len(pack) == 1 else scalars
     tune.report({"evaluated": len(pack), **scalars})
 
