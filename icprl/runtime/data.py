@@ -46,18 +46,17 @@ def build_tables(
                 return pa.concat_tables([make_table(specs[i]) for i in batch.column("shard").to_pylist()])
 
             shards = ray.data.from_items([{"shard": i} for i in range(len(specs))], override_num_blocks=len(specs))
+            pool = max(1, min(workers + 1, len(specs)))  # a pool larger than the shards draws Ray Data's warning
             rows = shards.map_batches(
                 generate,
                 batch_size=1,
                 batch_format="pyarrow",
                 num_cpus=task_cpus,
-                compute=ray.data.TaskPoolStrategy(size=workers + 1),
+                compute=ray.data.TaskPoolStrategy(size=pool),
             )
             # the same pool size and CPUs as the generator's, so Ray Data fuses the two: each shard is
             # written by the task that made it, without a trip through the object store to a writer
-            rows.write_parquet(
-                storage.join(tmp, table), concurrency=workers + 1, ray_remote_args={"num_cpus": task_cpus}
-            )
+            rows.write_parquet(storage.join(tmp, table), concurrency=pool, ray_remote_args={"num_cpus": task_cpus})
             counts[table] = 0
             for f in storage.files(storage.join(tmp, table), ".parquet"):
                 fs, path = storage.filesystem(f)
