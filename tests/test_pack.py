@@ -14,10 +14,14 @@ def test_each_job_is_submitted_in_order_once_its_marker_is_written(tmp_path):
     got: list[tuple[int, str, float]] = []
     t0 = time.perf_counter()
 
-    def fit() -> None:  # a pack's worker: one job after another, each marker as its job ends
+    ckpts = [tmp_path / f"ckpt-{k}" for k in range(3)]
+    storage.write_bytes(markers[0], str(tmp_path / "removed-by-gc").encode())  # stale: not this fit's
+
+    def fit() -> None:  # a pack's worker: one job after another, its checkpoint, then its marker
         for k, m in enumerate(markers[:2]):
             time.sleep(0.3)
-            storage.write_bytes(m, f"ckpt-{k}".encode())
+            ckpts[k].mkdir()
+            storage.write_bytes(m, str(ckpts[k]).encode())
 
     worker = threading.Thread(target=fit)
     with EarlyDeployments(list(enumerate(markers)), lambda k, ref: got.append((k, ref, time.perf_counter())),
@@ -25,7 +29,7 @@ def test_each_job_is_submitted_in_order_once_its_marker_is_written(tmp_path):
         worker.start()
         worker.join()
         time.sleep(0.2)
-        assert [(k, ref) for k, ref, _ in got] == [(0, "ckpt-0"), (1, "ckpt-1")]  # before the "fit" returned
+        assert [(k, ref) for k, ref, _ in got] == [(0, str(ckpts[0])), (1, str(ckpts[1]))]  # before the "fit" returned
     assert early.submitted == {0, 1}  # the third never ended: left to the caller
     assert got[0][2] - t0 < 0.55, got  # the first went out while the second still trained
     waited = time.perf_counter()
@@ -37,7 +41,8 @@ def test_each_job_is_submitted_in_order_once_its_marker_is_written(tmp_path):
 def test_a_submit_that_fails_stops_the_watch_and_leaves_the_job_to_the_caller(tmp_path):
     markers = [str(tmp_path / f"m{k}") for k in range(2)]
     for k, m in enumerate(markers):
-        storage.write_bytes(m, f"ckpt-{k}".encode())
+        (tmp_path / f"ckpt-{k}").mkdir()
+        storage.write_bytes(m, str(tmp_path / f"ckpt-{k}").encode())
 
     def submit(k: int, ref: str) -> None:
         raise RuntimeError("the evaluation actor is gone")

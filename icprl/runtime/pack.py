@@ -54,7 +54,10 @@ class EarlyDeployments:
 
 
 def _ref_in(marker: str) -> str | None:
-    """The checkpoint ref a marker holds, or None while it is not there (it is written whole)."""
+    """The checkpoint ref a marker holds, or None while it is not there (it is written whole) or names a
+    checkpoint that is gone (a marker left from an earlier sweep whose fit was removed: this fit's
+    worker writes it again)."""
     if not storage.exists(marker):
         return None
-    return storage.read_bytes(marker).decode() or None
+    ref = storage.read_bytes(marker).decode()
+    return ref if ref and storage.exists(ref) else None
