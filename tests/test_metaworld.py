@@ -171,6 +171,48 @@ def test_branch_points_bracket_the_jump_past_each_target():
     assert se.branch_points(returns, trained, [4], 1000.0, (1.5,), 0.05) == [None]  # never reached
 
 
+def test_best_window_is_the_highest_mean_success_then_return():
+    returns = [100.0, 900.0, 950.0, 940.0, 700.0, 1000.0, 600.0]
+    succ = [0.0, 1.0, 0.9, 1.0, 0.2, 1.0, 0.0]
+    assert se.best_window_end(returns, succ, 1, 3) == 3  # 1.0, 0.9, 1.0 beats every later window
+    assert se.best_window_end(returns, succ, 1, 1) == 5  # ties at success 1.0: the higher return
+    assert se.best_window_end(returns, [1.0] * 7, 1, 2) == 3  # success even: 945 beats 850, 825, 800
+    assert se.best_window_end(returns, succ, 4, 3) == 6  # only 4-6 from index 4
+    assert se.best_window_end(returns, succ, 6, 3) == 6  # fewer eligible than a window: the last
+    assert se.best_window_end([5.0, 5.0], [1.0, 1.0], 0, 1) == 1  # exact ties: the latest
+    with pytest.raises(ValueError, match="best_window"):
+        se.best_window_end(returns, succ, 1, 0)
+    with pytest.raises(ValueError, match="as many"):
+        se.best_window_end(returns, succ[:3], 1, 1)
+
+
+def test_an_unconverged_run_keeps_its_best_window(tmp_path):
+    """A run with a stopping rule it never meets saves the networks of its best evaluation window,
+    not its last: the saved actor replays that evaluation's deterministic episode to the bit, the
+    converged return is the window's, and every behavior snapshot comes from before it."""
+    task = mw.task_vectors(TINY.env_name, TINY.n_tasks, TINY.split_seed)[0]
+    sac = dataclasses.replace(
+        TINY.sac,
+        max_steps=500,
+        dense_eval_every=100,
+        converge_patience=1,
+        converge_min_steps=10**6,
+        best_window=1,
+        seed=1,
+    )
+    path = se.train_expert(dataclasses.replace(TINY, sac=sac), 0, task, tmp_path, progress=lambda s: None)
+    man, hist = io.read_manifest(path), se.Expert.load(path).history()
+    assert [h["step"] for h in hist] == [0, 100, 200, 300, 400, 500] and not man["converged"]
+    best = max(range(1, 6), key=lambda i: (hist[i]["success"], hist[i]["return"], i))  # trained: step > 50
+    assert best < 5, "this seed's best evaluation is its last: the test would not tell the rules apart"
+    assert man["kept_step"] == hist[best]["step"] and man["steps"] == 500
+    assert man["converged_return"] == hist[best]["return"]
+    assert all(c["step"] <= hist[best]["step"] for c in man["checkpoints"].values())
+    expert = se.Expert.load(path)
+    det, _ = mw.episodes(expert.act, [mw.make_env(TINY.env_name, task, TINY.horizon)])
+    assert det[0] == hist[best]["det_return"] != hist[5]["det_return"]
+
+
 def test_evaluation_steps_are_dense_early():
     assert se.eval_steps(4000, 1000, 500, 2000) == [500, 1000, 1500, 2000, 3000, 4000]
     assert se.eval_steps(2500, 1000, 500, 0) == [1000, 2000, 2500]  # the budget's end is always evaluated

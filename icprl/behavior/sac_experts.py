@@ -68,6 +68,22 @@ def has_converged(
     return all(s >= bar for s in successes[-patience:]) and max(recent) <= best_before * (1 + tol)
 
 
+def best_window_end(returns: Sequence[float], successes: Sequence[float], first: int, size: int) -> int:
+    """Index of the last evaluation of the best run of ``size`` evaluations in a row among those from
+    index ``first`` on: the highest mean success, then the highest mean return, the latest among
+    exact ties. The last index where fewer than ``size`` evaluations are eligible."""
+    if size < 1:
+        raise ValueError(f"sac.best_window must be >= 1 here, got {size}")
+    n = len(returns)
+    if len(successes) != n or n == 0:
+        raise ValueError(f"{n} returns and {len(successes)} success rates: need as many, at least one")
+    ends = range(max(first, 0) + size - 1, n)
+    if not ends:
+        return n - 1
+    key = lambda e: (float(np.mean(successes[e - size + 1 : e + 1])), float(np.mean(returns[e - size + 1 : e + 1])), e)  # noqa: E731
+    return max(ends, key=key)
+
+
 def eval_steps(max_steps: int, every: int, dense_every: int, dense_until: int) -> list[int]:
     """The training steps after which the policy is evaluated and snapshotted: every ``dense_every``
     up to ``dense_until`` (early training, where the low-quality snapshots lie), then every ``every``,
@@ -116,15 +132,19 @@ def _sac_state(model: SAC) -> dict[str, Any]:
     }
 
 
-def _restore_sac_state(model: SAC, state: dict[str, Any]) -> None:
+def _restore_sac_state(model: SAC, state: dict[str, Any], rewind: bool = True) -> None:
     """Put ``model`` back to ``state`` (from ``_sac_state``), its replay buffer cut to the
-    transitions collected by then, its environment to be reset on the next ``learn``."""
+    transitions collected by then, its environment to be reset on the next ``learn``. ``rewind=False``:
+    the networks and counters only (nothing trains after), whatever the buffer holds."""
     for n, d in state["dicts"].items():
         _attr(model, n).load_state_dict(d)
     with torch.no_grad():
         for n, v in state["variables"].items():
             _attr(model, n).copy_(v)
     buffer = model.replay_buffer
+    if not rewind:
+        model.num_timesteps, model._n_updates = state["num_timesteps"], state["n_updates"]
+        return
     if buffer.full or model.n_envs != 1:
         raise RuntimeError("snapshot refinement needs one environment and a replay buffer that never wrapped")
     model.num_timesteps = buffer.pos = state["num_timesteps"]
@@ -166,7 +186,8 @@ def expert_digest(m: MetaWorldConfig, task: np.ndarray) -> str:
             "horizon": m.horizon,
             "task": [round(float(x), 10) for x in task],
             "fractions": list(m.checkpoint_fractions),
-            "version": 3,  # 2: snapshots by stochastic returns, none before learning starts; 3: refined
+            # 2: snapshots by stochastic returns, none before learning starts; 3: refined; 4: best window
+            "version": 4,
         },
     )
 
@@ -228,15 +249,18 @@ def train_expert(
     t0 = time.perf_counter()
     history = [measure(0, 0.0)]
     snapshots = [copy.deepcopy(model.actor.state_dict())]
-    # full SAC states to branch from where the return jumps past a snapshot's target
-    states = [_sac_state(model) if sc.refine_every > 0 else None]
+    # full SAC states to branch from where the return jumps past a snapshot's target, and to go back to
+    # the best window of a run that never converges
+    keep_states = sc.refine_every > 0 or (sc.best_window > 0 and sc.converge_patience > 0)
+    states = [_sac_state(model) if keep_states else None]
+    converged = False
     steps = 0
     for target in eval_steps(sc.max_steps, sc.eval_every, sc.dense_eval_every, sc.dense_eval_until):
         model.learn(target - steps, reset_num_timesteps=False)
         steps = target
         history.append(measure(steps, time.perf_counter() - t0))
         snapshots.append(copy.deepcopy(model.actor.state_dict()))
-        states.append(_sac_state(model) if sc.refine_every > 0 else None)
+        states.append(_sac_state(model) if keep_states else None)
         h = history[-1]
         progress(
             f"[expert task {task_id}] step {steps}/{sc.max_steps} return {h['return']:.1f} success {h['success']:.1f} "
@@ -246,10 +270,25 @@ def train_expert(
         patience = sc.converge_patience if steps >= sc.converge_min_steps else 0
         if has_converged(rets, succs, patience, sc.converge_tol, sc.converge_success):
             progress(f"[expert task {task_id}] converged at step {steps}")
+            converged = True
             break
-    reference = converged_return([h["return"] for h in history])
     # behavior snapshots are trained policies: none from before SAC's first update
     trained = [i for i, h in enumerate(history) if h["step"] > sc.learning_starts] or [len(history) - 1]
+    keep, window = len(history) - 1, 3
+    if not converged and sc.converge_patience > 0 and sc.best_window > 0:
+        # never converged: the networks at the end of the best window, which is the expert from here on
+        window = sc.best_window
+        keep = best_window_end([h["return"] for h in history], [h["success"] for h in history], trained[0], window)
+        if keep < len(history) - 1:
+            _restore_sac_state(model, states[keep], rewind=False)
+        rate = np.mean([x["success"] for x in history[max(0, keep - window + 1) : keep + 1]])
+        progress(
+            f"[expert task {task_id}] not converged by step {steps}: keeping step {history[keep]['step']}, the end "
+            f"of the best {window} evaluations in a row (success {rate:.2f})"
+        )
+    kept = history[: keep + 1]  # the evaluations up to the kept networks: the reference and the snapshots
+    reference = converged_return([h["return"] for h in kept], last=window)
+    trained = [i for i in trained if i <= keep] or [keep]
     picked = choose_snapshots([history[i]["return"] for i in trained], reference, m.checkpoint_fractions)
     chosen = [trained[i] for i in picked]
     # picks: per fraction, (its evaluation, its actor, the step it branched from or None)
@@ -257,7 +296,7 @@ def train_expert(
     if sc.refine_every > 0:
         final = _sac_state(model)
         plan = branch_points(
-            [h["return"] for h in history], trained, chosen, reference, m.checkpoint_fractions, sc.refine_tol
+            [h["return"] for h in kept], trained, chosen, reference, m.checkpoint_fractions, sc.refine_tol
         )
         for k, (f, span) in enumerate(zip(m.checkpoint_fractions, plan, strict=True)):
             if span is None:
@@ -298,9 +337,11 @@ def train_expert(
             "task": [float(x) for x in task],
             "sac": to_dict(sc),
             "steps": steps,
+            "kept_step": history[keep]["step"],  # the networks saved: the last, or the best window's end
+            "converged": converged,
             "train_seconds": round(time.perf_counter() - t0, 1),
             "converged_return": reference,
-            "converged_success": float(np.mean([h["success"] for h in history[-3:]])),
+            "converged_success": float(np.mean([h["success"] for h in kept[-window:]])),
             "checkpoints": {
                 f"{f:g}": {
                     "step": h["step"],

@@ -221,6 +221,13 @@ class SACConfig:
     converge_min_steps: int = 0
     """No convergence before this many steps: reach's success comes well before its return's plateau
     (one task succeeded at 10k steps with return 880 and plateaued at 1350 from 16k)."""
+    best_window: int = 3
+    """A run with a convergence criterion (``converge_patience`` > 0) that reaches ``max_steps``
+    without meeting it keeps the networks at the end of its best window of this many evaluations in a
+    row (the highest mean success, then the highest mean return) instead of its last: SAC on reach can
+    succeed and then drift a few cm off the goal (docs/results.md, "best window"). The converged
+    return is that window's mean, and the behavior snapshots come from before its end. 0: keep the
+    last. Runs without a criterion (``converge_patience`` = 0, a fixed budget) keep their last."""
     learning_rate: float = 1e-3
     batch_size: int = 128
     buffer_size: int = 1_000_000
@@ -253,6 +260,8 @@ class SACConfig:
         for key in ("eval_every", "dense_eval_every", "eval_episodes"):
             if getattr(self, key) < 1:
                 return f"{prefix}{key} = {getattr(self, key)}: must be >= 1"
+        if self.best_window < 0:
+            return f"{prefix}best_window = {self.best_window}: must be >= 0"
         if self.refine_every < 0 or self.refine_tol < 0:
             return f"{prefix}refine_every = {self.refine_every}, refine_tol = {self.refine_tol}: must be >= 0"
         if self.refine_every and self.buffer_size < self.max_steps:

@@ -205,7 +205,7 @@ def metaworld(
     for e in experts:
         metrics = {
             "converged_return": e["converged_return"], "converged_success": e["converged_success"],
-            "train_seconds": e["train_seconds"], "steps_total": e["steps"],
+            "train_seconds": e["train_seconds"], "steps_total": e["steps"], "kept_step": e.get("kept_step", e["steps"]),
             **{f"checkpoint_return.{f}": ck["return"] for f, ck in e["checkpoints"].items()},
         }  # fmt: skip
         tags = {"kind": "expert", "task_id": str(e["task_id"]), "expert_hash": e["hash"]}
@@ -257,19 +257,25 @@ def metaworld(
     )  # fmt: skip
 
 
+def _steps_kept(e: Mapping[str, Any]) -> str:
+    """``30000 (12000)`` where a run that never converged kept its best window's networks."""
+    kept = e.get("kept_step", e["steps"])  # manifests before the best window have no kept_step
+    return f"{e['steps']}" if kept == e["steps"] else f"{e['steps']} ({kept})"
+
+
 def format_experts(experts: Sequence[Mapping[str, Any]], splits: Mapping[str, list[int]]) -> str:
     """A line per SAC expert: its split, steps, seconds, converged return and checkpoints."""
     split_of = {t: s for s, ids in splits.items() for t in ids}
     fr = sorted(experts[0]["checkpoints"], key=float) if experts else []
     head = " | ".join(f"{f} ckpt (step: return)" for f in fr)
     lines = [
-        f"| task | split | steps | seconds | converged return | final success | {head} |",
+        f"| task | split | steps (kept) | seconds | converged return | converged success | {head} |",
         "|" + "---|" * (6 + len(fr)),
     ]
     for e in experts:
         ck = " | ".join(f"{e['checkpoints'][f]['step']}: {e['checkpoints'][f]['return']:.0f}" for f in fr)
         lines.append(
-            f"| {e['task_id']} | {split_of.get(e['task_id'], '?')} | {e['steps']} | {e['train_seconds']:.0f} | "
-            f"{e['converged_return']:.1f} | {e['converged_success']:.0f} | {ck} |"
+            f"| {e['task_id']} | {split_of.get(e['task_id'], '?')} | {_steps_kept(e)} | {e['train_seconds']:.0f} | "
+            f"{e['converged_return']:.1f} | {e['converged_success']:.2f} | {ck} |"
         )
     return "\n".join(lines)
