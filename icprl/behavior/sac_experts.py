@@ -275,19 +275,21 @@ def train_expert(
     # behavior snapshots are trained policies: none from before SAC's first update
     trained = [i for i, h in enumerate(history) if h["step"] > sc.learning_starts] or [len(history) - 1]
     keep, window = len(history) - 1, 3
-    if not converged and sc.converge_patience > 0 and sc.best_window > 0:
+    best_window = not converged and sc.converge_patience > 0 and sc.best_window > 0
+    if best_window:
         # never converged: the networks at the end of the best window, which is the expert from here on
         window = sc.best_window
         keep = best_window_end([h["return"] for h in history], [h["success"] for h in history], trained[0], window)
         if keep < len(history) - 1:
             _restore_sac_state(model, states[keep], rewind=False)
-        rate = np.mean([x["success"] for x in history[max(0, keep - window + 1) : keep + 1]])
-        progress(
-            f"[expert task {task_id}] not converged by step {steps}: keeping step {history[keep]['step']}, the end "
-            f"of the best {window} evaluations in a row (success {rate:.2f})"
-        )
     kept = history[: keep + 1]  # the evaluations up to the kept networks: the reference and the snapshots
     reference = converged_return([h["return"] for h in kept], last=window)
+    success = float(np.mean([h["success"] for h in kept[-window:]]))
+    if best_window:
+        progress(
+            f"[expert task {task_id}] not converged by step {steps}: keeping step {history[keep]['step']}, the end "
+            f"of the best {window} evaluations in a row (success {success:.2f})"
+        )
     trained = [i for i in trained if i <= keep] or [keep]
     picked = choose_snapshots([history[i]["return"] for i in trained], reference, m.checkpoint_fractions)
     chosen = [trained[i] for i in picked]
@@ -341,7 +343,7 @@ def train_expert(
             "converged": converged,
             "train_seconds": round(time.perf_counter() - t0, 1),
             "converged_return": reference,
-            "converged_success": float(np.mean([h["success"] for h in kept[-window:]])),
+            "converged_success": success,
             "checkpoints": {
                 f"{f:g}": {
                     "step": h["step"],
@@ -358,6 +360,12 @@ def train_expert(
     for e in (env, *eval_envs):
         e.close()
     return out
+
+
+def kept_step(manifest: dict[str, Any]) -> int:
+    """The step of an expert's saved networks: its last, or the end of its best window where it never
+    converged (manifests from before the best window have no ``kept_step``: their last)."""
+    return int(manifest.get("kept_step", manifest["steps"]))
 
 
 def scratch_baseline(history: list[dict[str, float]], budget_steps: int) -> dict[str, float]:

@@ -201,11 +201,13 @@ def metaworld(
         rows.append(ResultRow(c.study, c.variant, c.env, c.setting, r.algo, r.quality, "success", *r.success,
                               r.behavior_success, 1.0))  # fmt: skip
     rows += c.extra_rows
+    from icprl.behavior.sac_experts import kept_step  # here, as in summaries: it loads pandas
+
     runs = []
     for e in experts:
         metrics = {
             "converged_return": e["converged_return"], "converged_success": e["converged_success"],
-            "train_seconds": e["train_seconds"], "steps_total": e["steps"], "kept_step": e.get("kept_step", e["steps"]),
+            "train_seconds": e["train_seconds"], "steps_total": e["steps"], "kept_step": kept_step(e),
             **{f"checkpoint_return.{f}": ck["return"] for f, ck in e["checkpoints"].items()},
         }  # fmt: skip
         tags = {"kind": "expert", "task_id": str(e["task_id"]), "expert_hash": e["hash"]}
@@ -259,7 +261,9 @@ def metaworld(
 
 def _steps_kept(e: Mapping[str, Any]) -> str:
     """``30000 (12000)`` where a run that never converged kept its best window's networks."""
-    kept = e.get("kept_step", e["steps"])  # manifests before the best window have no kept_step
+    from icprl.behavior.sac_experts import kept_step  # here, as in summaries: it loads pandas
+
+    kept = kept_step(e)
     return f"{e['steps']}" if kept == e["steps"] else f"{e['steps']} ({kept})"
 
 

@@ -56,7 +56,7 @@ def train_experts(m: Any, tasks: Any, root: str | Path, progress: Callable[[str]
         e = io.read_manifest(path)
         progress(
             f"experts: task {t} done ({len(paths)}/{len(tasks)}): {e['steps']} steps in {e['train_seconds']:.0f}s, "
-            + ("" if e.get("kept_step", e["steps"]) == e["steps"] else f"not converged, kept step {e['kept_step']}, ")
+            + ("" if sac_experts.kept_step(e) == e["steps"] else f"not converged, kept step {e['kept_step']}, ")
             + f"converged return {e['converged_return']:.1f}, success {e['converged_success']:.2f}"
         )
     for a in actors:
