@@ -15,7 +15,8 @@ import torch
 
 from icprl import estimate
 from icprl.behavior import sac_experts as se
-from icprl.config import MetaWorldConfig, ModelConfig, SACConfig, preset
+from icprl.behavior import sac_schedule as ss
+from icprl.config import MetaWorldConfig, ModelConfig, SACConfig, hash_view, preset, to_dict
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets import mw_labels
 from icprl.models import transformer as tfm
@@ -138,17 +139,17 @@ def test_advantage_estimator_on_a_closed_form_critic():
 
 def test_snapshot_choice_convergence_and_scratch_baseline():
     returns = [100.0, 300.0, 450.0, 800.0, 1000.0, 990.0]
-    assert se.converged_return(returns) == pytest.approx((800 + 1000 + 990) / 3)
-    assert se.choose_snapshots(returns, 1000.0, (0.2, 0.3, 0.5, 0.8)) == [0, 1, 2, 3]
-    assert se.choose_snapshots([5.0, 5.0], 10.0, (0.5,)) == [0]  # ties: the earliest
+    assert ss.converged_return(returns) == pytest.approx((800 + 1000 + 990) / 3)
+    assert ss.choose_snapshots(returns, 1000.0, (0.2, 0.3, 0.5, 0.8)) == [0, 1, 2, 3]
+    assert ss.choose_snapshots([5.0, 5.0], 10.0, (0.5,)) == [0]  # ties: the earliest
     succ = [0, 0, 0, 1, 1, 1]
-    assert not se.has_converged(returns, succ, 0, 0.02)  # fixed budget
-    assert se.has_converged(returns, succ, 1, 0.02)  # 990 <= 1000 * 1.02, and it succeeded
-    assert not se.has_converged(returns, succ, 3, 0.02)  # 1000 improved on 450 by far
-    assert not se.has_converged(returns, [0, 0, 0, 1, 1, 0], 1, 0.02)  # last one failed
+    assert not ss.has_converged(returns, succ, 0, 0.02)  # fixed budget
+    assert ss.has_converged(returns, succ, 1, 0.02)  # 990 <= 1000 * 1.02, and it succeeded
+    assert not ss.has_converged(returns, succ, 3, 0.02)  # 1000 improved on 450 by far
+    assert not ss.has_converged(returns, [0, 0, 0, 1, 1, 0], 1, 0.02)  # last one failed
     rates = [0, 0, 0, 0.9, 1.0, 0.9]  # success rates of stochastic evaluations
-    assert se.has_converged(returns, rates, 1, 0.02, bar=0.9) and not se.has_converged(returns, rates, 1, 0.02)
-    assert not se.has_converged(returns, [0, 0, 0, 1, 1, 0.8], 1, 0.02, bar=0.9)
+    assert ss.has_converged(returns, rates, 1, 0.02, bar=0.9) and not ss.has_converged(returns, rates, 1, 0.02)
+    assert not ss.has_converged(returns, [0, 0, 0, 1, 1, 0.8], 1, 0.02, bar=0.9)
     hist = [
         {"step": s, "return": r, "success": float(s >= 300)} for s, r in zip(range(0, 600, 100), returns, strict=True)
     ]
@@ -161,29 +162,29 @@ def test_snapshot_choice_convergence_and_scratch_baseline():
 def test_branch_points_bracket_the_jump_past_each_target():
     returns = [100.0, 150.0, 400.0, 950.0, 1000.0]  # 400 -> 950 jumps past 80 % of 1000
     trained = [1, 2, 3, 4]
-    chosen = se.choose_snapshots([returns[i] for i in trained], 1000.0, (0.2, 0.4, 0.8))
+    chosen = ss.choose_snapshots([returns[i] for i in trained], 1000.0, (0.2, 0.4, 0.8))
     chosen = [trained[i] for i in chosen]
     assert chosen == [1, 2, 3]
     # 0.2 is 5 pp off (kept at tol 0.05), 0.4 exact, 0.8 is 15 pp off: branch from 400 towards 950
-    assert se.branch_points(returns, trained, chosen, 1000.0, (0.2, 0.4, 0.8), 0.05) == [None, None, (2, 3)]
+    assert ss.branch_points(returns, trained, chosen, 1000.0, (0.2, 0.4, 0.8), 0.05) == [None, None, (2, 3)]
     # a tighter tolerance: 0.2 branches from the untrained step-0 evaluation towards the first above 200
-    assert se.branch_points(returns, trained, chosen, 1000.0, (0.2, 0.4, 0.8), 0.01) == [(1, 2), None, (2, 3)]
-    assert se.branch_points(returns, trained, [4], 1000.0, (1.5,), 0.05) == [None]  # never reached
+    assert ss.branch_points(returns, trained, chosen, 1000.0, (0.2, 0.4, 0.8), 0.01) == [(1, 2), None, (2, 3)]
+    assert ss.branch_points(returns, trained, [4], 1000.0, (1.5,), 0.05) == [None]  # never reached
 
 
 def test_best_window_is_the_highest_mean_success_then_return():
     returns = [100.0, 900.0, 950.0, 940.0, 700.0, 1000.0, 600.0]
     succ = [0.0, 1.0, 0.9, 1.0, 0.2, 1.0, 0.0]
-    assert se.best_window_end(returns, succ, 1, 3) == 3  # 1.0, 0.9, 1.0 beats every later window
-    assert se.best_window_end(returns, succ, 1, 1) == 5  # ties at success 1.0: the higher return
-    assert se.best_window_end(returns, [1.0] * 7, 1, 2) == 3  # success even: 945 beats 850, 825, 800
-    assert se.best_window_end(returns, succ, 4, 3) == 6  # only 4-6 from index 4
-    assert se.best_window_end(returns, succ, 6, 3) == 6  # fewer eligible than a window: the last
-    assert se.best_window_end([5.0, 5.0], [1.0, 1.0], 0, 1) == 1  # exact ties: the latest
+    assert ss.best_window_end(returns, succ, 1, 3) == 3  # 1.0, 0.9, 1.0 beats every later window
+    assert ss.best_window_end(returns, succ, 1, 1) == 5  # ties at success 1.0: the higher return
+    assert ss.best_window_end(returns, [1.0] * 7, 1, 2) == 3  # success even: 945 beats 850, 825, 800
+    assert ss.best_window_end(returns, succ, 4, 3) == 6  # only 4-6 from index 4
+    assert ss.best_window_end(returns, succ, 6, 3) == 6  # fewer eligible than a window: the last
+    assert ss.best_window_end([5.0, 5.0], [1.0, 1.0], 0, 1) == 1  # exact ties: the latest
     with pytest.raises(ValueError, match="best_window"):
-        se.best_window_end(returns, succ, 1, 0)
+        ss.best_window_end(returns, succ, 1, 0)
     with pytest.raises(ValueError, match="as many"):
-        se.best_window_end(returns, succ[:3], 1, 1)
+        ss.best_window_end(returns, succ[:3], 1, 1)
 
 
 def test_an_unconverged_run_keeps_its_best_window(tmp_path):
@@ -213,12 +214,41 @@ def test_an_unconverged_run_keeps_its_best_window(tmp_path):
     assert det[0] == hist[best]["det_return"] != hist[5]["det_return"]
 
 
+def test_learning_rate_falls_linearly_to_its_final_value():
+    assert ss.learning_rate_at(1e-3, None, 700, 1000) == 1e-3  # constant by default
+    assert ss.learning_rate_at(1e-3, 1e-4, 0, 1000) == 1e-3
+    assert ss.learning_rate_at(1e-3, 1e-4, 500, 1000) == pytest.approx(5.5e-4)
+    assert ss.learning_rate_at(1e-3, 1e-4, 1000, 1000) == pytest.approx(1e-4)
+    assert ss.learning_rate_at(1e-3, 1e-4, 5000, 1000) == pytest.approx(1e-4)  # refinement past the budget
+    assert SACConfig(final_learning_rate=2e-3).problem() == (
+        "sac.final_learning_rate = 0.002: must be in (0, sac.learning_rate = 0.001]"
+    )
+    # left at None it is not hashed: the experts trained before the field existed stay cached
+    assert "final_learning_rate" not in hash_view(SACConfig, to_dict(SACConfig()))
+    assert se.expert_digest(TINY, np.zeros(6)) != se.expert_digest(
+        dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, final_learning_rate=1e-4)), np.zeros(6)
+    )
+
+
+def test_an_expert_trains_at_the_scheduled_learning_rate(tmp_path):
+    """SB3's optimizers end at the rate of the last chunk's first step (they are saved with the model)."""
+    from stable_baselines3 import SAC
+
+    task = mw.task_vectors(TINY.env_name, TINY.n_tasks, TINY.split_seed)[0]
+    sac = dataclasses.replace(TINY.sac, max_steps=300, final_learning_rate=1e-4, refine_every=0)
+    path = se.train_expert(dataclasses.replace(TINY, sac=sac), 0, task, tmp_path, progress=lambda s: None)
+    model = SAC.load(Path(path) / se.MODEL_FILE, device="cpu")
+    want = ss.learning_rate_at(sac.learning_rate, 1e-4, 200, 300)  # the last chunk: steps 200-300
+    for opt in (model.actor.optimizer, model.critic.optimizer):
+        assert [g["lr"] for g in opt.param_groups] == [pytest.approx(want)]
+
+
 def test_evaluation_steps_are_dense_early():
-    assert se.eval_steps(4000, 1000, 500, 2000) == [500, 1000, 1500, 2000, 3000, 4000]
-    assert se.eval_steps(2500, 1000, 500, 0) == [1000, 2000, 2500]  # the budget's end is always evaluated
-    assert se.eval_steps(200, 100, 500, 5000) == [100, 200]  # no dense step inside a short budget
+    assert ss.eval_steps(4000, 1000, 500, 2000) == [500, 1000, 1500, 2000, 3000, 4000]
+    assert ss.eval_steps(2500, 1000, 500, 0) == [1000, 2000, 2500]  # the budget's end is always evaluated
+    assert ss.eval_steps(200, 100, 500, 5000) == [100, 200]  # no dense step inside a short budget
     with pytest.raises(ValueError, match="eval_every"):
-        se.eval_steps(1000, 0, 500, 0)
+        ss.eval_steps(1000, 0, 500, 0)
 
 
 def test_expected_expert_steps_follow_the_stopping_rule():

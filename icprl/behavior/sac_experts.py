@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,6 +27,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from icprl.behavior.sac_schedule import (
+    best_window_end,
+    branch_points,
+    choose_snapshots,
+    converged_return,
+    eval_steps,
+    has_converged,
+    learning_rate_at,
+)
 from icprl.config import MetaWorldConfig, SACConfig, config_hash, to_dict
 from icprl.store import io, schema, storage
 from icprl.tasks import metaworld_reach as mw
@@ -35,88 +44,6 @@ if TYPE_CHECKING:  # SB3 (with pandas: 0.7 s) loads where an expert trains or lo
     from stable_baselines3 import SAC
 
 MODEL_FILE, ACTORS_FILE, HISTORY_FILE = "sac_final.zip", "actors.pt", "history.json"
-
-
-# ------------------------------------------------------------------------------------ pure helpers
-def choose_snapshots(returns: Sequence[float], reference: float, fractions: Sequence[float]) -> list[int]:
-    """Index of the snapshot whose return is closest to ``f * reference``, for each fraction f
-    (the earliest among ties)."""
-    r = np.asarray(returns, dtype=np.float64)
-    if r.size == 0:
-        raise ValueError("no snapshots to choose from")
-    return [int(np.argmin(np.abs(r - f * reference))) for f in fractions]
-
-
-def converged_return(returns: Sequence[float], last: int = 3) -> float:
-    """The converged return: the mean of the last ``last`` evaluations (each already a mean over
-    ``sac.eval_episodes`` stochastic episodes; SAC's return still moves between evaluations)."""
-    if not returns:
-        raise ValueError("no evaluations")
-    return float(np.mean(returns[-last:]))
-
-
-def has_converged(
-    returns: Sequence[float], successes: Sequence[float], patience: int, tol: float, bar: float = 1.0
-) -> bool:
-    """True when the last ``patience`` evaluations all had a success rate of at least ``bar`` and none
-    improved the best earlier return by more than ``tol`` (relative). ``patience = 0`` never converges
-    (fixed budget)."""
-    if patience <= 0 or len(returns) <= patience:
-        return False
-    best_before = max(returns[:-patience])
-    recent = returns[-patience:]
-    return all(s >= bar for s in successes[-patience:]) and max(recent) <= best_before * (1 + tol)
-
-
-def best_window_end(returns: Sequence[float], successes: Sequence[float], first: int, size: int) -> int:
-    """Index of the last evaluation of the best run of ``size`` evaluations in a row among those from
-    index ``first`` on: the highest mean success, then the highest mean return, the latest among
-    exact ties. The last index where fewer than ``size`` evaluations are eligible."""
-    if size < 1:
-        raise ValueError(f"sac.best_window must be >= 1 here, got {size}")
-    n = len(returns)
-    if len(successes) != n or n == 0:
-        raise ValueError(f"{n} returns and {len(successes)} success rates: need as many, at least one")
-    ends = range(max(first, 0) + size - 1, n)
-    if not ends:
-        return n - 1
-    key = lambda e: (float(np.mean(successes[e - size + 1 : e + 1])), float(np.mean(returns[e - size + 1 : e + 1])), e)  # noqa: E731
-    return max(ends, key=key)
-
-
-def eval_steps(max_steps: int, every: int, dense_every: int, dense_until: int) -> list[int]:
-    """The training steps after which the policy is evaluated and snapshotted: every ``dense_every``
-    up to ``dense_until`` (early training, where the low-quality snapshots lie), then every ``every``,
-    and ``max_steps`` last."""
-    if every < 1 or dense_every < 1:
-        raise ValueError(f"sac.eval_every and sac.dense_eval_every must be >= 1, got {every} and {dense_every}")
-    dense = range(dense_every, min(dense_until, max_steps) + 1, dense_every)
-    start = dense[-1] if dense else 0
-    return sorted({*dense, *range(start + every, max_steps + 1, every), max_steps})
-
-
-def branch_points(
-    returns: Sequence[float],
-    eligible: Sequence[int],
-    chosen: Sequence[int],
-    reference: float,
-    fractions: Sequence[float],
-    tol: float,
-) -> list[tuple[int, int] | None]:
-    """Where to search again for each fraction's snapshot: ``(start, end)`` evaluation indices, the
-    last one below the target ``f * reference`` and the first eligible one at or above it, for each
-    fraction whose chosen snapshot (``chosen``, indices into ``returns``) is further than ``tol`` of
-    the reference from the target; ``None`` where it is close enough or no eligible evaluation
-    reached the target. Training from ``start`` towards ``end``'s step crosses the target."""
-    out: list[tuple[int, int] | None] = []
-    for f, c in zip(fractions, chosen, strict=True):
-        target = f * reference
-        if abs(returns[c] - target) <= tol * abs(reference):
-            out.append(None)
-            continue
-        above = [i for i in eligible if returns[i] >= target]
-        out.append((above[0] - 1, above[0]) if above and above[0] >= 1 else None)
-    return out
 
 
 def _sac_state(model: SAC) -> dict[str, Any]:
@@ -214,6 +141,7 @@ def train_expert(
     eval_envs = [mw.make_env(m.env_name, task, m.horizon) for _ in range(sc.eval_episodes)]
     from stable_baselines3 import SAC
     from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.utils import ConstantSchedule
 
     model = SAC(
         "MlpPolicy",
@@ -231,6 +159,13 @@ def train_expert(
     )
     # SB3 otherwise configures a logger on every learn() call, each making an empty /tmp/SB3-<time> folder
     model.set_logger(Logger(folder=None, output_formats=[]))
+
+    def learn(n: int) -> None:
+        """``n`` more environment steps at the learning rate of the step they start from."""
+        if sc.final_learning_rate is not None:  # what SB3's train() sets its optimizers to
+            lr = learning_rate_at(sc.learning_rate, sc.final_learning_rate, model.num_timesteps, sc.max_steps)
+            model.lr_schedule = ConstantSchedule(lr)
+        model.learn(n, reset_num_timesteps=False)
 
     @torch.no_grad()
     def measure(step: int, seconds: float) -> dict[str, float]:
@@ -256,7 +191,7 @@ def train_expert(
     converged = False
     steps = 0
     for target in eval_steps(sc.max_steps, sc.eval_every, sc.dense_eval_every, sc.dense_eval_until):
-        model.learn(target - steps, reset_num_timesteps=False)
+        learn(target - steps)
         steps = target
         history.append(measure(steps, time.perf_counter() - t0))
         snapshots.append(copy.deepcopy(model.actor.state_dict()))
@@ -308,7 +243,7 @@ def train_expert(
             _restore_sac_state(model, states[start])
             at, candidates = history[start]["step"], [picks[k]]
             while at < history[end]["step"]:
-                model.learn(min(sc.refine_every, history[end]["step"] - at), reset_num_timesteps=False)
+                learn(min(sc.refine_every, history[end]["step"] - at))
                 at = model.num_timesteps
                 h = measure(at, time.perf_counter() - t0)
                 if at > sc.learning_starts:
