@@ -1,6 +1,7 @@
 """Train (or find cached) the Meta-World SAC experts of some tasks and report how good they are.
 
     python jobs/train_experts.py --preset paper --tasks 0,1
+    python jobs/train_experts.py --preset laptop --tasks 4,5 --set metaworld.sac.final_learning_rate=1e-4
 
 Uses the same Ray actors and cache (``<storage>/experts/<hash>``) as the Meta-World study, so experts
 trained here are reused by ``jobs/full_sweep.py`` with the same preset. For each expert it prints the
@@ -23,7 +24,7 @@ import numpy as np
 
 from icprl.app import flags
 from icprl.behavior import sac_experts
-from icprl.config import locations, preset
+from icprl.config import locations, preset, settings
 from icprl.runtime import cluster, experts
 from icprl.store import storage
 from icprl.tasks import metaworld_reach as mw
@@ -39,8 +40,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=flags.positive, default=10)
     ap.add_argument("--address", default=None)
     ap.add_argument("--num-cpus", type=flags.positive, default=None)
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field as the sweep's --set does, e.g. --set metaworld.sac.final_learning_rate=1e-4",
+    )
     args = ap.parse_args(argv)
-    m = preset(args.preset).metaworld
+    try:
+        cfg = settings.apply(preset(args.preset), args.sets)
+    except settings.SettingError as e:
+        print(e, file=sys.stderr)
+        return 2
+    m = cfg.metaworld
+    problem = m.sac.problem("metaworld.sac.")
+    if problem:
+        print(problem, file=sys.stderr)
+        return 2
     vecs = mw.task_vectors(m.env_name, m.n_tasks, m.split_seed)
     try:
         ids = [int(t) for t in args.tasks.split(",") if t.strip()]

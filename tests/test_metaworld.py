@@ -215,15 +215,15 @@ def test_an_unconverged_run_keeps_its_best_window(tmp_path):
 
 
 def test_learning_rate_falls_linearly_to_its_final_value():
-    assert ss.learning_rate_at(1e-3, None, 700, 1000) == 1e-3  # constant by default
+    assert ss.learning_rate_at(1e-3, 0.0, 700, 1000) == 1e-3  # constant by default
     assert ss.learning_rate_at(1e-3, 1e-4, 0, 1000) == 1e-3
     assert ss.learning_rate_at(1e-3, 1e-4, 500, 1000) == pytest.approx(5.5e-4)
     assert ss.learning_rate_at(1e-3, 1e-4, 1000, 1000) == pytest.approx(1e-4)
     assert ss.learning_rate_at(1e-3, 1e-4, 5000, 1000) == pytest.approx(1e-4)  # refinement past the budget
     assert SACConfig(final_learning_rate=2e-3).problem() == (
-        "sac.final_learning_rate = 0.002: must be in (0, sac.learning_rate = 0.001]"
+        "sac.final_learning_rate = 0.002: must be 0 (off) or in (0, sac.learning_rate = 0.001]"
     )
-    # left at None it is not hashed: the experts trained before the field existed stay cached
+    # left at 0 it is not hashed: the experts trained before the field existed stay cached
     assert "final_learning_rate" not in hash_view(SACConfig, to_dict(SACConfig()))
     assert se.expert_digest(TINY, np.zeros(6)) != se.expert_digest(
         dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, final_learning_rate=1e-4)), np.zeros(6)
@@ -500,3 +500,9 @@ def test_train_experts_job_reports_its_experts(tmp_path):
     (row,) = [line for line in out.stdout.splitlines() if line.startswith("| 0 |")]
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[1] == "300" and len(cells) == 8 and cells[7].count("@") == 3
+    bad = subprocess.run(
+        [*cmd, "--storage", str(tmp_path / "bad"), "--set", "metaworld.sac.final_learning_rate=5e-3"],
+        capture_output=True, text=True, timeout=120, cwd=tmp_path,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "metaworld.sac.final_learning_rate = 0.005" in bad.stderr
+    assert not (tmp_path / "bad").exists()  # refused before Ray starts or anything is written

@@ -162,7 +162,7 @@ def train_expert(
 
     def learn(n: int) -> None:
         """``n`` more environment steps at the learning rate of the step they start from."""
-        if sc.final_learning_rate is not None:  # what SB3's train() sets its optimizers to
+        if sc.final_learning_rate > 0:  # what SB3's train() sets its optimizers to
             lr = learning_rate_at(sc.learning_rate, sc.final_learning_rate, model.num_timesteps, sc.max_steps)
             model.lr_schedule = ConstantSchedule(lr)
         model.learn(n, reset_num_timesteps=False)

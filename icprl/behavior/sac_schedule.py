@@ -56,10 +56,10 @@ def best_window_end(returns: Sequence[float], successes: Sequence[float], first:
     return max(ends, key=key)
 
 
-def learning_rate_at(learning_rate: float, final: float | None, step: int, max_steps: int) -> float:
-    """SAC's learning rate at ``step``: constant where ``final`` is None, else linear from ``learning_rate``
+def learning_rate_at(learning_rate: float, final: float, step: int, max_steps: int) -> float:
+    """SAC's learning rate at ``step``: constant where ``final`` is 0, else linear from ``learning_rate``
     at step 0 to ``final`` at ``max_steps`` (and ``final`` after it)."""
-    if final is None:
+    if final <= 0:
         return learning_rate
     f = min(max(step / max_steps, 0.0), 1.0) if max_steps > 0 else 1.0
     return learning_rate + f * (final - learning_rate)

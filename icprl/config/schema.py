@@ -229,8 +229,8 @@ class SACConfig:
     return is that window's mean, and the behavior snapshots come from before its end. 0: keep the
     last. Runs without a criterion (``converge_patience`` = 0, a fixed budget) keep their last."""
     learning_rate: float = 1e-3
-    final_learning_rate: float | None = field(default=None, metadata={NEUTRAL: True})
-    """None: a constant ``learning_rate``. Otherwise the learning rate falls linearly from
+    final_learning_rate: float = field(default=0.0, metadata={NEUTRAL: True})
+    """0: a constant ``learning_rate``. Otherwise the learning rate falls linearly from
     ``learning_rate`` at step 0 to this at ``max_steps`` (set for each training chunk, between
     evaluations), so that a run that has found the goal drifts less off it."""
     batch_size: int = 128
@@ -264,9 +264,9 @@ class SACConfig:
         for key in ("eval_every", "dense_eval_every", "eval_episodes"):
             if getattr(self, key) < 1:
                 return f"{prefix}{key} = {getattr(self, key)}: must be >= 1"
-        if self.final_learning_rate is not None and not 0 < self.final_learning_rate <= self.learning_rate:
+        if not 0 <= self.final_learning_rate <= self.learning_rate:
             return (
-                f"{prefix}final_learning_rate = {self.final_learning_rate}: must be in "
+                f"{prefix}final_learning_rate = {self.final_learning_rate}: must be 0 (off) or in "
                 f"(0, {prefix}learning_rate = {self.learning_rate}]"
             )
         if self.best_window < 0:
