@@ -12,6 +12,9 @@ import os
 # Ray folds log lines that differ only in numbers into "[repeated Nx]", which hides all but one
 # expert actor's progress in the log file; it reads this when ray is first imported
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+# Ctrl-C: Tune's own handler would stop the trials and let the sweep report them as failed trials; without
+# it the driver gets the KeyboardInterrupt and says it was interrupted (``interrupted``)
+os.environ.setdefault("TUNE_DISABLE_SIGINT_HANDLER", "1")
 
 import re  # noqa: E402
 import sys  # noqa: E402
@@ -317,5 +320,19 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
+def interrupted() -> int:
+    """Ctrl-C: one line instead of a traceback (the MLflow sweep run was already closed as KILLED)."""
+    print(
+        "\nInterrupted. The experts and datasets it finished are reused by any later run; the same command "
+        "with --resume also reuses its finished fits.",
+        file=sys.stderr,
+    )
+    return 130
+
+
 if __name__ == "__main__":
-    exit_now(main())
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        code = interrupted()
+    exit_now(code)

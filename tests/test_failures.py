@@ -39,3 +39,35 @@ def test_a_failing_trial_is_reported_in_one_line(tmp_path):
     client = MlflowClient(tracking_uri=uri)
     (sweep,) = client.search_runs([client.get_experiment_by_name("icprl").experiment_id], "tags.kind = 'sweep'")
     assert sweep.info.status == "FAILED"
+
+
+@pytest.mark.slow
+def test_ctrl_c_ends_the_sweep_in_one_line(tmp_path):
+    """Ctrl-C (SIGINT to the terminal's process group) mid-trials: exit status 130, a line that says what is
+    kept and how to go on, no Python traceback, and the sweep's MLflow run closed as KILLED."""
+    import os
+    import signal
+    import time
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cmd = [sys.executable, str(ROOT / "jobs" / "full_sweep.py"), "--preset", "smoke", "--studies", "dueling_bandit",
+           "--storage", str(tmp_path / "store"), "--tracking-uri", uri]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, env=job_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    seen, deadline = [], time.time() + 300
+    for line in proc.stdout:
+        seen.append(line)
+        if "trial started: " in line:
+            break
+        assert time.time() < deadline, "no trial started"
+    os.killpg(proc.pid, signal.SIGINT)
+    rest, _ = proc.communicate(timeout=120)
+    out = "".join(seen) + rest
+    assert proc.returncode == 130, out[-3000:]
+    assert "Traceback (most recent call last)" not in out, out[-3000:]
+    assert "Interrupted. The experts and datasets it finished are reused by any later run" in out
+    client = MlflowClient(tracking_uri=uri)
+    (sweep,) = client.search_runs([client.get_experiment_by_name("icprl").experiment_id], "tags.kind = 'sweep'")
+    assert sweep.info.status == "KILLED"
