@@ -173,10 +173,11 @@ def _run(plan: cli.Plan, name: str, logs: Path, logger) -> int:
             est = cli.estimate_seconds(plan, cpus, costs)
             console.line(f"estimated time: {cli.describe_estimate(est, cpus)}")
             _warn_local_storage(cfg.storage, log)
-        except BaseException:  # no sweep ran: its MLflow run, if it opened, ends FAILED rather than RUNNING
+        except BaseException as e:  # no sweep ran: its MLflow run, if it opened, ends FAILED (or KILLED), not RUNNING
             if opening.exception() is None:
+                end = "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED"
                 tracking.close_sweep(
-                    cfg.tracking, cfg.tracking.experiment, opening.result(), [], [], {}, logs, cfg.preset, {}, "FAILED"
+                    cfg.tracking, cfg.tracking.experiment, opening.result(), [], [], {}, logs, cfg.preset, {}, end
                 )
             raise
         sweep_id = opening.result()

@@ -225,6 +225,9 @@ def test_learning_rate_falls_linearly_to_its_final_value():
     )
     # left at 0 it is not hashed: the experts trained before the field existed stay cached
     assert "final_learning_rate" not in hash_view(SACConfig, to_dict(SACConfig()))
+    assert "final_learning_rate" not in mwdata.data_fields(TINY, mwdata.DATA_FIELDS)["sac"]  # nor a dataset's
+    tuned = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, final_learning_rate=1e-4))
+    assert mwdata.data_fields(tuned, mwdata.DATA_FIELDS)["sac"]["final_learning_rate"] == 1e-4
     assert se.expert_digest(TINY, np.zeros(6)) != se.expert_digest(
         dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, final_learning_rate=1e-4)), np.zeros(6)
     )

@@ -24,7 +24,7 @@ import torch
 
 from icprl.behavior import sac_experts
 from icprl.behavior.sac_experts import Expert
-from icprl.config import QUALITIES, MetaWorldConfig, config_hash, to_dict
+from icprl.config import QUALITIES, MetaWorldConfig, config_hash, hash_view, to_dict
 from icprl.store import columns, io, schema, storage
 from icprl.tasks import metaworld_reach as mw
 from icprl.tasks import teachers
@@ -202,6 +202,13 @@ DATA_FIELDS = (
 """The MetaWorldConfig fields a dataset depends on (its hash); model and training settings are not."""
 
 
+def data_fields(m: MetaWorldConfig, fields: tuple[str, ...]) -> dict[str, Any]:
+    """``fields`` of ``m`` as every config hash reads them (:func:`~icprl.config.hash_view`: a setting
+    added at a default that changes nothing, such as ``sac.final_learning_rate = 0``, leaves them as
+    they were, so the datasets made before it stay cached)."""
+    return {k: v for k, v in hash_view(MetaWorldConfig, to_dict(m)).items() if k in fields}
+
+
 class MWBatch(NamedTuple):
     obs: torch.Tensor
     next_obs: torch.Tensor
@@ -321,7 +328,7 @@ def plan(m: MetaWorldConfig, experts: dict[int, str], pretrain_teacher: str = te
         for t in splits[tasks_of]:
             for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
                 shards.append(MWShard(split, t, q, (f, f), m.eval_contexts_per_task, (m.data_seed, j, t, qi), dep.name))
-    data_part = {k: v for k, v in to_dict(m).items() if k in DATA_FIELDS}
+    data_part = data_fields(m, DATA_FIELDS)
     fit_digest, digest = digests(data_part, TABLE, experts, len(tasks), pre, dep)
     return MWPlan(
         digest, m, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name), teachers.record(pre, dep, None),
