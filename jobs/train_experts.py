@@ -40,14 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=flags.positive, default=10)
     ap.add_argument("--address", default=None)
     ap.add_argument("--num-cpus", type=flags.positive, default=None)
-    ap.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field as the sweep's --set does, e.g. --set metaworld.sac.final_learning_rate=1e-4",
-    )
+    flags.add_set(ap, "metaworld.sac.final_learning_rate=1e-4")
     args = ap.parse_args(argv)
     try:
         cfg = settings.apply(preset(args.preset), args.sets)

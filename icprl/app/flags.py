@@ -50,14 +50,7 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
         "--space", action="append", default=[], help="a tune_spaces/*.json file; its study runs the file's grid"
     )
     ap.add_argument("--ablation", default=None, help="run this grid of each --space file (e.g. lambda_nonpreferred)")
-    ap.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one config field, e.g. --set train.lr=3e-4 (repeatable; see icprl/config.py)",
-    )
+    add_set(ap, "train.lr=3e-4")
     ap.add_argument(
         "--check",
         action="store_true",
@@ -117,3 +110,15 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
     )
     ap.add_argument("--verbose", action="store_true", help="print Ray's own output too (default: to the log file)")
     return ap
+
+
+def add_set(ap: argparse.ArgumentParser, example: str) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.sets``, parsed later by :func:`icprl.config.settings.apply`."""
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override one config field, e.g. --set {example} (repeatable; fields: icprl/config/schema.py)",
+    )
