@@ -479,6 +479,19 @@ def test_expert_actors_cache_and_retry_a_killed_actor(ray_local, tmp_path):
     ray.kill(actor)
 
 
+def test_an_experts_line_says_when_its_stopping_rule_was_not_met():
+    e = {"steps": 30000, "train_seconds": 433.0, "converged_return": 1243.16, "converged_success": 0.5333}
+    rule = {**e, "sac": {"converge_patience": 3}}
+    # task 20 of 2026-12-21's decaying-rate run: its best window ended at its last step
+    assert experts.done_line({**rule, "converged": False, "kept_step": 30000}) == (
+        "30000 steps in 433s, not converged, kept step 30000, converged return 1243.2, success 0.53"
+    )
+    assert "not converged, kept step 12000," in experts.done_line({**rule, "converged": False, "kept_step": 12000})
+    assert "not converged" not in experts.done_line({**rule, "converged": True, "kept_step": 30000})
+    fixed = {**e, "sac": {"converge_patience": 0}, "converged": False, "kept_step": 30000}  # a fixed budget
+    assert "not converged" not in experts.done_line(fixed)
+
+
 def test_presets_budget_sac_scratch_within_the_expert_run():
     for name in ("smoke", "laptop", "paper"):
         m = preset(name).metaworld

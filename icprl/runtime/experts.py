@@ -54,11 +54,18 @@ def train_experts(m: Any, tasks: Any, root: str | Path, progress: Callable[[str]
     ):
         paths[t] = path
         e = io.read_manifest(path)
-        progress(
-            f"experts: task {t} done ({len(paths)}/{len(tasks)}): {e['steps']} steps in {e['train_seconds']:.0f}s, "
-            + ("" if sac_experts.kept_step(e) == e["steps"] else f"not converged, kept step {e['kept_step']}, ")
-            + f"converged return {e['converged_return']:.1f}, success {e['converged_success']:.2f}"
-        )
+        progress(f"experts: task {t} done ({len(paths)}/{len(tasks)}): " + done_line(e))
     for a in actors:
         ray.kill(a)
     return paths
+
+
+def done_line(e: dict[str, Any]) -> str:
+    """An expert's manifest in one line. A run with a stopping rule that never met it says so, also where
+    its best window ends at its last step (the line once read as converged there)."""
+    missed = e.get("sac", {}).get("converge_patience", 0) > 0 and not e.get("converged", True)
+    return (
+        f"{e['steps']} steps in {e['train_seconds']:.0f}s, "
+        + (f"not converged, kept step {sac_experts.kept_step(e)}, " if missed else "")
+        + f"converged return {e['converged_return']:.1f}, success {e['converged_success']:.2f}"
+    )
