@@ -202,11 +202,11 @@ DATA_FIELDS = (
 """The MetaWorldConfig fields a dataset depends on (its hash); model and training settings are not."""
 
 
-def data_fields(m: MetaWorldConfig, fields: tuple[str, ...]) -> dict[str, Any]:
-    """``fields`` of ``m`` as every config hash reads them (:func:`~icprl.config.hash_view`: a setting
-    added at a default that changes nothing, such as ``sac.final_learning_rate = 0``, leaves them as
-    they were, so the datasets made before it stay cached)."""
-    return {k: v for k, v in hash_view(MetaWorldConfig, to_dict(m)).items() if k in fields}
+def data_fields(section: Any, fields: tuple[str, ...]) -> dict[str, Any]:
+    """``fields`` of a config section (a dataclass) as every config hash reads them
+    (:func:`~icprl.config.hash_view`: a setting added at a default that changes nothing, such as
+    ``sac.final_learning_rate = 0``, leaves them as they were, so the datasets made before it stay cached)."""
+    return {k: v for k, v in hash_view(type(section), to_dict(section)).items() if k in fields}
 
 
 class MWBatch(NamedTuple):

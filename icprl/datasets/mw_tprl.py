@@ -21,7 +21,7 @@ import pyarrow as pa
 import torch
 
 from icprl.behavior.sac_experts import Expert
-from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, MWTPRLConfig, hash_view, to_dict
+from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, MWTPRLConfig, to_dict
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets.metaworld import PRETRAIN, ExpertPlan, manifest_of, pretrain_chunks, tasks_and_split, trajectories
 from icprl.datasets.pairs import PairBatch, same_task_partners
@@ -171,7 +171,7 @@ def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
             shards.append(MWTPRLShard("test", task, q, f, t.eval_pairs_per_task, (m.data_seed, 12, task, qi), dep.name))
     data = {
         "metaworld": mwdata.data_fields(m, MW_DATA_FIELDS),
-        "metaworld_tprl": {k: v for k, v in hash_view(MWTPRLConfig, to_dict(t)).items() if k in TPRL_DATA_FIELDS},
+        "metaworld_tprl": mwdata.data_fields(t, TPRL_DATA_FIELDS),
     }
     fit_digest, digest = mwdata.digests(data, TABLE, experts, len(tasks), pre, dep)
     return Plan(
