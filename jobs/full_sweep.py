@@ -17,6 +17,7 @@ os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 os.environ.setdefault("TUNE_DISABLE_SIGINT_HANDLER", "1")
 
 import re  # noqa: E402
+import signal  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from concurrent.futures import ThreadPoolExecutor  # noqa: E402
@@ -77,6 +78,7 @@ def search(plan: cli.Plan, logs: Path) -> int:
     )
     with runtime_log.capture(logs / "ray.log", args.verbose) as out:
         cluster.init_ray(args.address, args.num_cpus)
+        stop_on_sigterm()
         print(f"Ray's own output: {logs / 'ray.log'}", file=out, flush=True)
         say = lambda m: print(f"{spec.study}: {m}", file=out, flush=True)  # noqa: E731
         data = driver.prepare_data(driver.StudyRun(study, cfg, say=say, dataset=args.dataset))
@@ -168,6 +170,7 @@ def _run(plan: cli.Plan, name: str, logs: Path, logger) -> int:
         )  # fmt: skip
         try:
             cluster.init_ray(args.address, args.num_cpus)
+            stop_on_sigterm()
             cpus = cluster.cluster_cpus()
             costs = cli.costs(plan)  # each study's work: the estimate here, the trials' stage names below
             est = cli.estimate_seconds(plan, cpus, costs)
@@ -321,19 +324,35 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
-def interrupted() -> int:
-    """Ctrl-C: one line instead of a traceback (the MLflow sweep run was already closed as KILLED)."""
+class Stopped(KeyboardInterrupt):
+    """SIGTERM (``ray job stop``, ``kill``): the sweep ends as on Ctrl-C, its MLflow run KILLED."""
+
+
+def stop_on_sigterm() -> None:
+    """SIGTERM raises :class:`Stopped` in the driver. Called after ``ray.init``: Ray's own handler exits
+    at once (the sweep's MLflow run closed FAILED) and its core prints a C++ stack dump first."""
+
+    def stop(signum: int, frame: object) -> None:
+        raise Stopped()
+
+    signal.signal(signal.SIGTERM, stop)
+
+
+def interrupted(e: KeyboardInterrupt) -> int:
+    """Ctrl-C or SIGTERM: one line instead of a traceback (the MLflow sweep run was already closed as
+    KILLED); exit status 130 or 143, as a shell gives a command killed by the signal."""
+    what = "Stopped (SIGTERM)" if isinstance(e, Stopped) else "Interrupted"
     print(
-        "\nInterrupted. The experts and datasets it finished are reused by any later run; the same command "
+        f"\n{what}. The experts and datasets it finished are reused by any later run; the same command "
         "with --resume also reuses its finished fits.",
         file=sys.stderr,
     )
-    return 130
+    return 143 if isinstance(e, Stopped) else 130
 
 
 if __name__ == "__main__":
     try:
         code = main()
-    except KeyboardInterrupt:
-        code = interrupted()
+    except KeyboardInterrupt as e:
+        code = interrupted(e)
     exit_now(code)

@@ -42,9 +42,11 @@ def test_a_failing_trial_is_reported_in_one_line(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_ends_the_sweep_in_one_line(tmp_path):
-    """Ctrl-C (SIGINT to the terminal's process group) mid-trials: exit status 130, a line that says what is
-    kept and how to go on, no Python traceback, and the sweep's MLflow run closed as KILLED."""
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_ends_the_sweep_in_one_line(tmp_path, sig):
+    """Ctrl-C (SIGINT to the terminal's process group) mid-trials, or SIGTERM to the driver (``kill``,
+    ``ray job stop``): exit status 130 or 143, a line that says what is kept and how to go on, no
+    Python traceback nor Ray's C++ stack dump, and the sweep's MLflow run closed as KILLED."""
     import os
     import signal
     import time
@@ -62,12 +64,16 @@ def test_ctrl_c_ends_the_sweep_in_one_line(tmp_path):
         if "trial started: " in line:
             break
         assert time.time() < deadline, "no trial started"
-    os.killpg(proc.pid, signal.SIGINT)
+    if sig == "SIGINT":  # the terminal's Ctrl-C: the whole group, local Ray's processes too
+        os.killpg(proc.pid, signal.SIGINT)
+    else:  # ``kill PID``; ``ray job stop`` signals the driver and its children, not a cluster's Ray
+        os.kill(proc.pid, signal.SIGTERM)
     rest, _ = proc.communicate(timeout=120)
     out = "".join(seen) + rest
-    assert proc.returncode == 130, out[-3000:]
-    assert "Traceback (most recent call last)" not in out, out[-3000:]
-    assert "Interrupted. The experts and datasets it finished are reused by any later run" in out
+    assert proc.returncode == {"SIGINT": 130, "SIGTERM": 143}[sig], out[-3000:]
+    assert "Traceback (most recent call last)" not in out and "received at time" not in out, out[-3000:]
+    said = {"SIGINT": "Interrupted", "SIGTERM": "Stopped (SIGTERM)"}[sig]
+    assert f"{said}. The experts and datasets it finished are reused by any later run" in out
     client = MlflowClient(tracking_uri=uri)
     (sweep,) = client.search_runs([client.get_experiment_by_name("icprl").experiment_id], "tags.kind = 'sweep'")
     assert sweep.info.status == "KILLED"

@@ -25,9 +25,11 @@ from icprl.report.records import StudyReport
 def _start(log_file: str | None) -> None:
     """The process's start: its output and MLflow's log lines into ``log_file`` (the sweep's log, as the
     driver's are while a sweep runs), and the imports logging a report needs, before the first report.
-    Ctrl-C in the terminal reaches this process too: it is the driver's to handle (it closes this pool),
-    so a report being logged is finished rather than cut off with a traceback."""
+    Ctrl-C in the terminal, and ``ray job stop``'s SIGTERM (sent to the driver's every child), reach this
+    process too: they are the driver's to handle (it closes this pool), so a report being logged is
+    finished rather than cut off with a traceback."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if log_file is not None:
         import logging
         import sys
