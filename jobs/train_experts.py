@@ -69,16 +69,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"--storage {args.storage!r}: {e}", file=sys.stderr)
         return 2
     cluster.init_ray(args.address, args.num_cpus)
-    # train_experts numbers tasks by position: pass the chosen ones, then map back
-    paths = experts.train_experts(m, vecs[ids], storage.join(storage.root(root), "experts"), print)
+    paths = experts.train_experts(m, vecs[ids], storage.join(storage.root(root), "experts"), print, ids)
     print(
         "| task | steps | train seconds | converged return | success (last 3 evals) | "
         f"deterministic success | stochastic success ({args.episodes} episodes) | "
         "low / medium / high snapshot (% of converged, step) |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    for pos, t in enumerate(ids):
-        expert = sac_experts.Expert.load(paths[pos])
+    for t in ids:
+        expert = sac_experts.Expert.load(paths[t])
         e = expert.manifest
         det_ret, det_succ = mw.episodes(expert.act, [mw.make_env(m.env_name, vecs[t], m.horizon)])
         envs = [mw.make_env(m.env_name, vecs[t], m.horizon) for _ in range(args.episodes)]

@@ -4,6 +4,7 @@ the Gaussian policy, and the data and objectives on a real (tiny) expert."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from pathlib import Path
@@ -212,6 +213,53 @@ def test_an_unconverged_run_keeps_its_best_window(tmp_path):
     expert = se.Expert.load(path)
     det, _ = mw.episodes(expert.act, [mw.make_env(TINY.env_name, task, TINY.horizon)])
     assert det[0] == hist[best]["det_return"] != hist[5]["det_return"]
+
+
+def test_the_retry_rules_and_the_kept_attempt():
+    assert ss.needs_retry(0.83, 0.9) and not ss.needs_retry(0.9, 0.9) and not ss.needs_retry(1.0, 0.9)
+    assert ss.best_attempt([0.5, 0.9], [1300.0, 1000.0]) == 1  # success first
+    assert ss.best_attempt([0.9, 0.9], [1000.0, 1300.0]) == 1  # then return
+    assert ss.best_attempt([0.9, 0.9], [1000.0, 1000.0]) == 0  # then the first
+    with pytest.raises(ValueError, match="one return per attempt"):
+        ss.best_attempt([0.5], [])
+    assert SACConfig(retries=-1).problem() == "sac.retries = -1: must be >= 0"
+    # attempt 0 is the expert without retries (cached experts stay cached); attempt 1 is the next seed
+    with_retry = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, retries=2))
+    task = np.zeros(6)
+    assert se.expert_digest(with_retry, task) == se.expert_digest(TINY, task)
+    seed1 = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, seed=1))
+    assert se.expert_digest(with_retry, task, 1) == se.expert_digest(seed1, task) != se.expert_digest(TINY, task)
+    assert "retries" not in hash_view(SACConfig, to_dict(SACConfig()))  # 0: no digest changes
+    assert mwdata.data_fields(with_retry, mwdata.DATA_FIELDS)["sac"]["retries"] == 2  # datasets: a new one
+
+
+def test_an_expert_that_misses_is_trained_again_with_the_next_seed(tiny_expert):
+    """With ``sac.retries`` an expert whose attempt 0 misses the success bar is trained again from
+    scratch with the next seed, attempt 0 coming from the cache; the kept attempt is the better one, a
+    second call finds it without training, and SAC from scratch reads attempt 0's run."""
+    path, task = tiny_expert
+    first = io.read_manifest(path)
+    assert first["converged_success"] < TINY.sac.converge_success  # 200 steps: attempt 0 misses
+    m = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, retries=1))
+    assert se.cached_expert(m, task, path.parent) is None  # attempt 1 is still to train
+    lines: list[str] = []
+    kept = se.train_expert(m, 0, task, path.parent, progress=lines.append)
+    assert "cache hit" in lines[0] and "training again from scratch with seed 1" in lines[1]
+    second = io.read_manifest(path.parent / se.expert_digest(m, task, 1))
+    assert second["sac"]["seed"] == 1 and second["task_id"] == 0
+    assert (second["converged_success"], second["converged_return"]) != (
+        first["converged_success"],
+        first["converged_return"],
+    ), "both seeds gave the same run: the test would not tell which one is kept"
+    better = max((first, second), key=lambda e: (e["converged_success"], e["converged_return"]))
+    assert io.read_manifest(kept)["hash"] == better["hash"] and f"seed {better['sac']['seed']} of 2" in lines[-1]
+    assert se.cached_expert(m, task, path.parent) == kept
+    again: list[str] = []
+    assert se.train_expert(m, 0, task, path.parent, progress=again.append) == kept
+    assert all("cache hit" in s for s in again if "step" in s) and not any("step 100" in s for s in again)
+    retry = path.parent / se.expert_digest(m, task, 1)
+    assert se.first_attempt(m, {**second, "path": str(retry)}) == path  # the baseline's run is seed 0's
+    assert se.first_attempt(m, {**first, "path": str(path)}) == str(path)
 
 
 def test_learning_rate_falls_linearly_to_its_final_value():
@@ -502,20 +550,23 @@ def test_presets_budget_sac_scratch_within_the_expert_run():
 @pytest.mark.slow
 def test_train_experts_job_reports_its_experts(tmp_path):
     """``jobs/train_experts.py`` as the README runs it (smoke preset, one task): it trains the expert,
-    then prints its row with both success rates and the snapshots' measured fractions."""
+    then prints its row with both success rates and the snapshots' measured fractions. The expert carries
+    its own task id, not its position in ``--tasks`` (the sweep reads experts by their manifest's id)."""
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, str(root / "jobs" / "train_experts.py"), "--preset", "smoke", "--tasks", "0"]
+    cmd = [sys.executable, str(root / "jobs" / "train_experts.py"), "--preset", "smoke", "--tasks", "1"]
     out = subprocess.run(
         [*cmd, "--storage", str(tmp_path), "--num-cpus", "1", "--episodes", "2"],
         capture_output=True, text=True, timeout=600, cwd=tmp_path,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
-    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| 0 |")]
+    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| 1 |")]
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[1] == "300" and len(cells) == 8 and cells[7].count("@") == 3
+    (manifest,) = (tmp_path / "experts").glob("*/manifest.json")
+    assert json.loads(manifest.read_text())["task_id"] == 1
     bad = subprocess.run(
         [*cmd, "--storage", str(tmp_path / "bad"), "--set", "metaworld.sac.final_learning_rate=5e-3"],
         capture_output=True, text=True, timeout=120, cwd=tmp_path,

@@ -17,6 +17,7 @@ last, so a rerun finds it (cache hit) and a killed actor leaves nothing that is 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -28,6 +29,7 @@ import numpy as np
 import torch
 
 from icprl.behavior.sac_schedule import (
+    best_attempt,
     best_window_end,
     branch_points,
     choose_snapshots,
@@ -35,6 +37,7 @@ from icprl.behavior.sac_schedule import (
     eval_steps,
     has_converged,
     learning_rate_at,
+    needs_retry,
 )
 from icprl.config import MetaWorldConfig, SACConfig, config_hash, to_dict
 from icprl.store import io, schema, storage
@@ -105,9 +108,16 @@ def critic_advantage(
 
 
 # ---------------------------------------------------------------------------------------- training
-def expert_digest(m: MetaWorldConfig, task: np.ndarray) -> str:
+def attempt_config(m: MetaWorldConfig, k: int) -> MetaWorldConfig:
+    """The settings of attempt ``k`` of an expert: the seed ``sac.seed + k`` and no retries of its own, so
+    attempt 0 is the expert of the same settings without ``sac.retries``."""
+    return dataclasses.replace(m, sac=dataclasses.replace(m.sac, seed=m.sac.seed + k, retries=0))
+
+
+def expert_digest(m: MetaWorldConfig, task: np.ndarray, attempt: int = 0) -> str:
+    """The cache key of one attempt (default the first) at an expert of ``task``."""
     return config_hash(
-        m.sac,
+        attempt_config(m, attempt).sac,
         {
             "env": m.env_name,
             "horizon": m.horizon,
@@ -119,11 +129,70 @@ def expert_digest(m: MetaWorldConfig, task: np.ndarray) -> str:
     )
 
 
+def cached_expert(m: MetaWorldConfig, task: np.ndarray, root: str | Path) -> Path | str | None:
+    """The folder of ``task``'s expert where every attempt it needs is in the cache under ``root``
+    (attempt 0, and each retry after one that missed ``sac.converge_success``), else None."""
+    done: list[tuple[Path | str, dict[str, Any]]] = []
+    for k in range(m.sac.retries + 1):
+        final = io.final_dir(root, expert_digest(m, task, k))
+        if not io.is_complete(final):
+            return None
+        done.append((final, io.read_manifest(final)))
+        if not needs_retry(done[-1][1]["converged_success"], m.sac.converge_success):
+            break
+    return _kept(done)
+
+
+def first_attempt(m: MetaWorldConfig, expert: dict[str, Any]) -> Path | str:
+    """The folder of attempt 0 of an expert (``expert``: its manifest with its folder as ``path``), the
+    SAC-from-scratch baseline's run: a retry is kept for its success, which would flatter SAC."""
+    path = expert["path"]
+    if expert["sac"]["seed"] == m.sac.seed:
+        return path
+    root = path.rsplit("/", 1)[0] if storage.is_uri(path) else Path(path).parent
+    first = io.final_dir(root, expert_digest(m, np.asarray(expert["task"])))
+    if not io.is_complete(first):
+        raise FileNotFoundError(f"{path} is a retry with seed {expert['sac']['seed']}; its attempt 0 {first} is gone")
+    return first
+
+
+def _kept(done: list[tuple[Path | str, dict[str, Any]]]) -> Path | str:
+    k = best_attempt([e["converged_success"] for _, e in done], [e["converged_return"] for _, e in done])
+    return done[k][0]
+
+
 def train_expert(
     m: MetaWorldConfig, task_id: int, task: np.ndarray, root: str | Path, progress: Callable[[str], None] = print
 ) -> Path | str:
-    """Train (or find in the cache) the expert of one task; return its folder (a URI for an
-    object-store ``root``: trained in a local staging folder, then uploaded)."""
+    """Train (or find in the cache) the expert of one task: attempt 0, then up to ``sac.retries`` more
+    with the next seeds while the last one missed ``sac.converge_success``; return the kept attempt's
+    folder (a URI for an object-store ``root``: trained in a local staging folder, then uploaded)."""
+    done: list[tuple[Path | str, dict[str, Any]]] = []
+    for k in range(m.sac.retries + 1):
+        path = _train_attempt(attempt_config(m, k), task_id, task, root, progress)
+        done.append((path, io.read_manifest(path)))
+        success = done[-1][1]["converged_success"]
+        if not needs_retry(success, m.sac.converge_success):
+            break
+        if k < m.sac.retries:
+            progress(
+                f"[expert task {task_id}] success {success:.2f} is below sac.converge_success = "
+                f"{m.sac.converge_success:g}: training again from scratch with seed {m.sac.seed + k + 1}"
+            )
+    kept = _kept(done)
+    if len(done) > 1:
+        e = io.read_manifest(kept)
+        progress(
+            f"[expert task {task_id}] keeping the attempt with seed {e['sac']['seed']} of {len(done)} "
+            f"(success {e['converged_success']:.2f}, return {e['converged_return']:.1f})"
+        )
+    return kept
+
+
+def _train_attempt(
+    m: MetaWorldConfig, task_id: int, task: np.ndarray, root: str | Path, progress: Callable[[str], None]
+) -> Path | str:
+    """Train (or find in the cache) one attempt: ``m`` is :func:`attempt_config`'s."""
     digest = expert_digest(m, task)
     final = io.final_dir(root, digest)
     if io.is_complete(final):

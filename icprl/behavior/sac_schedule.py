@@ -98,3 +98,16 @@ def branch_points(
         above = [i for i in eligible if returns[i] >= target]
         out.append((above[0] - 1, above[0]) if above and above[0] >= 1 else None)
     return out
+
+
+def needs_retry(success: float, bar: float) -> bool:
+    """Whether an expert run whose kept networks succeed ``success`` of the time (its window's mean) is
+    trained again with the next seed: below ``bar`` (``sac.converge_success``)."""
+    return success < bar
+
+
+def best_attempt(successes: Sequence[float], returns: Sequence[float]) -> int:
+    """The attempt kept as the expert: the highest success, then the highest return, then the first."""
+    if not successes or len(successes) != len(returns):
+        raise ValueError(f"need one return per attempt, got {len(successes)} successes and {len(returns)} returns")
+    return max(range(len(successes)), key=lambda i: (successes[i], returns[i], -i))

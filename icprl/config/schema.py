@@ -251,6 +251,12 @@ class SACConfig:
     refine_tol: float = 0.05
     """... for snapshots further than this (a fraction of the converged return) from their target."""
     seed: int = 0
+    retries: int = field(default=0, metadata={NEUTRAL: True})
+    """A run whose kept networks succeed less than ``converge_success`` of the time (the mean of its
+    last, or best, window) is trained again from scratch with the next seed (``seed + 1``, ...), up to
+    this many times; the expert is the attempt with the highest success, then return. Attempt 0 is the
+    expert of the same settings without retries, so turning this on reuses every cached expert and
+    trains only the retries. SAC from scratch (the baseline) is always attempt 0."""
     device: Literal["auto", "cpu", "cuda"] = "cpu"
     """SB3's device. Small MLPs at batch 128 run faster on a CPU core than on a GPU; ``auto`` takes CUDA."""
     gpus_per_expert: float = 0.0
@@ -271,6 +277,8 @@ class SACConfig:
             )
         if self.best_window < 0:
             return f"{prefix}best_window = {self.best_window}: must be >= 0"
+        if self.retries < 0:
+            return f"{prefix}retries = {self.retries}: must be >= 0"
         if self.refine_every < 0 or self.refine_tol < 0:
             return f"{prefix}refine_every = {self.refine_every}, refine_tol = {self.refine_tol}: must be >= 0"
         if self.refine_every and self.buffer_size < self.max_steps:

@@ -118,7 +118,8 @@ def metaworld_references(
     from icprl.behavior import sac_experts
 
     budget = m.sac_scratch_episodes * m.horizon
-    scratch = [sac_experts.scratch_baseline(expert_history(e["path"]), budget) for e in (by_id[t] for t in test)]
+    firsts = [str(sac_experts.first_attempt(m, dict(by_id[t]))) for t in test]  # a retry's seed 0, not the retry
+    scratch = [sac_experts.scratch_baseline(expert_history(p), budget) for p in firsts]
     out["sac_scratch"] = summarize(np.array([s["return"] for s in scratch]))
     out["sac_scratch_success"] = summarize(np.array([s["success"] for s in scratch]))
     return out

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,15 +29,22 @@ class ExpertActor:
         return task_id, str(path)
 
 
-def train_experts(m: Any, tasks: Any, root: str | Path, progress: Callable[[str], None]) -> dict[int, str]:
-    """Every task's expert folder: cached ones as they are, the others trained by parallel actors
-    (``sac.max_actors`` of them, default one per cluster CPU), each asking for 1 CPU and
-    ``sac.gpus_per_expert`` GPUs."""
+def train_experts(
+    m: Any, tasks: Any, root: str | Path, progress: Callable[[str], None], ids: Sequence[int] | None = None
+) -> dict[int, str]:
+    """Every task's expert folder by task id: cached ones as they are, the others trained by parallel
+    actors (``sac.max_actors`` of them, default one per cluster CPU), each asking for 1 CPU and
+    ``sac.gpus_per_expert`` GPUs. ``tasks[i]`` is the vector of task ``ids[i]`` (default: ``i``), the id its
+    manifest and console lines carry."""
+    ids = list(range(len(tasks))) if ids is None else list(ids)
+    if len(ids) != len(tasks):
+        raise ValueError(f"{len(ids)} task ids for {len(tasks)} tasks")
+    vectors = dict(zip(ids, tasks, strict=True))
     paths: dict[int, str] = {}
     todo = []
-    for t, task in enumerate(tasks):
-        final = io.final_dir(root, sac_experts.expert_digest(m, task))
-        if io.is_complete(final):
+    for t, task in vectors.items():
+        final = sac_experts.cached_expert(m, task, root)
+        if final is not None:
             paths[t] = str(final)
         else:
             todo.append(t)
@@ -50,7 +57,7 @@ def train_experts(m: Any, tasks: Any, root: str | Path, progress: Callable[[str]
     pool = ActorPool(actors)
     m_dict = to_dict(m)
     for t, path in pool.map_unordered(
-        lambda a, t: a.train.remote(m_dict, t, [float(x) for x in tasks[t]], str(root)), todo
+        lambda a, t: a.train.remote(m_dict, t, [float(x) for x in vectors[t]], str(root)), todo
     ):
         paths[t] = path
         e = io.read_manifest(path)
