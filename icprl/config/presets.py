@@ -88,7 +88,9 @@ def preset(name: str) -> ExperimentConfig:
                 n_tasks=28,
                 n_test_tasks=5,
                 n_val_tasks=3,
-                sac=SACConfig(max_steps=30_000, converge_patience=3, converge_min_steps=15_000),
+                # retries: the 3 of 28 runs that ended below success 0.9 train once more with seed 1
+                # (tasks 4 and 5 then reach 0.93 and 1.00; docs/results.md, "a second seed")
+                sac=SACConfig(max_steps=30_000, converge_patience=3, converge_min_steps=15_000, retries=1),
                 contexts_per_task=200,
                 sac_scratch_episodes=100,
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
