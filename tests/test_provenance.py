@@ -150,3 +150,39 @@ def test_the_report_logger_opens_the_store_when_it_starts(tmp_path):
     logger.start(tracking)
     logger.close()  # waits for the process's work: the store's opening
     assert MlflowClient(tracking_uri=tracking.tracking_uri).get_experiment_by_name("opened-early") is not None
+
+
+def test_the_report_logger_ends_when_its_driver_is_killed(tmp_path):
+    """A driver killed by SIGKILL (or ``ray job stop`` after its grace period) leaves no logger behind:
+    the logger ignores SIGINT and SIGTERM, which are the driver's to handle, and ends with its parent."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    driver = subprocess.Popen(
+        [sys.executable, "-c", (
+            "import os, time\n"
+            "from icprl.tracking.background import ReportLogger\n"
+            "pool = ReportLogger().start()\n"
+            "print(pool.submit(os.getpid).result(), flush=True)\n"
+            "time.sleep(300)\n"
+        )],
+        stdout=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    logger = int(driver.stdout.readline())
+    os.kill(logger, signal.SIGTERM)  # ignored: the driver's to handle
+    time.sleep(0.5)
+    os.kill(logger, 0)  # still there
+    driver.kill()
+    driver.wait(timeout=30)
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        try:
+            os.kill(logger, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.2)
+    os.kill(logger, signal.SIGKILL)
+    raise AssertionError(f"the report logger {logger} outlived its driver by 30 s")

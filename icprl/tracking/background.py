@@ -11,8 +11,10 @@ next study's figures meanwhile.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import shutil
 import signal
+import threading
 import time
 from collections.abc import Mapping
 from concurrent.futures import Future, ProcessPoolExecutor, wait
@@ -27,9 +29,11 @@ def _start(log_file: str | None) -> None:
     driver's are while a sweep runs), and the imports logging a report needs, before the first report.
     Ctrl-C in the terminal, and ``ray job stop``'s SIGTERM (sent to the driver's every child), reach this
     process too: they are the driver's to handle (it closes this pool), so a report being logged is
-    finished rather than cut off with a traceback."""
+    finished rather than cut off with a traceback. It ends itself once the driver is gone
+    (:func:`_exit_with_parent`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _exit_with_parent(os.getppid())
     if log_file is not None:
         import logging
         import sys
@@ -45,6 +49,19 @@ def _start(log_file: str | None) -> None:
             lg.handlers = [handler]
             lg.propagate = name == ""
     import icprl.tracking.log  # noqa: F401
+
+
+def _exit_with_parent(parent: int, every: float = 2.0) -> None:
+    """End this process within ``every`` seconds of its parent's death (a driver killed by SIGKILL, or
+    hung after its Ray was killed and then killed): a pool's worker holds both ends of its task queue,
+    so it never sees the driver go, and ignores the signals that would end it."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _open_store(tracking: Any) -> None:
