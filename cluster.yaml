@@ -66,7 +66,8 @@ worker_setup_commands: []
 
 head_start_ray_commands:
   - ray stop
-  - ulimit -n 65536; ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
+  # ray job stop sends the driver SIGTERM (it closes its MLflow run as KILLED) and SIGKILL after this many s
+  - ulimit -n 65536; RAY_JOB_STOP_WAIT_TIME_S=30 ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
   - mkdir -p ~/mlflow && nohup mlflow server --host 127.0.0.1 --port 5000 --backend-store-uri sqlite:///$HOME/mlflow/mlflow.db --artifacts-destination s3://YOUR_BUCKET/icprl/mlflow-artifacts > ~/mlflow/server.log 2>&1 &
 
 worker_start_ray_commands:
