@@ -129,18 +129,47 @@ def expert_digest(m: MetaWorldConfig, task: np.ndarray, attempt: int = 0) -> str
     )
 
 
+Attempts = list[tuple[Path | str, dict[str, Any]]]
+"""An expert's attempts so far: each one's folder and manifest."""
+
+
+def _attempts(
+    m: MetaWorldConfig,
+    one: Callable[[int], Path | str | None],
+    missed: Callable[[int, float], None] = lambda k, success: None,
+) -> Attempts | None:
+    """The attempts an expert needs: attempt 0, then the next while the last missed
+    ``sac.converge_success``, up to ``sac.retries`` more. ``one(k)`` gives attempt k's folder (None: not
+    there, and so neither is the expert); ``missed(k, success)`` hears of each miss that is retried."""
+    done: Attempts = []
+    for k in range(m.sac.retries + 1):
+        path = one(k)
+        if path is None:
+            return None
+        done.append((path, io.read_manifest(path)))
+        success = done[-1][1]["converged_success"]
+        if not needs_retry(success, m.sac.converge_success):
+            break
+        if k < m.sac.retries:
+            missed(k, success)
+    return done
+
+
+def _kept(done: Attempts) -> tuple[Path | str, dict[str, Any]]:
+    k = best_attempt([e["converged_success"] for _, e in done], [e["converged_return"] for _, e in done])
+    return done[k]
+
+
 def cached_expert(m: MetaWorldConfig, task: np.ndarray, root: str | Path) -> Path | str | None:
     """The folder of ``task``'s expert where every attempt it needs is in the cache under ``root``
     (attempt 0, and each retry after one that missed ``sac.converge_success``), else None."""
-    done: list[tuple[Path | str, dict[str, Any]]] = []
-    for k in range(m.sac.retries + 1):
+
+    def one(k: int) -> Path | str | None:
         final = io.final_dir(root, expert_digest(m, task, k))
-        if not io.is_complete(final):
-            return None
-        done.append((final, io.read_manifest(final)))
-        if not needs_retry(done[-1][1]["converged_success"], m.sac.converge_success):
-            break
-    return _kept(done)
+        return final if io.is_complete(final) else None
+
+    done = _attempts(m, one)
+    return None if done is None else _kept(done)[0]
 
 
 def first_attempt(m: MetaWorldConfig, expert: dict[str, Any]) -> Path | str:
@@ -156,32 +185,23 @@ def first_attempt(m: MetaWorldConfig, expert: dict[str, Any]) -> Path | str:
     return first
 
 
-def _kept(done: list[tuple[Path | str, dict[str, Any]]]) -> Path | str:
-    k = best_attempt([e["converged_success"] for _, e in done], [e["converged_return"] for _, e in done])
-    return done[k][0]
-
-
 def train_expert(
     m: MetaWorldConfig, task_id: int, task: np.ndarray, root: str | Path, progress: Callable[[str], None] = print
 ) -> Path | str:
     """Train (or find in the cache) the expert of one task: attempt 0, then up to ``sac.retries`` more
     with the next seeds while the last one missed ``sac.converge_success``; return the kept attempt's
     folder (a URI for an object-store ``root``: trained in a local staging folder, then uploaded)."""
-    done: list[tuple[Path | str, dict[str, Any]]] = []
-    for k in range(m.sac.retries + 1):
-        path = _train_attempt(attempt_config(m, k), task_id, task, root, progress)
-        done.append((path, io.read_manifest(path)))
-        success = done[-1][1]["converged_success"]
-        if not needs_retry(success, m.sac.converge_success):
-            break
-        if k < m.sac.retries:
-            progress(
-                f"[expert task {task_id}] success {success:.2f} is below sac.converge_success = "
-                f"{m.sac.converge_success:g}: training again from scratch with seed {m.sac.seed + k + 1}"
-            )
-    kept = _kept(done)
+
+    def missed(k: int, success: float) -> None:
+        progress(
+            f"[expert task {task_id}] success {success:.2f} is below sac.converge_success = "
+            f"{m.sac.converge_success:g}: training again from scratch with seed {m.sac.seed + k + 1}"
+        )
+
+    done = _attempts(m, lambda k: _train_attempt(attempt_config(m, k), task_id, task, root, progress), missed)
+    assert done is not None  # training gives every attempt a folder
+    kept, e = _kept(done)
     if len(done) > 1:
-        e = io.read_manifest(kept)
         progress(
             f"[expert task {task_id}] keeping the attempt with seed {e['sac']['seed']} of {len(done)} "
             f"(success {e['converged_success']:.2f}, return {e['converged_return']:.1f})"
