@@ -77,3 +77,54 @@ def test_ctrl_c_ends_the_sweep_in_one_line(tmp_path, sig):
     client = MlflowClient(tracking_uri=uri)
     (sweep,) = client.search_runs([client.get_experiment_by_name("icprl").experiment_id], "tags.kind = 'sweep'")
     assert sweep.info.status == "KILLED"
+
+
+def _sweep_module() -> dict:
+    """``jobs/full_sweep.py``'s functions, loaded without running it (a script, not a package module)."""
+    import runpy
+
+    return runpy.run_path(str(ROOT / "jobs" / "full_sweep.py"), run_name="full_sweep_probe")
+
+
+@pytest.mark.slow
+def test_a_local_ray_whose_gcs_died_is_seen_as_unresponsive():
+    """``ray_unresponsive``: False before Ray starts and while its GCS answers; True once the GCS server
+    this process started is killed (as a SIGTERM to the whole process group does)."""
+    probe = (
+        "import os, runpy, signal, sys\n"
+        "from pathlib import Path\n"
+        "g = runpy.run_path(sys.argv[1], run_name='full_sweep_probe')\n"
+        "assert not g['ray_unresponsive']()\n"
+        "import ray\n"
+        "ray.init(num_cpus=1, include_dashboard=False)\n"
+        "assert not g['ray_unresponsive'](), 'a running Ray seen as dead'\n"
+        "me = str(os.getpid())\n"
+        "for stat in Path('/proc').glob('[0-9]*/stat'):\n"
+        "    name, rest = stat.read_text().rsplit(')', 1)\n"
+        "    if rest.split()[1] == me and name.endswith('(gcs_server'):\n"
+        "        os.kill(int(stat.parent.name), signal.SIGKILL)\n"
+        "assert g['ray_unresponsive'](), 'a Ray without its GCS seen as alive'\n"
+        "print('probed', flush=True)\n"
+        "os._exit(0)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", probe, str(ROOT / "jobs" / "full_sweep.py")], capture_output=True,
+                       text=True, timeout=180, env=job_env())  # fmt: skip
+    assert p.returncode == 0 and "probed" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
+
+
+def test_the_exit_handlers_get_a_bound_and_a_sigterm_is_reported_as_one():
+    """``exit_now`` ends the process with its code after ``bound`` seconds even when an exit handler hangs
+    (Tune's waited 60 s on a dead GCS); a SIGTERM the driver received is reported as one (exit 143) even
+    when a plain KeyboardInterrupt arrived first."""
+    probe = (
+        "import atexit, runpy, sys, time\n"
+        "g = runpy.run_path(sys.argv[1], run_name='full_sweep_probe')\n"
+        "g['SIGTERMS'].append(15)\n"
+        "code = g['interrupted'](KeyboardInterrupt())\n"
+        "atexit.register(lambda: (print('handler started', flush=True), time.sleep(600)))\n"
+        "g['exit_now'](code, bound=1.0)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", probe, str(ROOT / "jobs" / "full_sweep.py")], capture_output=True,
+                       text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 143, p.stderr[-2000:]
+    assert "handler started" in p.stdout and "Stopped (SIGTERM). The experts and datasets" in p.stderr
