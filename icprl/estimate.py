@@ -11,7 +11,7 @@ model of this kind of machine and of Ray's fixed costs:
 - each fit pays ``FIT_STARTUP`` seconds of Ray Train start-up (measured on the smoke sweep: a
   controller, a worker and helper actors, about 24 s of CPU on 2 cores) and its evaluation;
 - SAC experts run ``SAC_STEPS_PER_S`` environment steps a second per actor, their evaluations
-  included, for :func:`expected_sac_steps` steps;
+  included, for :func:`expected_sac_steps` steps (their retries' expected share included);
 - trials run ``concurrent`` at a time (the sweep's rule: cluster CPUs // CPUs per fit).
 
 Early stopping usually ends a fit before ``max_steps``, which the estimate assumes it reaches, so
@@ -40,13 +40,23 @@ CONVERGED_AFTER = 1.35
 """A converging expert's steps over its ``converge_min_steps`` (the laptop experts: 20,192 on average over 15,000)."""
 
 
+MISSED_BAR = 3 / 28
+"""The share of expert runs whose kept networks succeed less than ``converge_success`` (the laptop
+preset's v4 experts, seed 0: 3 of 28, 2026-12-21), each trained again under ``sac.retries``."""
+
+
 def expected_sac_steps(sac: SACConfig) -> int:
-    """Steps an expert is expected to train: its budget, or about its minimum when it stops at convergence."""
+    """Steps an expert is expected to train: its budget, or about its minimum when it stops at
+    convergence; with ``sac.retries``, times the expected number of attempts (a run misses the bar
+    with probability ``MISSED_BAR``, independently of the seed: 1 + p + ... + p^retries)."""
     if sac.converge_patience <= 0:
-        return sac.max_steps
-    return min(
-        sac.max_steps, int(max(sac.converge_min_steps, sac.eval_every * (sac.converge_patience + 1)) * CONVERGED_AFTER)
-    )
+        one = sac.max_steps
+    else:
+        one = min(
+            sac.max_steps,
+            int(max(sac.converge_min_steps, sac.eval_every * (sac.converge_patience + 1)) * CONVERGED_AFTER),
+        )
+    return int(one * sum(MISSED_BAR**k for k in range(sac.retries + 1)))
 
 
 def duration(seconds: float) -> str:

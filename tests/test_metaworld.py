@@ -308,6 +308,11 @@ def test_expected_expert_steps_follow_the_stopping_rule():
     conv = SACConfig(max_steps=30_000, converge_patience=3, converge_min_steps=15_000)
     assert estimate.expected_sac_steps(conv) == int(15_000 * estimate.CONVERGED_AFTER)
     assert estimate.expected_sac_steps(dataclasses.replace(conv, max_steps=16_000)) == 16_000  # never above it
+    # a retry for the share of runs that miss the bar: laptop's 28 experts, 3 retries of about 20k steps each
+    one = estimate.expected_sac_steps(conv)
+    p = estimate.MISSED_BAR
+    assert estimate.expected_sac_steps(dataclasses.replace(conv, retries=1)) == int(one * (1 + p))
+    assert estimate.expected_sac_steps(dataclasses.replace(fixed, retries=2)) == int(15_000 * (1 + p + p * p))
 
 
 def test_lock_step_episodes_match_one_episode_at_a_time():
