@@ -483,6 +483,17 @@ def test_label_agreement_closed_form():
     assert got["mean_abs_difference"] == pytest.approx(15.5 / 4)
 
 
+def test_nearer_expert_agreement_closed_form():
+    star = np.zeros((4, 2))
+    first = np.array([[0.1, 0.0], [1.0, 0.0], [0.0, 0.5], [2.0, 0.0]])  # distances 0.1, 1, 0.5, 2
+    second = np.array([[0.5, 0.0], [0.0, 0.2], [0.0, 0.4], [0.0, 0.3]])  # 0.5, 0.2, 0.4, 0.3
+    # the first is nearer only on pair 0; the labels pick the nearer on pairs 0, 1 and 3
+    got = mw_labels.nearer_expert(np.array([1, 0, 1, 0]), first, second, star)
+    assert got["pairs"] == 4 and got["agreement"] == pytest.approx(0.75)
+    # margins 0.4, 0.8, 0.1, 1.7: the wider half (>= the median 0.6) is pairs 1 and 3, both right
+    assert got["agreement_wide"] == pytest.approx(1.0)
+
+
 def test_icpo_gaussian_objective_prefers_the_preferred_action():
     """One gradient step of eq. 11 moves the policy's mean towards the preferred action."""
     torch.manual_seed(0)

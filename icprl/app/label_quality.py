@@ -1,6 +1,8 @@
 """``python -m icprl.app.label_quality --dataset DIR``: how often a Meta-World I-PRL dataset's labels
-agree with the true return difference of the two actions (:mod:`icprl.datasets.mw_labels`), per split
-and context quality, on the validation tasks by default (never used to choose anything on held-out ones).
+agree with the true return difference of the two actions, and how often they prefer the action nearer
+the converged expert's own (:mod:`icprl.datasets.mw_labels`; every step of the sampled contexts), per
+split and context quality, on the validation tasks by default (never used to choose anything on held-out
+ones).
 
 The dataset is a folder ``<storage>/datasets/<digest>`` written by the ``metaworld_iprl`` study; its
 experts are read from ``<storage>/experts``."""
@@ -63,14 +65,23 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
                     )
                     if err > 1e-3:
                         raise SystemExit(f"{path}: task {t} context {r}: the replay left the recorded states ({err:g})")
-                    g = found.setdefault(f"{split} {q}", {k: [] for k in ("label", "clean", "disc", "plain")})
+                    keys = ("label", "clean", "disc", "plain", "all_label", "all_clean", "a", "b", "star")
+                    g = found.setdefault(f"{split} {q}", {k: [] for k in keys})
                     g["label"].append(col["label"][r][times])
                     g["clean"].append(col[schema.CLEAN_LABEL][r][times])
                     g["disc"].append(disc)
                     g["plain"].append(plain)
+                    g["all_label"].append(col["label"][r])
+                    g["all_clean"].append(col[schema.CLEAN_LABEL][r])
+                    g["a"].append(row["action_a"])
+                    g["b"].append(row["action_b"])
+                    g["star"].append(expert.act(row["obs"]))
     out: dict[str, dict[str, float]] = {}
     table = Table(title=f"I-PRL label quality, {path.name} ({args.split} tasks)")
-    for c in ("split quality", "pairs", "ties", "critic vs discounted", "critic vs return", "teacher vs return"):
+    for c in (
+        "split quality", "pairs", "ties", "critic vs discounted", "critic vs return", "teacher vs return",
+        "steps", "critic: nearer expert", "(wider half)", "teacher: nearer expert",
+    ):  # fmt: skip
         table.add_column(c)
     for key, g in found.items():
         label, clean = np.concatenate(g["label"]), np.concatenate(g["clean"])
@@ -78,17 +89,26 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         critic_disc = mw_labels.agreement(clean, disc, args.tie)
         critic = mw_labels.agreement(clean, plain, args.tie)
         teacher = mw_labels.agreement(label, plain, args.tie)
+        a, b, star = (np.concatenate(g[k]) for k in ("a", "b", "star"))
+        near_critic = mw_labels.nearer_expert(np.concatenate(g["all_clean"]), a, b, star)
+        near_teacher = mw_labels.nearer_expert(np.concatenate(g["all_label"]), a, b, star)
         out[key] = {
             "pairs": critic["pairs"], "ties": critic["ties"], "critic_vs_discounted": critic_disc["agreement"],
             "critic_vs_return": critic["agreement"], "teacher_vs_return": teacher["agreement"],
-            "mean_abs_difference": critic["mean_abs_difference"],
+            "mean_abs_difference": critic["mean_abs_difference"], "steps": near_critic["pairs"],
+            "critic_nearer_expert": near_critic["agreement"],
+            "critic_nearer_expert_wide": near_critic["agreement_wide"],
+            "teacher_nearer_expert": near_teacher["agreement"],
         }  # fmt: skip
         r = out[key]
         table.add_row(
             key, f"{r['pairs']:.0f}", f"{r['ties']:.2f}", f"{r['critic_vs_discounted']:.3f}",
-            f"{r['critic_vs_return']:.3f}", f"{r['teacher_vs_return']:.3f}",
+            f"{r['critic_vs_return']:.3f}", f"{r['teacher_vs_return']:.3f}", f"{r['steps']:.0f}",
+            f"{r['critic_nearer_expert']:.3f}", f"{r['critic_nearer_expert_wide']:.3f}",
+            f"{r['teacher_nearer_expert']:.3f}",
         )  # fmt: skip
-    Console().print(table)
+    console = Console()
+    (console if console.is_terminal else Console(width=180)).print(table)  # a log's table, not squeezed to 80
     return out
 
 

@@ -67,3 +67,20 @@ def agreement(first_preferred: np.ndarray, returns: np.ndarray, tie: float) -> d
         "agreement": float(np.mean(hits[decided])) if decided.any() else float("nan"),
         "mean_abs_difference": float(np.mean(np.abs(diff))) if len(diff) else float("nan"),
     }
+
+
+def nearer_expert(
+    first_preferred: np.ndarray, first: np.ndarray, second: np.ndarray, expert_action: np.ndarray
+) -> dict[str, float]:
+    """How often a label (1: ``first`` preferred) picks the action nearer (Euclidean) to ``expert_action``,
+    over every pair ``(N, d)``; and over the half of the pairs whose two distances differ the most."""
+    d1 = np.linalg.norm(np.asarray(first) - expert_action, axis=-1)
+    d2 = np.linalg.norm(np.asarray(second) - expert_action, axis=-1)
+    hits = (np.asarray(first_preferred) == 1) == (d1 < d2)
+    margin = np.abs(d1 - d2)
+    wide = margin >= np.median(margin) if len(margin) else margin.astype(bool)
+    return {
+        "pairs": float(len(hits)),
+        "agreement": float(np.mean(hits)) if len(hits) else float("nan"),
+        "agreement_wide": float(np.mean(hits[wide])) if wide.any() else float("nan"),
+    }
