@@ -12,21 +12,36 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 from conftest import fresh_copy, job_env
 from mlflow.tracking import MlflowClient
 
+SETS = ["--set", "train.max_steps=24", "--set", "eval.action_selection=sample"]
+"""Two settings changed with ``--set`` in both sweeps below (so their tables can be compared)."""
+TABLE = re.compile(r"^\| (?:dpt|dp2t|icpo) \|.*$", re.M)
 
-@pytest.mark.slow
-def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
-    """Run from a fresh copy with the default locations, one setting changed with ``--set``."""
+
+class Resumed(NamedTuple):
+    repo: Path
+    finished: list[str]
+    """Its trials whose records were written before the kill."""
+    stamps: dict[Path, int]
+    out: str
+    """What the resumed sweep printed."""
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp_path_factory) -> Resumed:
+    """An unpacked smoke sweep (one fit per trial, as the laptop and paper presets run) from a fresh copy
+    with the default locations, SIGKILLed with its Ray after its first trial; then the same command with
+    ``--resume``, in which the ICPO trial's first attempt kills its own process right after its fit."""
+    tmp_path = tmp_path_factory.mktemp("resume")
     repo = fresh_copy(tmp_path / "repo")
     env = job_env()
-    uri, store = f"sqlite:///{repo / 'mlflow.db'}", repo / "icprl_store"
-    # one fit per trial, as the laptop and paper presets run (the smoke preset packs them: the test below)
-    cmd = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl",
-           "--set", "train.max_steps=24", "--set", "eval.action_selection=sample",
+    store = repo / "icprl_store"
+    cmd = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl", *SETS,
            "--set", "pack_fits=false"]  # fmt: skip
     first = subprocess.Popen(
         cmd, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
@@ -44,19 +59,23 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
     assert 1 <= len(records) < 3, "".join(seen[-60:])
     finished = [f"{algo} seed {seed}" for algo, seed in records.values()]
     stamps = {f: f.stat().st_mtime_ns for f in records}
-
-    # the resumed sweep: the ICPO trial's first attempt kills its own process right after its fit
     crash = {**env, "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
     proc = subprocess.run(cmd + ["--resume"], cwd=repo, env=crash, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    out = proc.stdout
+    return Resumed(repo, finished, stamps, proc.stdout)
+
+
+@pytest.mark.slow
+def test_killed_sweep_resumes_without_redoing_finished_fits(resumed):
+    repo, finished, stamps, out = resumed.repo, resumed.finished, resumed.stamps, resumed.out
+    uri, store = f"sqlite:///{repo / 'mlflow.db'}", repo / "icprl_store"
     # the trials recorded before the kill (a trial that was writing its record as the driver died
     # may have finished too: Ray's worker processes outlive the driver by a moment)
     (reused,) = re.findall(r"darkroom_iprl: \d trial\(s\) finished before, not run again: (.*)", out)
     assert set(finished) <= set(reused.split(", "))
     for job in reused.split(", "):
         assert f"trial started: darkroom_iprl {job}" not in out
-    assert {f: f.stat().st_mtime_ns for f in records} == stamps  # their records were not rewritten
+    assert {f: f.stat().st_mtime_ns for f in stamps} == stamps  # their records were not rewritten
     assert "| method | low | medium | high |  (return, n = 20)" in out
     assert "icpo seed 0" not in reused  # the grid's third trial: never among the first two
     assert "trial darkroom_iprl icpo seed 0: retrying after a failure" in out
@@ -91,13 +110,13 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path):
+def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path, resumed):
     """The smoke preset packs its fits (``pack_fits``): DarkRoom I-PRL's three jobs go into one trial.
     Its process dies after the fits; its retry trains nothing, evaluates all three from their
-    checkpoints, and the tables equal an unpacked sweep's."""
+    checkpoints, and the tables equal the unpacked, killed and resumed sweep's of the same settings."""
     repo = fresh_copy(tmp_path / "repo")
     env = {**job_env(), "ICPRL_CRASH_AFTER_FIT": "darkroom_iprl/icpo/0"}
-    base = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl"]
+    base = [sys.executable, "jobs/full_sweep.py", "--preset", "smoke", "--studies", "darkroom_iprl", *SETS]
     proc = subprocess.run(base, cwd=repo, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
@@ -117,11 +136,4 @@ def test_a_packed_trial_killed_after_its_fits_reuses_them_all(tmp_path):
         assert ck.parent.parent == store / "ray_results"
         assert [d.name for d in ck.parent.glob("checkpoint_*") if d.is_dir()] == [ck.name]  # fitted once
         assert (store / "trials" / ck.parent.name / "trial.pkl").is_file()  # the record's folder: the same name
-    one = subprocess.run(
-        [*base, "--set", "pack_fits=false", "--storage", str(tmp_path / "lone"), "--tracking-uri",
-         f"sqlite:///{tmp_path / 'lone.db'}"],
-        cwd=repo, env=job_env(), capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert one.returncode == 0, one.stdout[-3000:] + one.stderr[-3000:]
-    table = re.compile(r"^\| (?:dpt|dp2t|icpo) \|.*$", re.M)
-    assert table.findall(out) and table.findall(out) == table.findall(one.stdout)
+    assert TABLE.findall(out) and TABLE.findall(out) == TABLE.findall(resumed.out)
