@@ -20,6 +20,7 @@ from icprl.behavior import sac_schedule as ss
 from icprl.config import MetaWorldConfig, ModelConfig, SACConfig, hash_view, preset, to_dict
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets import mw_labels
+from icprl.deploy import metaworld as metaworld_deploy
 from icprl.models import transformer as tfm
 from icprl.models.gaussian import GaussianPolicy
 from icprl.objectives.dpt import dpt_gaussian_loss
@@ -492,6 +493,14 @@ def test_nearer_expert_agreement_closed_form():
     assert got["pairs"] == 4 and got["agreement"] == pytest.approx(0.75)
     # margins 0.4, 0.8, 0.1, 1.7: the wider half (>= the median 0.6) is pairs 1 and 3, both right
     assert got["agreement_wide"] == pytest.approx(1.0)
+
+
+def test_action_agreement_closed_form():
+    mean = np.array([[0.6, 0.8], [0.0, 0.5]])  # lengths 1 and 0.5
+    expert = np.array([[1.2, 1.6], [0.5, 0.0]])  # lengths 2 and 0.5; cosines 1 and 0
+    got = metaworld_deploy.action_agreement(mean, expert)
+    assert got["action_norm"] == pytest.approx(0.75) and got["expert_action_norm"] == pytest.approx(1.25)
+    assert got["action_cosine"] == pytest.approx(0.5)
 
 
 def test_icpo_gaussian_objective_prefers_the_preferred_action():

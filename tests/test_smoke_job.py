@@ -196,6 +196,9 @@ def test_full_sweep_smoke(tmp_path):
         assert r.data.tags["env"] == "metaworld_reach" and r.data.tags["mlflow.parentRunId"] == parent.info.run_id
         assert 0.0 <= r.data.metrics["success_rate"] <= 1.0 and "return_mean" in r.data.metrics
         assert r.data.params["metaworld.train.beta"] == "1.0" and r.data.params["metaworld.gamma"] == "0.1"
+        assert 0.0 <= r.data.metrics["action_norm"] <= 2.0 and -1.0 <= r.data.metrics["action_cosine"] <= 1.0
+    # each method's mean action at the query states against the expert's, a line per method
+    assert re.search(r"^icpo \(all\): action_norm \S+, expert_action_norm \S+, action_cosine \S+ \(n = 1\)$", out, re.M)
     assert {"results.md", "results.csv", "returns_by_quality.png"} <= {
         f.path for f in client.list_artifacts(parent.info.run_id)
     }

@@ -1,5 +1,6 @@
 """Meta-World deployment: one MuJoCo episode per held-out context on its task, acting with the mean
-action of T(a | s, D) (deterministic; reach-v3 is deterministic given its task)."""
+action of T(a | s, D) (deterministic; reach-v3 is deterministic given its task); and how that mean
+action compares with the converged expert's at each context's query states (:func:`query_actions`)."""
 
 from __future__ import annotations
 
@@ -47,3 +48,33 @@ def deploy_tokens(
         returns[ids], success[ids] = ro.reward.sum(1), ro.success
         mw.give_back(envs)
     return returns, success
+
+
+ACTION_METRICS = ("action_norm", "expert_action_norm", "action_cosine")
+"""What :func:`action_agreement` measures, in an evaluation's metrics (and per quality, ``<name>.<quality>``)."""
+
+
+def action_agreement(mean: np.ndarray, expert: np.ndarray) -> dict[str, float]:
+    """How a policy's mean actions ``(..., d)`` compare with the expert's at the same states: the mean
+    Euclidean length of each (how far the arm is told to move in a step) and their mean cosine."""
+    m, e = np.linalg.norm(mean, axis=-1), np.linalg.norm(expert, axis=-1)
+    cos = (mean * expert).sum(-1) / np.maximum(m * e, 1e-12)
+    return {"action_norm": float(m.mean()), "expert_action_norm": float(e.mean()), "action_cosine": float(cos.mean())}
+
+
+@torch.no_grad()
+def query_actions(policy: GaussianPolicy, contexts: Any, quality: np.ndarray, chunk: int = 64) -> dict[str, float]:
+    """:func:`action_agreement` of the policy's mean action, conditioned on each deployment context, at
+    that context's query states (states of another episode of its task) with the converged expert's
+    deterministic action there (DPT's and DP²T's label), over all contexts and per quality."""
+    policy.eval()
+    means = []
+    for lo in range(0, len(contexts), chunk):
+        part = type(contexts)(*(x[lo : lo + chunk] for x in contexts))
+        means.append(policy.mean_cached(policy.encode_context(gaussian_tokens(policy, part)), part.query_obs))
+    mean, expert = torch.cat(means).numpy(), contexts.query_action.numpy()
+    out = action_agreement(mean, expert)
+    for q in dict.fromkeys(quality.tolist()):
+        sel = quality == q
+        out |= {f"{k}.{q}": v for k, v in action_agreement(mean[sel], expert[sel]).items()}
+    return out

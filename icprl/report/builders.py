@@ -52,6 +52,16 @@ def reward_rows(c: Common, summaries: Mapping[str, Summary]) -> tuple[ResultRow,
     )
 
 
+def action_rows(c: Common, summaries: Mapping[str, Mapping[str, Summary]]) -> tuple[ResultRow, ...]:
+    """Meta-World I-PRL: each method's mean action against the expert's at the query states (over seeds),
+    quality ``all``."""
+    return tuple(
+        ResultRow(c.study, c.variant, c.env, c.setting, algo, "all", k, *s, math.nan, math.nan)
+        for algo, by_metric in summaries.items()
+        for k, s in by_metric.items()
+    )
+
+
 def _manifest(c: Common) -> dict[str, tuple[Path, ...]]:
     path = c.out / "manifest.json"
     path.write_text(json.dumps(c.manifest, indent=2))

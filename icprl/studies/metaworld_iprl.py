@@ -5,6 +5,7 @@ scratch on each held-out task (the baseline)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -16,13 +17,13 @@ from torch import nn
 from icprl import estimate
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
-from icprl.deploy.metaworld import deploy_offline
+from icprl.deploy.metaworld import ACTION_METRICS, deploy_offline, query_actions
 from icprl.models.gaussian import GaussianPolicy
 from icprl.pretrain import checkpoint, losses
 from icprl.pretrain.fit import Problem
 from icprl.report import builders
 from icprl.report.records import Evaluation, StudyReport
-from icprl.report.summaries import metaworld_rows
+from icprl.report.summaries import action_summaries, metaworld_rows
 from icprl.store import io
 from icprl.studies.base import Context, DataPlan, Experts, Say, StudyBase, Trials
 from icprl.tasks import metaworld_reach as mw
@@ -118,7 +119,9 @@ class MetaWorldIPRL(StudyBase):
         batch, meta = mwdata.load(dataset, mwdata.DEPLOY_SPLITS[split])
         t0 = time.perf_counter()
         returns, success = deploy_offline(policy, batch, meta.task, m)
-        return Evaluation(returns, meta.task_id, meta.quality, time.perf_counter() - t0, len(returns), success=success)
+        seconds = time.perf_counter() - t0
+        actions = query_actions(policy, batch, meta.quality)
+        return Evaluation(returns, meta.task_id, meta.quality, seconds, len(returns), success=success, metrics=actions)
 
     def report(self, ctx: Context) -> StudyReport:
         cfg, m = ctx.cfg, ctx.cfg.metaworld
@@ -128,6 +131,8 @@ class MetaWorldIPRL(StudyBase):
         meta = mwdata.load(ctx.dataset, mwdata.DEPLOY_SPLITS[split])[1]
         rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits[split])
         c = self.common(ctx)
+        actions = action_summaries(ctx.evals, cfg.seeds, m.algos, ACTION_METRICS)
+        c = dataclasses.replace(c, extra_rows=builders.action_rows(c, actions))
         return builders.metaworld(c, m, ctx.evals, rows, infos, splits, m.algos)
 
 
