@@ -138,13 +138,15 @@ def select(ev: Evaluation, tasks: set[int] | None, qualities: set[str] | None) -
 
 def rows(
     study: str, evals: Mapping[Job, Evaluation], manifest: Mapping[str, Any] | None = None,
-    cfg: ExperimentConfig | None = None,
+    cfg: ExperimentConfig | None = None, fit_metrics: bool = True,
 ) -> list[ResultRow]:  # fmt: skip
     """Mean, 95% stratified-bootstrap CI and IQM per method and context quality (seeds x held-out
     tasks, a task's selected contexts averaged): the return (DarkRoom: the mean of a context's
     episodes), or for bandits the weak regret at the horizon.
     Beside them, where the study has them: the contexts' own mean return (the behavior line) and, on
-    DarkRoom goals, the optimal return of the same contexts' goals."""
+    DarkRoom goals, the optimal return of the same contexts' goals. With ``fit_metrics``, each
+    method's fit-level figures (an evaluation's ``metrics``, measured over all the split's contexts)
+    over its seeds, quality ``all``."""
     s = studies.get(study)
     out = []
     nan = float("nan")
@@ -172,6 +174,11 @@ def rows(
                 goals = np.asarray(manifest["goals"], dtype=np.int64)[ids]
                 optimum = float(np.mean(registry.get(cfg.env.name).optimal_return(goals, cfg.env)))
             out.append(ResultRow(study, "reevaluated", s.env, s.setting, algo, g, metric, *summary, behavior, optimum))
+        if fit_metrics:  # each fit's own figures over its seeds (ICRG's reward estimator, Meta-World's actions)
+            names = [k for k in mine[0].metrics if "." not in k and all(k in e.metrics for e in mine)]
+            for k in names:
+                summary = summarize(np.array([e.metrics[k] for e in mine], dtype=float))
+                out.append(ResultRow(study, "reevaluated", s.env, s.setting, algo, "all", k, *summary, nan, nan))
     return out
 
 
@@ -247,7 +254,8 @@ def run(args: argparse.Namespace, say: Any = print) -> int:
         raise EvaluateError(
             f"no {args.split} context matches --tasks {args.tasks} --quality {args.quality} (its qualities: {have})"
         )
-    result = rows(src.study, evals, data.manifest, src.cfg)
+    # fit-level figures cover every context of the split: shown only where none was left out
+    result = rows(src.study, evals, data.manifest, src.cfg, fit_metrics=tasks is None and qualities is None)
     params = {
         "split": args.split, "tasks": args.tasks or "all", "quality": args.quality or "all",
         "episodes_per_context": str(src.cfg.eval.episodes_per_context), "dataset": data.dataset,
