@@ -82,3 +82,17 @@ def sweep_command(tmp_path, uri: str, *extra: str) -> list[str]:
         uri,
         *extra,
     ]
+
+
+def sweep_probe(body: str, run_name: str = "full_sweep_probe", timeout: float = 120, env: dict[str, str] | None = None):
+    """Run ``body`` in a fresh Python after ``g = runpy.run_path("jobs/full_sweep.py", run_name=run_name)``
+    (a script, not a package module: ``g`` holds its functions); the completed process, output captured."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    job = Path(__file__).resolve().parents[1] / "jobs" / "full_sweep.py"
+    code = f"import runpy, sys\ng = runpy.run_path(sys.argv[1], run_name={run_name!r})\n{body}"
+    return subprocess.run(
+        [sys.executable, "-c", code, str(job)], capture_output=True, text=True, timeout=timeout, env=env
+    )

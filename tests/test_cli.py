@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import ray
+from conftest import sweep_probe
 
 from icprl import estimate
 from icprl.app import cli
@@ -295,13 +296,10 @@ def test_what_a_process_imports_before_it_needs_it():
     evaluators of other studies never build an environment), and the report logger's process, which runs
     ``jobs/full_sweep.py``'s top level again (multiprocessing's spawn), loads no icprl there."""
     probe = (
-        "import runpy, sys\n"
-        "runpy.run_path(sys.argv[1], run_name='__mp_main__')\n"
         "assert not [m for m in sys.modules if m.startswith('icprl')], 'full_sweep.py top level loaded icprl'\n"
         "import icprl.studies\n"
         "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'metaworld', 'stable_baselines3', 'mujoco'})\n"
         "assert not heavy, heavy\n"
     )
-    p = subprocess.run([sys.executable, "-c", probe, str(ROOT / "jobs" / "full_sweep.py")], capture_output=True,
-                       text=True, timeout=120)  # fmt: skip
+    p = sweep_probe(probe, run_name="__mp_main__")
     assert p.returncode == 0, p.stderr[-2000:]

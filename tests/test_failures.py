@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import job_env
+from conftest import job_env, sweep_probe
 from mlflow.tracking import MlflowClient
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,21 +79,13 @@ def test_ctrl_c_ends_the_sweep_in_one_line(tmp_path, sig):
     assert sweep.info.status == "KILLED"
 
 
-def _sweep_module() -> dict:
-    """``jobs/full_sweep.py``'s functions, loaded without running it (a script, not a package module)."""
-    import runpy
-
-    return runpy.run_path(str(ROOT / "jobs" / "full_sweep.py"), run_name="full_sweep_probe")
-
-
 @pytest.mark.slow
 def test_a_local_ray_whose_gcs_died_is_seen_as_unresponsive():
     """``ray_unresponsive``: False before Ray starts and while its GCS answers; True once the GCS server
     this process started is killed (as a SIGTERM to the whole process group does)."""
     probe = (
-        "import os, runpy, signal, sys\n"
+        "import os, signal\n"
         "from pathlib import Path\n"
-        "g = runpy.run_path(sys.argv[1], run_name='full_sweep_probe')\n"
         "assert not g['ray_unresponsive']()\n"
         "import ray\n"
         "ray.init(num_cpus=1, include_dashboard=False)\n"
@@ -107,8 +99,7 @@ def test_a_local_ray_whose_gcs_died_is_seen_as_unresponsive():
         "print('probed', flush=True)\n"
         "os._exit(0)\n"
     )
-    p = subprocess.run([sys.executable, "-c", probe, str(ROOT / "jobs" / "full_sweep.py")], capture_output=True,
-                       text=True, timeout=180, env=job_env())  # fmt: skip
+    p = sweep_probe(probe, timeout=180, env=job_env())
     assert p.returncode == 0 and "probed" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
 
 
@@ -117,14 +108,12 @@ def test_the_exit_handlers_get_a_bound_and_a_sigterm_is_reported_as_one():
     (Tune's waited 60 s on a dead GCS); a SIGTERM the driver received is reported as one (exit 143) even
     when a plain KeyboardInterrupt arrived first."""
     probe = (
-        "import atexit, runpy, sys, time\n"
-        "g = runpy.run_path(sys.argv[1], run_name='full_sweep_probe')\n"
+        "import atexit, time\n"
         "g['SIGTERMS'].append(15)\n"
         "code = g['interrupted'](KeyboardInterrupt())\n"
         "atexit.register(lambda: (print('handler started', flush=True), time.sleep(600)))\n"
         "g['exit_now'](code, bound=1.0)\n"
     )
-    p = subprocess.run([sys.executable, "-c", probe, str(ROOT / "jobs" / "full_sweep.py")], capture_output=True,
-                       text=True, timeout=120)  # fmt: skip
+    p = sweep_probe(probe)
     assert p.returncode == 143, p.stderr[-2000:]
     assert "handler started" in p.stdout and "Stopped (SIGTERM). The experts and datasets" in p.stderr
