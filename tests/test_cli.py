@@ -90,6 +90,7 @@ BAD = {
         "metaworld.sac.buffer_size = 100 is below max_steps = 300: snapshot refinement rewinds",
     ),
     "online-share-range": (["--set", "data.online_share=1.5"], "data.online_share = 1.5: a share of the pretraining"),
+    "action-gain": (["--set", "eval.action_gain=0"], "eval.action_gain = 0.0: must be > 0"),
     "online-share-study": (
         ["--studies", "darkroom_iprl,darkroom_tprl", "--set", "data.online_share=0.5"],
         "data.online_share = 0.5: darkroom_tprl does not read it",

@@ -503,6 +503,12 @@ def test_action_agreement_closed_form():
     assert got["action_cosine"] == pytest.approx(0.5)
 
 
+def test_action_gain_scales_then_clips_to_the_box():
+    act = np.array([[0.2, -0.4, 0.7, -0.9]])
+    np.testing.assert_allclose(metaworld_deploy.with_gain(act, 2.0), [[0.4, -0.8, 1.0, -1.0]])
+    assert metaworld_deploy.with_gain(act, 1.0) is act  # the default leaves the policy's actions alone
+
+
 def test_icpo_gaussian_objective_prefers_the_preferred_action():
     """One gradient step of eq. 11 moves the policy's mean towards the preferred action."""
     torch.manual_seed(0)

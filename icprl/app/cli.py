@@ -244,6 +244,8 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
             return (
                 f"metaworld: n_test_tasks + n_val_tasks = {m.n_test_tasks + m.n_val_tasks} leaves no pretraining task"
             )
+    if cfg.eval.action_gain <= 0:
+        return f"eval.action_gain = {cfg.eval.action_gain}: must be > 0 (1: the policy's own mean actions)"
     if cfg.env.n_test_tasks >= cfg.env.n_tasks:
         return f"env.n_test_tasks = {cfg.env.n_test_tasks}: must be below env.n_tasks = {cfg.env.n_tasks}"
     share = cfg.data.online_share

@@ -141,6 +141,10 @@ class EvalConfig:
     """Which tasks every deployment and table of the sweep uses: ``test``, the held-out tasks, or ``val``,
     the validation tasks, for choosing settings without touching the held-out ones (``--eval-split
     validation``; the studies that support it list ``val`` in their ``eval_splits``). Fits do not depend on it."""
+    action_gain: float = field(default=1.0, metadata={NEUTRAL: True})
+    """Meta-World deployments only: each mean action is multiplied by this, then clipped to the action box
+    [-1, 1]. 1: as the policy gives it (the paper's). A diagnostic of the mean action's length (ICPO's is
+    half DP²T's, docs/results.md), to be chosen on the validation tasks. Fits do not depend on it."""
 
 
 @dataclass(frozen=True)

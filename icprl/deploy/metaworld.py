@@ -17,23 +17,29 @@ from icprl.models.gaussian import GaussianPolicy, gaussian_tokens
 from icprl.tasks import metaworld_reach as mw
 
 
+def with_gain(actions: np.ndarray, gain: float) -> np.ndarray:
+    """``actions`` times ``gain``, clipped to the action box [-1, 1] (``eval.action_gain``; 1: unchanged)."""
+    return actions if gain == 1.0 else np.clip(actions * gain, -1.0, 1.0)
+
+
 @torch.no_grad()
 def deploy_offline(
-    policy: GaussianPolicy, contexts: Any, tasks: np.ndarray, m: MetaWorldConfig, chunk: int = 32
+    policy: GaussianPolicy, contexts: Any, tasks: np.ndarray, m: MetaWorldConfig, chunk: int = 32, gain: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return and success ``(N,)`` of one episode per context on its task, acting with the mean action
-    of T(a | s, D) (deterministic; reach-v3 is deterministic given its task)."""
+    of T(a | s, D) (deterministic; reach-v3 is deterministic given its task), times ``gain``."""
     tokens = lambda ids: gaussian_tokens(policy, type(contexts)(*(x[ids] for x in contexts)))  # noqa: E731
-    return deploy_tokens(policy, tokens, len(contexts), tasks, m, chunk)
+    return deploy_tokens(policy, tokens, len(contexts), tasks, m, chunk, gain)
 
 
 @torch.no_grad()
 def deploy_tokens(
     policy: nn.Module, tokens: Callable[[list[int]], torch.Tensor], n: int, tasks: np.ndarray, m: MetaWorldConfig,
-    chunk: int = 32,
+    chunk: int = 32, gain: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The deployment loop of any policy with ``encode_context`` / ``mean_cached``: context ``i``'s
-    tokens come from ``tokens([i, ...])``; one episode each on ``tasks[i]``."""
+    tokens come from ``tokens([i, ...])``; one episode each on ``tasks[i]``, its mean actions times
+    ``gain`` (:func:`with_gain`)."""
     policy.eval()
     returns, success = np.zeros(n), np.zeros(n)
     for lo in range(0, n, chunk):
@@ -44,6 +50,7 @@ def deploy_tokens(
         ro = mwdata.Rollout(len(ids), m.horizon, obs.shape[1], envs[0].action_space.shape[0])
         for t in range(m.horizon):
             act = policy.mean_cached(cache, torch.from_numpy(obs)[:, None, :])[:, 0].numpy()  # type: ignore[operator]
+            act = with_gain(act, gain)
             obs = mwdata._step(envs, act, ro, t)
         returns[ids], success[ids] = ro.reward.sum(1), ro.success
         mw.give_back(envs)

@@ -118,7 +118,7 @@ class MetaWorldIPRL(StudyBase):
         policy.eval()
         batch, meta = mwdata.load(dataset, mwdata.DEPLOY_SPLITS[split])
         t0 = time.perf_counter()
-        returns, success = deploy_offline(policy, batch, meta.task, m)
+        returns, success = deploy_offline(policy, batch, meta.task, m, gain=cfg.eval.action_gain)
         seconds = time.perf_counter() - t0
         actions = query_actions(policy, batch, meta.quality)
         return Evaluation(returns, meta.task_id, meta.quality, seconds, len(returns), success=success, metrics=actions)

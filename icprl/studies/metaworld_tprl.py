@@ -150,7 +150,7 @@ class MetaWorldTPRL(TPRLStudyBase):
             pick = np.random.default_rng(seed).permutation(rhat.numel())[:2000]
             centred = (rhat - rhat.mean(1, keepdim=True)).flatten().numpy()
             points = {"true": b.reward_3.flatten().numpy()[pick], "estimated": centred[pick]}
-        returns, success = deploy_tokens(policy, tokens, len(b), meta.task, m)
+        returns, success = deploy_tokens(policy, tokens, len(b), meta.task, m, gain=cfg.eval.action_gain)
         return Evaluation(
             returns, meta.task_id, meta.quality, time.perf_counter() - t0, len(returns), success=success,
             metrics=extra, points=points,
