@@ -25,7 +25,7 @@ from icprl.pretrain import checkpoint
 from icprl.report import tables
 from icprl.report.records import Evaluation, Job, ResultRow
 from icprl.report.stats import summarize
-from icprl.report.summaries import per_task, runs_by_tasks
+from icprl.report.summaries import fit_summaries, per_task, runs_by_tasks
 from icprl.runtime import cluster, driver
 from icprl.runtime import output as runtime_log
 from icprl.store import io, storage
@@ -176,8 +176,8 @@ def rows(
             out.append(ResultRow(study, "reevaluated", s.env, s.setting, algo, g, metric, *summary, behavior, optimum))
         if fit_metrics:  # each fit's own figures over its seeds (ICRG's reward estimator, Meta-World's actions)
             names = [k for k in mine[0].metrics if "." not in k and all(k in e.metrics for e in mine)]
-            for k in names:
-                summary = summarize(np.array([e.metrics[k] for e in mine], dtype=float))
+            seeds = [seed for a, seed in evals if a == algo]
+            for k, summary in fit_summaries(evals, seeds, [algo], names).get(algo, {}).items():
                 out.append(ResultRow(study, "reevaluated", s.env, s.setting, algo, "all", k, *summary, nan, nan))
     return out
 

@@ -243,17 +243,18 @@ def reward_summaries(evals: Mapping[Job, Evaluation], seeds: Iterable[int], algo
     return {k: summarize(np.array([evals[("icrg", s)].metrics[k] for s in seeds])) for k in REWARD_METRICS}
 
 
-# ---------------------------------------------------------------------------- Meta-World I-PRL
-def action_summaries(
+# ----------------------------------------------------------------------- fit-level figures
+def fit_summaries(
     evals: Mapping[Job, Evaluation], seeds: Iterable[int], algos: Sequence[str], names: Sequence[str]
 ) -> dict[str, dict[str, Summary]]:
     """Per algorithm, its fits' evaluation metrics ``names`` over seeds (Meta-World I-PRL: the mean
     action at the deployment contexts' query states, ``icprl.deploy.metaworld.query_actions``); an
-    algorithm whose evaluations predate them (a resumed sweep's records) is left out."""
+    algorithm whose evaluations lack one of them for some seed (a resumed sweep's older records) is
+    left out."""
     seeds = list(seeds)
     out = {}
     for a in algos:
         got = [evals[(a, s)].metrics for s in seeds if (a, s) in evals]
         if got and len(got) == len(seeds) and all(k in g for g in got for k in names):
-            out[a] = {k: summarize(np.array([g[k] for g in got])) for k in names}
+            out[a] = {k: summarize(np.array([g[k] for g in got], dtype=float)) for k in names}
     return out

@@ -23,7 +23,7 @@ from icprl.pretrain import checkpoint, losses
 from icprl.pretrain.fit import Problem
 from icprl.report import builders
 from icprl.report.records import Evaluation, StudyReport
-from icprl.report.summaries import action_summaries, metaworld_rows
+from icprl.report.summaries import fit_summaries, metaworld_rows
 from icprl.store import io
 from icprl.studies.base import Context, DataPlan, Experts, Say, StudyBase, Trials
 from icprl.tasks import metaworld_reach as mw
@@ -131,7 +131,7 @@ class MetaWorldIPRL(StudyBase):
         meta = mwdata.load(ctx.dataset, mwdata.DEPLOY_SPLITS[split])[1]
         rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits[split])
         c = self.common(ctx)
-        actions = action_summaries(ctx.evals, cfg.seeds, m.algos, ACTION_METRICS)
+        actions = fit_summaries(ctx.evals, cfg.seeds, m.algos, ACTION_METRICS)
         c = dataclasses.replace(c, extra_rows=builders.action_rows(c, actions))
         return builders.metaworld(c, m, ctx.evals, rows, infos, splits, m.algos)
 
