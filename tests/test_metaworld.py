@@ -604,3 +604,45 @@ def test_train_experts_job_reports_its_experts(tmp_path):
     )  # fmt: skip
     assert bad.returncode == 2 and "metaworld.sac.final_learning_rate = 0.005" in bad.stderr
     assert not (tmp_path / "bad").exists()  # refused before Ray starts or anything is written
+
+
+def test_closed_loop_closed_form():
+    mean = np.array([[[1.0, 0.0], [0.0, 1.0]], [[1.0, 1.0], [0.0, 0.5]]])
+    expert = np.array([[[2.0, 0.0], [0.0, -1.0]], [[1.0, 1.0], [1.0, 0.0]]])  # cosines 1, -1 and 1, 0
+    distance = np.array([[0.3, 0.1], [0.02, 0.04]])  # episode 1 came within 2 cm, then drifted to 4
+    e = metaworld_deploy.Episodes(np.zeros(2), np.zeros(2), np.zeros((2, 2, 39)), mean, distance)
+    got = metaworld_deploy.closed_loop_by_quality(e, expert, np.array(["low", "high"]))
+    assert got["visited_cosine"] == pytest.approx(0.25)
+    assert got["final_distance"] == pytest.approx(0.07) and got["min_distance"] == pytest.approx(0.06)
+    # nearest at steps 1 and 0: the approach is both steps of episode 0 (cosines 1, -1), step 0 of episode 1
+    assert got["nearest_step"] == pytest.approx(0.5) and got["approach_cosine"] == pytest.approx(0.5)
+    assert got["time_in_radius"] == pytest.approx(0.5)  # 0.02 and 0.04 are within 0.05
+    assert got["visited_cosine.low"] == pytest.approx(0.0) and got["visited_cosine.high"] == pytest.approx(0.5)
+    assert got["min_distance.high"] == pytest.approx(0.02) and got["final_distance.low"] == pytest.approx(0.1)
+
+
+def test_goal_distance_is_what_reach_scores():
+    task = mw.task_vectors("reach-v3", 1, 0)[0]
+    env = mw.make_env("reach-v3", task, 150, goal_visible=True)
+    env.reset(seed=0)
+    for _ in range(3):
+        _, _, _, _, info = env.step(np.array([0.5, 0.5, 0.2, 0.0], dtype=np.float32))
+        assert mw.goal_distance(env) == pytest.approx(info["obj_to_target"])
+        assert info["success"] == float(mw.goal_distance(env) <= 0.05)
+    env.close()
+
+
+def test_closed_loop_needs_the_datasets_experts(tmp_path):
+    """A dataset whose experts are not in this storage (a brought one) gives no expert actions, so its
+    evaluations carry the query-state figures only (docs/architecture.md)."""
+    from icprl.store import schema
+    from icprl.studies.metaworld_iprl import visited_expert_actions
+
+    data = tmp_path / "datasets" / "d"
+    data.mkdir(parents=True)
+    (data / "manifest.json").write_text(json.dumps({"schema_version": schema.SCHEMA_VERSION, "experts": {"3": "gone"}}))
+    cfg = dataclasses.replace(preset("smoke"), storage=str(tmp_path))
+    obs = np.zeros((2, 5, 39), np.float32)
+    assert visited_expert_actions(cfg, str(data), np.array([3, 3]), obs) is None
+    (data / "manifest.json").write_text(json.dumps({"schema_version": schema.SCHEMA_VERSION}))
+    assert visited_expert_actions(cfg, str(data), np.array([3, 3]), obs) is None

@@ -44,19 +44,15 @@ class Common:
     extra_rows: tuple[ResultRow, ...] = ()
 
 
-def reward_rows(c: Common, summaries: Mapping[str, Summary]) -> tuple[ResultRow, ...]:
-    """T-PRL: the reward estimator's figures on held-out pairs (over seeds), quality ``all``."""
+def fit_rows(
+    c: Common, summaries: Mapping[str, Mapping[str, Summary]], optimum: float = math.nan
+) -> tuple[ResultRow, ...]:  # fmt: skip
+    """Figures of whole fits over seeds, per method (``summaries``: algorithm -> metric -> summary), as
+    rows of quality ``all``: ICRG's reward estimator on held-out pairs (``optimum`` 1, an accuracy), and
+    Meta-World I-PRL's mean actions against the expert's at the query states and on the policies' own
+    episodes (:mod:`icprl.deploy.metaworld`)."""
     return tuple(
-        ResultRow(c.study, c.variant, c.env, c.setting, "icrg", "all", k, *s, math.nan, 1.0)
-        for k, s in summaries.items()
-    )
-
-
-def action_rows(c: Common, summaries: Mapping[str, Mapping[str, Summary]]) -> tuple[ResultRow, ...]:
-    """Meta-World I-PRL: each method's mean action against the expert's at the query states (over seeds),
-    quality ``all``."""
-    return tuple(
-        ResultRow(c.study, c.variant, c.env, c.setting, algo, "all", k, *s, math.nan, math.nan)
+        ResultRow(c.study, c.variant, c.env, c.setting, algo, "all", k, *s, math.nan, optimum)
         for algo, by_metric in summaries.items()
         for k, s in by_metric.items()
     )

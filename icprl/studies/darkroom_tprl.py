@@ -189,7 +189,7 @@ class DarkRoomTPRL(TPRLStudyBase):
             )
         metrics = {**{f"{k}_mean": v.mean for k, v in reward_metrics.items()}, "pref_accuracy_bayes": bound}
         c = self.common(ctx, tuple(figures), metrics)
-        c = dataclasses.replace(c, extra_rows=builders.reward_rows(c, reward_metrics))
+        c = dataclasses.replace(c, extra_rows=builders.fit_rows(c, {"icrg": reward_metrics}, 1.0))
         behavior_s = {q: summarize(v) for q, v in behavior.items()}
         return builders.darkroom(c, ctx.evals, t.algos, cfg.seeds, behavior_s, summarize(optimum))
 

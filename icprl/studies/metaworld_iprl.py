@@ -11,20 +11,22 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import nn
 
 from icprl import estimate
+from icprl.behavior.sac_experts import Expert
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
-from icprl.deploy.metaworld import ACTION_METRICS, deploy_offline, query_actions
+from icprl.deploy import metaworld as deploy
 from icprl.models.gaussian import GaussianPolicy
 from icprl.pretrain import checkpoint, losses
 from icprl.pretrain.fit import Problem
 from icprl.report import builders
 from icprl.report.records import Evaluation, StudyReport
 from icprl.report.summaries import fit_summaries, metaworld_rows
-from icprl.store import io
+from icprl.store import io, storage
 from icprl.studies.base import Context, DataPlan, Experts, Say, StudyBase, Trials
 from icprl.tasks import metaworld_reach as mw
 
@@ -53,6 +55,27 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
     spec = {"algo": algo, "obs_dim": manifest["obs_dim"], "act_dim": manifest["act_dim"]}
     val_data = mwdata.open_split(dataset, "val")
     return Problem(STUDY.name, core, spec, train_data, val_data, loss, m.train)
+
+
+def visited_expert_actions(
+    cfg: ExperimentConfig, dataset: str, task_id: np.ndarray, obs: np.ndarray
+) -> np.ndarray | None:  # fmt: skip
+    """The converged experts' deterministic actions ``(N, H, d)`` at the states ``obs (N, H, o)`` that
+    deployment visited on tasks ``task_id (N,)``, read from this storage's experts (None where one is
+    not there: a brought dataset's contexts have no experts of ours)."""
+    names = io.read_manifest(dataset).get("experts", {})
+    root = storage.join(storage.root(cfg.storage), "experts")
+    out: np.ndarray | None = None
+    for t in dict.fromkeys(task_id.tolist()):
+        path = storage.join(root, names[str(t)]) if str(t) in names else None
+        if path is None or not io.is_complete(path):
+            return None
+        rows = np.flatnonzero(task_id == t)
+        acts = Expert.load(path).act(obs[rows].reshape(-1, obs.shape[-1]))
+        if out is None:
+            out = np.zeros((*obs.shape[:2], acts.shape[-1]), np.float32)
+        out[rows] = acts.reshape(len(rows), obs.shape[1], -1)
+    return out
 
 
 class MetaWorldIPRL(StudyBase):
@@ -118,10 +141,14 @@ class MetaWorldIPRL(StudyBase):
         policy.eval()
         batch, meta = mwdata.load(dataset, mwdata.DEPLOY_SPLITS[split])
         t0 = time.perf_counter()
-        returns, success = deploy_offline(policy, batch, meta.task, m, gain=cfg.eval.action_gain)
+        ep = deploy.deploy_offline(policy, batch, meta.task, m, gain=cfg.eval.action_gain)
         seconds = time.perf_counter() - t0
-        actions = query_actions(policy, batch, meta.quality)
-        return Evaluation(returns, meta.task_id, meta.quality, seconds, len(returns), success=success, metrics=actions)
+        metrics = deploy.query_actions(policy, batch, meta.quality)
+        expert = visited_expert_actions(cfg, dataset, meta.task_id, ep.obs)
+        if expert is not None:
+            metrics |= deploy.closed_loop_by_quality(ep, expert, meta.quality)
+        n = len(ep.returns)
+        return Evaluation(ep.returns, meta.task_id, meta.quality, seconds, n, success=ep.success, metrics=metrics)
 
     def report(self, ctx: Context) -> StudyReport:
         cfg, m = ctx.cfg, ctx.cfg.metaworld
@@ -131,8 +158,13 @@ class MetaWorldIPRL(StudyBase):
         meta = mwdata.load(ctx.dataset, mwdata.DEPLOY_SPLITS[split])[1]
         rows = metaworld_rows(m, ctx.evals, m.algos, cfg.seeds, meta, infos, splits[split])
         c = self.common(ctx)
-        actions = fit_summaries(ctx.evals, cfg.seeds, m.algos, ACTION_METRICS)
-        c = dataclasses.replace(c, extra_rows=builders.action_rows(c, actions))
+        # two groups: a brought dataset's evaluations (no experts of ours) and a resumed sweep's older
+        # records carry the query-state figures without the closed-loop ones
+        groups = [
+            fit_summaries(ctx.evals, cfg.seeds, m.algos, n) for n in (deploy.ACTION_METRICS, deploy.CLOSED_LOOP_METRICS)
+        ]
+        fits = {a: {k: v for g in groups for k, v in g.get(a, {}).items()} for a in m.algos}
+        c = dataclasses.replace(c, extra_rows=builders.fit_rows(c, fits))
         return builders.metaworld(c, m, ctx.evals, rows, infos, splits, m.algos)
 
 

@@ -174,7 +174,7 @@ class MetaWorldTPRL(TPRLStudyBase):
                 ),
             )
         c = self.common(ctx, figures, {f"{k}_mean": v.mean for k, v in reward_metrics.items()})
-        c = dataclasses.replace(c, extra_rows=builders.reward_rows(c, reward_metrics))
+        c = dataclasses.replace(c, extra_rows=builders.fit_rows(c, {"icrg": reward_metrics}, 1.0))
         return builders.metaworld(c, m, ctx.evals, rows, infos, splits, t.algos)
 
 

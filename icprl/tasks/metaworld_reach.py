@@ -174,6 +174,14 @@ def goal(task: np.ndarray) -> np.ndarray:
     return np.asarray(task)[3:6]
 
 
+def goal_distance(env: gym.Env) -> float:
+    """The distance from the gripper's centre to the goal, in metres: what reach-v3's reward and its
+    success (within 0.05) are computed from (the observation's hand position, ``obs[:3]``, sits about
+    4.5 cm from that centre)."""
+    raw: Any = env.unwrapped
+    return float(np.linalg.norm(raw.tcp_center - raw._target_pos))
+
+
 PROPRIO = (0, 1, 2, 3, 18, 19, 20, 21)
 """Observation entries of the hand (xyz, gripper opening) in the current and the previous frame;
 the others are the (irrelevant to reach) object's pose, a second object's zeros, and the goal."""
