@@ -503,6 +503,14 @@ def test_action_agreement_closed_form():
     assert got["action_cosine"] == pytest.approx(0.5)
 
 
+def test_action_agreement_reads_the_arm_not_the_gripper():
+    # same xyz, opposite gripper commands: a full-vector cosine would be (1 - 1) / 2 = 0 and the lengths sqrt(2)
+    mean, expert = np.array([[1.0, 0.0, 0.0, 1.0]]), np.array([[2.0, 0.0, 0.0, -1.0]])
+    got = metaworld_deploy.action_agreement(mean, expert)
+    assert got["action_cosine"] == pytest.approx(1.0)
+    assert got["action_norm"] == pytest.approx(1.0) and got["expert_action_norm"] == pytest.approx(2.0)
+
+
 def test_action_gain_scales_then_clips_to_the_box():
     act = np.array([[0.2, -0.4, 0.7, -0.9]])
     np.testing.assert_allclose(metaworld_deploy.with_gain(act, 2.0), [[0.4, -0.8, 1.0, -1.0]])

@@ -95,7 +95,10 @@ ACTION_METRICS = ("action_norm", "expert_action_norm", "action_cosine")
 
 
 def _lengths_and_cosines(mean: np.ndarray, expert: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The Euclidean lengths of ``mean`` and ``expert`` ``(..., d)`` and their cosines, each ``(...)``."""
+    """The Euclidean lengths of the arm's part (:data:`mw.ARM`, xyz) of ``mean`` and ``expert`` ``(..., d)``
+    and their cosines, each ``(...)``: the gripper's entry, which reach ignores, would let a copy of the
+    expert's arbitrary gripper command count as pointing the hand the right way."""
+    mean, expert = mean[..., mw.ARM], expert[..., mw.ARM]
     m, e = np.linalg.norm(mean, axis=-1), np.linalg.norm(expert, axis=-1)
     return m, e, (mean * expert).sum(-1) / np.maximum(m * e, 1e-12)
 
@@ -110,7 +113,8 @@ def _with_qualities(measure: Callable[[Any], dict[str, float]], quality: np.ndar
 
 def action_agreement(mean: np.ndarray, expert: np.ndarray) -> dict[str, float]:
     """How a policy's mean actions ``(..., d)`` compare with the expert's at the same states: the mean
-    Euclidean length of each (how far the arm is told to move in a step) and their mean cosine."""
+    Euclidean length of each one's arm part (how far the hand is told to move in a step) and their mean
+    cosine there."""
     m, e, cos = _lengths_and_cosines(mean, expert)
     return {"action_norm": float(m.mean()), "expert_action_norm": float(e.mean()), "action_cosine": float(cos.mean())}
 

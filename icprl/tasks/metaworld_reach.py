@@ -182,6 +182,12 @@ def goal_distance(env: gym.Env) -> float:
     return float(np.linalg.norm(raw.tcp_center - raw._target_pos))
 
 
+ARM = slice(0, 3)
+"""The action's entries that move the hand (xyz). The fourth opens or closes the gripper, which reach's
+reward and success do not read: closing it instead of opening it, under the same 150 random xyz
+actions, moved the gripper's centre by at most 5.6 mm on three tasks (``goal_distance``)."""
+
+
 PROPRIO = (0, 1, 2, 3, 18, 19, 20, 21)
 """Observation entries of the hand (xyz, gripper opening) in the current and the previous frame;
 the others are the (irrelevant to reach) object's pose, a second object's zeros, and the goal."""
