@@ -499,16 +499,17 @@ def test_action_agreement_closed_form():
     mean = np.array([[0.6, 0.8], [0.0, 0.5]])  # lengths 1 and 0.5
     expert = np.array([[1.2, 1.6], [0.5, 0.0]])  # lengths 2 and 0.5; cosines 1 and 0
     got = metaworld_deploy.action_agreement(mean, expert)
-    assert got["action_norm"] == pytest.approx(0.75) and got["expert_action_norm"] == pytest.approx(1.25)
-    assert got["action_cosine"] == pytest.approx(0.5)
+    assert got["arm_norm"] == pytest.approx(0.75) and got["expert_arm_norm"] == pytest.approx(1.25)
+    assert got["arm_cosine"] == pytest.approx(0.5)
 
 
 def test_action_agreement_reads_the_arm_not_the_gripper():
-    # same xyz, opposite gripper commands: a full-vector cosine would be (1 - 1) / 2 = 0 and the lengths sqrt(2)
+    # same xyz, opposite gripper commands: a full-vector cosine would be 1 / sqrt(10), about 0.32, and the
+    # lengths sqrt(2) and sqrt(5)
     mean, expert = np.array([[1.0, 0.0, 0.0, 1.0]]), np.array([[2.0, 0.0, 0.0, -1.0]])
     got = metaworld_deploy.action_agreement(mean, expert)
-    assert got["action_cosine"] == pytest.approx(1.0)
-    assert got["action_norm"] == pytest.approx(1.0) and got["expert_action_norm"] == pytest.approx(2.0)
+    assert got["arm_cosine"] == pytest.approx(1.0)
+    assert got["arm_norm"] == pytest.approx(1.0) and got["expert_arm_norm"] == pytest.approx(2.0)
 
 
 def test_action_gain_scales_then_clips_to_the_box():
@@ -620,13 +621,59 @@ def test_closed_loop_closed_form():
     distance = np.array([[0.3, 0.1], [0.02, 0.04]])  # episode 1 came within 2 cm, then drifted to 4
     e = metaworld_deploy.Episodes(np.zeros(2), np.zeros(2), np.zeros((2, 2, 39)), mean, distance)
     got = metaworld_deploy.closed_loop_by_quality(e, expert, np.array(["low", "high"]))
-    assert got["visited_cosine"] == pytest.approx(0.25)
+    assert got["visited_arm_cosine"] == pytest.approx(0.25)
     assert got["final_distance"] == pytest.approx(0.07) and got["min_distance"] == pytest.approx(0.06)
     # nearest at steps 1 and 0: the approach is both steps of episode 0 (cosines 1, -1), step 0 of episode 1
-    assert got["nearest_step"] == pytest.approx(0.5) and got["approach_cosine"] == pytest.approx(0.5)
+    assert got["nearest_step"] == pytest.approx(0.5) and got["approach_arm_cosine"] == pytest.approx(0.5)
     assert got["time_in_radius"] == pytest.approx(0.5)  # 0.02 and 0.04 are within 0.05
-    assert got["visited_cosine.low"] == pytest.approx(0.0) and got["visited_cosine.high"] == pytest.approx(0.5)
+    assert got["visited_arm_cosine.low"] == pytest.approx(0.0) and got["visited_arm_cosine.high"] == pytest.approx(0.5)
     assert got["min_distance.high"] == pytest.approx(0.02) and got["final_distance.low"] == pytest.approx(0.1)
+
+
+def test_closed_loop_reads_the_arm_not_the_gripper():
+    mean, expert = np.array([[[1.0, 0.0, 0.0, 1.0]]]), np.array([[[0.5, 0.0, 0.0, -1.0]]])
+    e = metaworld_deploy.Episodes(np.zeros(1), np.zeros(1), np.zeros((1, 1, 39)), mean, np.array([[0.2]]))
+    assert metaworld_deploy.closed_loop(e, expert)["visited_arm_cosine"] == pytest.approx(1.0)
+
+
+class _Homing:
+    """A stand-in policy for the deployment loop: its mean action moves the hand toward the goal it sees
+    (the observation's goal entries), with a gripper command the loop must record but reach ignores."""
+
+    def eval(self) -> None:
+        pass
+
+    def encode_context(self, tokens: torch.Tensor) -> torch.Tensor:
+        return tokens
+
+    def mean_cached(self, cache: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        step = (obs[..., list(mw.GOAL)] - obs[..., :3]) * 20.0
+        return torch.cat([step.clamp(-1, 1), torch.full_like(step[..., :1], 0.3)], dim=-1)
+
+
+def test_deployment_episodes_record_each_action_at_the_state_it_was_taken_in():
+    m = dataclasses.replace(preset("smoke").metaworld, horizon=12)
+    tasks = mw.task_vectors("reach-v3", 2, 0)
+    e = metaworld_deploy.episodes(_Homing(), lambda ids: torch.zeros(len(ids), 1), 2, tasks, m, chunk=1)
+    assert e.obs.shape == (2, 12, 39) and e.mean.shape == (2, 12, 4) and e.distance.shape == (2, 12)
+    # replaying the recorded actions from the reset: each step starts where the record says it did, and
+    # its distance is the one after that step
+    for i in range(2):
+        env = mw.make_env("reach-v3", tasks[i], 12, goal_visible=True)
+        obs, total = env.reset(seed=0)[0], 0.0
+        for t in range(12):
+            assert np.allclose(e.obs[i, t], obs, atol=1e-5)
+            obs, reward, *_ = env.step(e.mean[i, t])
+            total += reward
+            assert mw.goal_distance(env) == pytest.approx(e.distance[i, t])
+        assert e.returns[i] == pytest.approx(total, rel=1e-4)
+        env.close()
+    assert e.distance[:, -1].max() < e.distance[:, 0].min()  # the homing policy closes in
+    expert = _Homing().mean_cached(None, torch.from_numpy(e.obs)).numpy()  # type: ignore[arg-type]
+    expert[..., 3] = -1.0  # the opposite gripper command: the figures must not see it
+    got = metaworld_deploy.closed_loop(e, expert)
+    assert got["visited_arm_cosine"] == pytest.approx(1.0) and got["approach_arm_cosine"] == pytest.approx(1.0)
+    assert got["min_distance"] == pytest.approx(e.distance.min(-1).mean())
 
 
 def test_goal_distance_is_what_reach_scores():

@@ -69,11 +69,11 @@ def test_reevaluation_rows_carry_the_contexts_behavior_and_the_goals_optimum():
     assert row.optimum == pytest.approx(want)
     # a fit's own figures (over all the split's contexts): a row per figure over the seeds, quality "all";
     # per-quality keys and figures some seed lacks are left out, and so is every figure when asked
-    dual = {("icpo", s): dataclasses.replace(ev([1, 3]), metrics={"action_norm": 0.5 + s, "action_norm.high": 9.0,
+    dual = {("icpo", s): dataclasses.replace(ev([1, 3]), metrics={"arm_norm": 0.5 + s, "arm_norm.high": 9.0,
                                                                   **({"extra": 1.0} if s else {})})
             for s in (0, 1)}  # fmt: skip
     ret, fig = reevaluate.rows("darkroom_iprl", dual, manifest, cfg)
-    assert (fig.quality, fig.metric, fig.n, fig.mean) == ("all", "action_norm", 2, 1.0) and ret.metric == "return"
+    assert (fig.quality, fig.metric, fig.n, fig.mean) == ("all", "arm_norm", 2, 1.0) and ret.metric == "return"
     assert len(reevaluate.rows("darkroom_iprl", dual, manifest, cfg, fit_metrics=False)) == 1
 
 

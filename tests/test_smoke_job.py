@@ -196,15 +196,16 @@ def test_full_sweep_smoke(tmp_path):
         assert r.data.tags["env"] == "metaworld_reach" and r.data.tags["mlflow.parentRunId"] == parent.info.run_id
         assert 0.0 <= r.data.metrics["success_rate"] <= 1.0 and "return_mean" in r.data.metrics
         assert r.data.params["metaworld.train.beta"] == "1.0" and r.data.params["metaworld.gamma"] == "0.1"
-        assert 0.0 <= r.data.metrics["action_norm"] <= 2.0 and -1.0 <= r.data.metrics["action_cosine"] <= 1.0
+        assert 0.0 < r.data.metrics["arm_norm"] <= 3**0.5 + 1e-6 and -1.0 <= r.data.metrics["arm_cosine"] <= 1.0
         # on its own episodes: against the expert's action there, and the gripper's distance to the goal
         m = r.data.metrics
-        assert -1.0 <= m["visited_cosine"] <= 1.0 and 0.0 <= m["min_distance"] <= m["final_distance"] < 1.0
+        assert -1.0 <= m["visited_arm_cosine"] <= 1.0 and 0.0 <= m["min_distance"] <= m["final_distance"] < 1.0
         assert 0.0 <= m["nearest_step"] < 150 and 0.0 <= m["time_in_radius"] <= 1.0
     # each method's mean action at the query states and on its own path, against the expert's, a line per method
     assert re.search(
-        r"^icpo \(all\): action_norm \S+, expert_action_norm \S+, action_cosine \S+, visited_cosine \S+, "
-        r"approach_cosine \S+, min_distance \S+, nearest_step \S+, final_distance \S+, time_in_radius \S+ \(n = 1\)$",
+        r"^icpo \(all\): arm_norm \S+, expert_arm_norm \S+, arm_cosine \S+, visited_arm_cosine \S+, "
+        r"approach_arm_cosine \S+, min_distance \S+, nearest_step \S+, final_distance \S+, "
+        r"time_in_radius \S+ \(n = 1\)$",
         out,
         re.M,
     )

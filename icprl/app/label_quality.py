@@ -1,7 +1,7 @@
 """``python -m icprl.app.label_quality --dataset DIR``: how often a Meta-World I-PRL dataset's labels
 agree with the true return difference of the two actions, and how often they prefer the action nearer
-the converged expert's own (:mod:`icprl.datasets.mw_labels`; every step of the sampled contexts), per
-split and context quality, on the validation tasks by default (never used to choose anything on held-out
+the converged expert's own (in the arm's xyz; :mod:`icprl.datasets.mw_labels`; every step of the sampled
+contexts), per split and context quality, on the validation tasks by default (never used to choose anything on held-out
 ones).
 
 The dataset is a folder ``<storage>/datasets/<digest>`` written by the ``metaworld_iprl`` study; its
@@ -89,7 +89,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         critic_disc = mw_labels.agreement(clean, disc, args.tie)
         critic = mw_labels.agreement(clean, plain, args.tie)
         teacher = mw_labels.agreement(label, plain, args.tie)
-        a, b, star = (np.concatenate(g[k]) for k in ("a", "b", "star"))
+        # the arm's xyz only: the gripper entry, which reach ignores, would decide "nearer" by a command
+        # the critic is indifferent to
+        a, b, star = (np.concatenate(g[k])[..., mw.ARM] for k in ("a", "b", "star"))
         near_critic = mw_labels.nearer_expert(np.concatenate(g["all_clean"]), a, b, star)
         near_teacher = mw_labels.nearer_expert(np.concatenate(g["all_label"]), a, b, star)
         out[key] = {

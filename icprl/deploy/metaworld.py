@@ -90,8 +90,11 @@ def episodes(
     return Episodes(returns, success, seen, means, distance)
 
 
-ACTION_METRICS = ("action_norm", "expert_action_norm", "action_cosine")
-"""What :func:`action_agreement` measures, in an evaluation's metrics (and per quality, ``<name>.<quality>``)."""
+ACTION_METRICS = ("arm_norm", "expert_arm_norm", "arm_cosine")
+"""What :func:`action_agreement` measures, in an evaluation's metrics (and per quality, ``<name>.<quality>``).
+``arm`` in these and the closed-loop names: the figures read the arm's xyz only; evaluations of older code
+logged ``action_norm``, ``action_cosine``, ``visited_cosine``... over all four entries, gripper included,
+so a resumed store's older records are never summarised with newer ones as one figure."""
 
 
 def _lengths_and_cosines(mean: np.ndarray, expert: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,7 +119,7 @@ def action_agreement(mean: np.ndarray, expert: np.ndarray) -> dict[str, float]:
     Euclidean length of each one's arm part (how far the hand is told to move in a step) and their mean
     cosine there."""
     m, e, cos = _lengths_and_cosines(mean, expert)
-    return {"action_norm": float(m.mean()), "expert_action_norm": float(e.mean()), "action_cosine": float(cos.mean())}
+    return {"arm_norm": float(m.mean()), "expert_arm_norm": float(e.mean()), "arm_cosine": float(cos.mean())}
 
 
 @torch.no_grad()
@@ -134,7 +137,7 @@ def query_actions(policy: GaussianPolicy, contexts: Any, quality: np.ndarray, ch
 
 
 CLOSED_LOOP_METRICS = (
-    "visited_cosine", "approach_cosine", "min_distance", "nearest_step", "final_distance", "time_in_radius",
+    "visited_arm_cosine", "approach_arm_cosine", "min_distance", "nearest_step", "final_distance", "time_in_radius",
 )  # fmt: skip
 """What :func:`closed_loop` measures, in an evaluation's metrics (and per quality, ``<name>.<quality>``)."""
 
@@ -146,9 +149,10 @@ def closed_loop(e: Episodes, expert: np.ndarray) -> dict[str, float]:
     """How deployment episodes ``e`` went, against the converged expert's deterministic actions
     ``expert (N, H, d)`` at the states they visited (means over episodes):
 
-    - ``visited_cosine``: the policy's mean action against the expert's, every step of its own path
-      (not another episode's states, as :func:`query_actions`);
-    - ``approach_cosine``: the same up to the step nearest the goal (where the direction matters most);
+    - ``visited_arm_cosine``: the cosine of the arm's part (xyz) of the policy's mean action with the
+      expert's, every step of its own path (not another episode's states, as :func:`query_actions`);
+    - ``approach_arm_cosine``: the same up to and including the step nearest the goal (where the
+      direction matters most);
     - ``min_distance`` (metres) and ``nearest_step`` (0-based): how near the gripper came, and when;
     - ``final_distance``: after the last step (held at the goal, or drifted off);
     - ``time_in_radius``: the share of steps ending within :data:`SUCCESS_RADIUS` (reach pays most there)."""
@@ -156,8 +160,8 @@ def closed_loop(e: Episodes, expert: np.ndarray) -> dict[str, float]:
     nearest = e.distance.argmin(-1)
     approach = np.arange(e.distance.shape[1])[None, :] <= nearest[:, None]
     return {
-        "visited_cosine": float(cos.mean()),
-        "approach_cosine": float(((cos * approach).sum(-1) / approach.sum(-1)).mean()),
+        "visited_arm_cosine": float(cos.mean()),
+        "approach_arm_cosine": float(((cos * approach).sum(-1) / approach.sum(-1)).mean()),
         "min_distance": float(e.distance.min(-1).mean()),
         "nearest_step": float(nearest.mean()),
         "final_distance": float(e.distance[:, -1].mean()),
