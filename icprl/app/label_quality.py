@@ -1,8 +1,8 @@
 """``python -m icprl.app.label_quality --dataset DIR``: how often a Meta-World I-PRL dataset's labels
 agree with the true return difference of the two actions, and how often they prefer the action nearer
 the converged expert's own (in the arm's xyz; :mod:`icprl.datasets.mw_labels`; every step of the sampled
-contexts), per split and context quality, on the validation tasks by default (never used to choose anything on held-out
-ones).
+contexts), per split and context quality, on the validation tasks by default (never used to choose
+anything on held-out ones).
 
 The dataset is a folder ``<storage>/datasets/<digest>`` written by the ``metaworld_iprl`` study; its
 experts are read from ``<storage>/experts``."""
