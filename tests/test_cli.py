@@ -89,6 +89,10 @@ BAD = {
         ["--studies", "metaworld_tprl", "--set", "metaworld.sac.buffer_size=100"],
         "metaworld.sac.buffer_size = 100 is below max_steps = 300: snapshot refinement rewinds",
     ),
+    "per-algo-length": (
+        ["--studies", "metaworld_iprl", "--set", "metaworld.per_algo.icpo.max_steps=-5"],
+        "metaworld.per_algo.icpo.max_steps = -5: must be >= 1, or 0 for metaworld.train's",
+    ),
     "online-share-range": (["--set", "data.online_share=1.5"], "data.online_share = 1.5: a share of the pretraining"),
     "action-gain": (["--set", "eval.action_gain=0"], "eval.action_gain = 0.0: must be > 0"),
     "online-share-study": (

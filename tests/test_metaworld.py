@@ -17,7 +17,19 @@ import torch
 from icprl import estimate
 from icprl.behavior import sac_experts as se
 from icprl.behavior import sac_schedule as ss
-from icprl.config import MetaWorldConfig, ModelConfig, SACConfig, hash_view, preset, to_dict
+from icprl.config import (
+    MetaWorldConfig,
+    ModelConfig,
+    SACConfig,
+    config_hash,
+    fit_train,
+    hash_view,
+    one_fit,
+    override,
+    preset,
+    settings,
+    to_dict,
+)
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets import mw_labels
 from icprl.deploy import metaworld as metaworld_deploy
@@ -293,6 +305,38 @@ def test_an_expert_trains_at_the_scheduled_learning_rate(tmp_path):
     want = ss.learning_rate_at(sac.learning_rate, 1e-4, 200, 300)  # the last chunk: steps 200-300
     for opt in (model.actor.optimizer, model.critic.optimizer):
         assert [g["lr"] for g in opt.param_groups] == [pytest.approx(want)]
+
+
+def test_each_algorithm_trains_its_own_length_under_the_name_of_the_training_it_gets():
+    cfg = preset("laptop")
+    at_default = preset("laptop").metaworld.train
+    assert "per_algo" not in hash_view(MetaWorldConfig, to_dict(MetaWorldConfig()))  # default: renames no fit
+    sets = ["metaworld.per_algo.icpo.max_steps=5000", "metaworld.per_algo.icpo.eval_every=500"]
+    own = settings.apply(cfg, [*sets, "metaworld.per_algo.icpo.keep=best"])
+    assert own.metaworld.train_of("icpo") == dataclasses.replace(
+        at_default, max_steps=5000, eval_every=500, keep="best"
+    )
+    assert own.metaworld.train_of("dpt") == at_default and own.metaworld.train == at_default
+    assert fit_train(own, "metaworld.train", "icpo").max_steps == 5000
+    assert fit_train(own, "metaworld.train", "dp2t").max_steps == at_default.max_steps
+    shared = override(
+        cfg, {"metaworld.train.max_steps": 5000, "metaworld.train.eval_every": 500, "metaworld.train.keep": "best"}
+    )
+
+    def name(c, algo):
+        return config_hash(one_fit(c, "metaworld.algos", algo).metaworld)
+
+    # the same training set either way is one fit; ICPO's entry leaves DPT's and DP²T's fits as they were
+    assert name(own, "icpo") == name(shared, "icpo") != name(cfg, "icpo")
+    assert name(own, "dpt") == name(cfg, "dpt") != name(shared, "dpt")
+    assert name(own, "dp2t") == name(cfg, "dp2t")
+    # the cost estimate reads each algorithm's own length
+    steps = {t.algo: t.stages[0].max_steps for t in metaworld_iprl.STUDY.cost(own).trials}
+    assert steps == {"dpt": at_default.max_steps, "dp2t": at_default.max_steps, "icpo": 5000}
+    bad = override(cfg, {"metaworld.per_algo.dp2t.patience": -1})
+    assert bad.metaworld.length_problem() == (
+        "metaworld.per_algo.dp2t.patience = -1: must be >= 1, or 0 for metaworld.train's"
+    )
 
 
 def test_evaluation_steps_are_dense_early():

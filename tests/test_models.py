@@ -123,6 +123,28 @@ class _Rows(NamedTuple):
         return self.x.shape[0]
 
 
+def test_a_fit_keeps_its_best_validation_step_or_its_last():
+    """Training pushes w up by Adam's lr = 0.5 a step; the validation loss (w - 2)^2 is least at step 4.
+    ``keep = "best"`` stops two validations later (patience 2) and keeps w = 2; ``"last"`` runs all 8 steps
+    and keeps w = 4, every validation logged."""
+    w = torch.nn.Parameter(torch.zeros(()))
+    core = torch.nn.Linear(1, 1)
+    core.w = w
+
+    def loss(_, b: _Rows, training: bool) -> torch.Tensor:
+        return -w + 0 * b.x.float().mean() if training else (w - 2) ** 2
+
+    rows = _Rows(torch.arange(4))
+    for keep, kept_w, kept_step, validations in (("best", 2.0, 4, 6), ("last", 4.0, 8, 8)):
+        with torch.no_grad():
+            w.zero_()
+        tc = TrainConfig(lr=0.5, weight_decay=0.0, batch_size=2, max_steps=8, eval_every=1, patience=2, keep=keep)
+        state, summary, hist = fit_module(core, loss, rows, rows, tc, 0, torch.device("cpu"), lambda *a: None)
+        assert float(state["w"]) == pytest.approx(kept_w, abs=1e-3), keep
+        assert summary["best_step"] == kept_step and len(hist) == validations, keep
+        assert summary["best_val_loss"] == pytest.approx((kept_w - 2) ** 2, abs=1e-3)
+
+
 def test_capped_validation_scores_evenly_spaced_rows_and_projects_the_split():
     """``train.val_rows = 4`` of 10 validation rows whose loss is their value: rows 0, 3, 6, 9, so the
     validation loss is their mean, 4.5; the whole split's pass is projected at 10 / 4 of the timed one."""

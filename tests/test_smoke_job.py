@@ -201,6 +201,13 @@ def test_full_sweep_smoke(tmp_path):
         m = r.data.metrics
         assert -1.0 <= m["visited_arm_cosine"] <= 1.0 and 0.0 <= m["min_distance"] <= m["final_distance"] < 1.0
         assert 0.0 <= m["nearest_step"] < 150 and 0.0 <= m["time_in_radius"] <= 1.0
+    # ICPO trains its own length (the smoke preset's metaworld.per_algo.icpo: 12 steps, validated every
+    # 4, its last kept); DPT the shared 10 steps, validated every 5
+    trains = {r.data.tags["algo"]: r for r in runs if r.data.tags.get("kind") == "train"}
+    assert [h.step for h in client.get_metric_history(trains["icpo"].info.run_id, "val_loss")] == [4, 8, 12]
+    assert trains["icpo"].data.metrics["best_step"] == 12
+    assert [h.step for h in client.get_metric_history(trains["dpt"].info.run_id, "val_loss")] == [5, 10]
+    assert trains["icpo"].data.params["metaworld.per_algo.icpo.keep"] == "last"
     # each method's mean action at the query states and on its own path, against the expert's, a line per method
     assert re.search(
         r"^icpo \(all\): arm_norm \S+, expert_arm_norm \S+, arm_cosine \S+, visited_arm_cosine \S+, "

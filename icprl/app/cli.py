@@ -237,7 +237,7 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
                 f"metaworld.sac_scratch_episodes = {m.sac_scratch_episodes} needs "
                 f"{m.sac_scratch_episodes * m.horizon} SAC steps, more than metaworld.sac.max_steps = {m.sac.max_steps}"
             )
-        problem = m.sac.problem("metaworld.sac.")
+        problem = m.length_problem() or m.sac.problem("metaworld.sac.")
         if problem:
             return problem
         if m.n_test_tasks + m.n_val_tasks >= m.n_tasks:

@@ -26,6 +26,7 @@ from icprl.config.serde import (
     config_hash,
     field_at,
     fit_config,
+    fit_train,
     flatten,
     from_dict,
     hash_view,
@@ -37,6 +38,6 @@ from icprl.config.serde import (
 __all__ = [
     "ALGOS", "QUALITIES", "Algo", "BanditConfig", "DataConfig", "EnvConfig", "EvalConfig", "ExperimentConfig",
     "MWTPRLConfig", "MetaWorldConfig", "ModelConfig", "OnlineConfig", "Quality", "SACConfig", "TPRLConfig",
-    "TrackingConfig", "TrainConfig", "config_hash",
-    "field_at", "fit_config", "flatten", "from_dict", "hash_view", "one_fit", "override", "preset", "to_dict",
+    "TrackingConfig", "TrainConfig", "config_hash", "field_at",
+    "fit_config", "fit_train", "flatten", "from_dict", "hash_view", "one_fit", "override", "preset", "to_dict",
 ]  # fmt: skip

@@ -11,12 +11,14 @@ from icprl.config.schema import (
     EvalConfig,
     ExperimentConfig,
     MetaWorldConfig,
+    MetaWorldLengths,
     ModelConfig,
     MWTPRLConfig,
     OnlineConfig,
     SACConfig,
     TPRLConfig,
     TrainConfig,
+    TrainLength,
 )
 
 
@@ -53,6 +55,8 @@ def preset(name: str) -> ExperimentConfig:
                 sac_scratch_episodes=15,
                 model=ModelConfig(n_layer=1, n_head=2, n_embd=16),
                 train=TrainConfig(batch_size=4, max_steps=10, eval_every=5, patience=2, lam=1.0, icpo_queries=10),
+                # exercises per-algorithm training: ICPO 12 steps, validated every 4, its last kept
+                per_algo=MetaWorldLengths(icpo=TrainLength(max_steps=12, eval_every=4, keep="last")),
             ),
             tprl=TPRLConfig(
                 pairs_per_task=4,
@@ -93,7 +97,12 @@ def preset(name: str) -> ExperimentConfig:
                 sac=SACConfig(max_steps=30_000, converge_patience=3, converge_min_steps=15_000, retries=1),
                 contexts_per_task=200,
                 sac_scratch_episodes=100,
-                train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1000, eval_every=100, patience=4, lam=1.0),
+                # the last of 3,000 steps, not the best validation loss's (a step-200-500 checkpoint for
+                # ICPO, whose validation loss is miscalibrated): on the validation tasks every method
+                # deployed better from it (docs/results.md, "each method's last of 3,000 steps")
+                train=TrainConfig(
+                    lr=1e-3, batch_size=32, max_steps=3000, eval_every=100, patience=4, lam=1.0, keep="last"
+                ),
             ),
             # 4 x 64 x 2 rather than appendix G's 4 x 32: on the validation tasks the reward estimator's
             # best loss went 0.341 -> 0.314 and its preference accuracy 0.892 -> 0.930 (the paper

@@ -8,7 +8,7 @@ manifests, MLflow params) and to hash.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 Quality = Literal["low", "medium", "high"]
@@ -94,6 +94,11 @@ class TrainConfig:
     """Validation (on held-apart *pretraining* tasks) every this many steps."""
     patience: int = 5
     """Stop after this many validations without improvement; the best checkpoint is kept."""
+    keep: Literal["best", "last"] = field(default="best", metadata={NEUTRAL: True})
+    """Which step a fit keeps: the best validation loss's, stopping early after ``patience`` validations
+    without improvement (default), or the last of ``max_steps`` (validation every ``eval_every`` steps is
+    still logged; no early stop). Meta-World I-PRL keeps its last: ICPO's validation loss there is
+    miscalibrated, and all three methods deployed better from their last step (docs/results.md)."""
     val_rows: int = field(default=0, metadata={NEUTRAL: True})
     """Score at most this many rows of the validation split per validation, evenly spaced through it
     (0: every row, the default; at 0 it leaves fit names unchanged). The paper check (``--check``) sets
@@ -294,6 +299,27 @@ class SACConfig:
 
 
 @dataclass(frozen=True)
+class TrainLength:
+    """How long one algorithm trains and which step it keeps, where it differs from its study's shared
+    ``train`` (0 or empty: the shared value)."""
+
+    max_steps: int = 0
+    eval_every: int = 0
+    patience: int = 0
+    keep: Literal["", "best", "last"] = ""
+
+
+@dataclass(frozen=True)
+class MetaWorldLengths:
+    """Each Meta-World I-PRL algorithm's own :class:`TrainLength` (chosen on the validation tasks:
+    docs/results.md)."""
+
+    dpt: TrainLength = field(default_factory=TrainLength)
+    dp2t: TrainLength = field(default_factory=TrainLength)
+    icpo: TrainLength = field(default_factory=TrainLength)
+
+
+@dataclass(frozen=True)
 class MetaWorldConfig:
     """The Meta-World reach I-PRL study (appendices D-F): tasks, experts, data, model and training."""
 
@@ -340,6 +366,28 @@ class MetaWorldConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=lambda: TrainConfig(lam=1.0, icpo_queries=50))
     """ICPO's ``lam`` scales the *preferred* squared distance here (appendix L, Meta-World)."""
+    per_algo: MetaWorldLengths = field(default_factory=MetaWorldLengths, metadata={NEUTRAL: True})
+    """Training length and kept step of each algorithm where it differs from ``train``
+    (``metaworld.per_algo.icpo.max_steps=3000``). A fit is named by the training it gets
+    (:func:`icprl.config.serde.one_fit` folds its algorithm's entry into ``train``), so the same fit
+    set through ``train`` or here is one fit, and one algorithm's entry renames no other's fits."""
+
+    def train_of(self, algo: str) -> TrainConfig:
+        """The training ``algo``'s fits run: ``train`` with ``algo``'s non-zero :attr:`per_algo` entries."""
+        own = getattr(self.per_algo, algo, None)
+        if own is None:
+            return self.train
+        changes = {k: getattr(own, k) for k in ("max_steps", "eval_every", "patience", "keep") if getattr(own, k)}
+        return replace(self.train, **changes) if changes else self.train
+
+    def length_problem(self, prefix: str = "metaworld.per_algo.") -> str | None:
+        """The first :attr:`per_algo` entry no fit can train with, as one line naming it, or None."""
+        for algo in ALGOS:
+            own = getattr(self.per_algo, algo)
+            for key in ("max_steps", "eval_every", "patience"):
+                if getattr(own, key) < 0:
+                    return f"{prefix}{algo}.{key} = {getattr(own, key)}: must be >= 1, or 0 for metaworld.train's"
+        return None
 
 
 @dataclass(frozen=True)

@@ -56,13 +56,21 @@ def hash_view(cls: type, data: dict[str, Any]) -> dict[str, Any]:
     for f in dataclasses.fields(cls):
         if f.name not in out:
             continue
-        if f.metadata.get(NEUTRAL) and out[f.name] == f.default:
+        if f.metadata.get(NEUTRAL) and out[f.name] == _default(f):
             del out[f.name]
             continue
         ftype = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
         if ftype in _CONFIG_CLASSES and isinstance(out[f.name], dict):
             out[f.name] = hash_view(_CONFIG_CLASSES[ftype], out[f.name])
     return out
+
+
+def _default(f: dataclasses.Field) -> Any:
+    """A field's default as :func:`to_dict` writes it (a section's, from its factory, as a dict)."""
+    if f.default_factory is not dataclasses.MISSING:
+        value = f.default_factory()
+        return to_dict(value) if dataclasses.is_dataclass(value) else value
+    return f.default
 
 
 def config_hash(*parts: Any) -> str:
@@ -92,8 +100,25 @@ def one_fit(cfg: ExperimentConfig, algo_field: str, algo: str) -> ExperimentConf
     """``cfg`` as the fit of one algorithm sees it, for naming that fit: the algorithm list (at the
     dotted ``algo_field``) cut to ``algo`` and the seed list emptied (a fit's name carries its seed). A
     variant that trains fewer algorithms or seeds (``--ablation`` with ``algo: [icpo]``) so names, and
-    shares, the same fits."""
-    return override(cfg, {algo_field: [algo], "seeds": []})
+    shares, the same fits. Where the algorithm's section trains each algorithm its own way
+    (``MetaWorldConfig.per_algo``), its entry is folded into the section's ``train``."""
+    cut = override(cfg, {algo_field: [algo], "seeds": []})
+    section = algo_field.rpartition(".")[0]
+    node = field_at(cut, section) if section else cut
+    if not hasattr(node, "train_of"):
+        return cut
+    # its own training folded into ``train``: set there or per algorithm, the same training is one fit
+    folded = dataclasses.replace(node, train=node.train_of(algo), per_algo=type(node.per_algo)())
+    return dataclasses.replace(cut, **{section: folded})
+
+
+def fit_train(cfg: ExperimentConfig, train_field: str, algo: str) -> Any:
+    """The ``TrainConfig`` that ``algo``'s fits of the study whose ``TrainConfig`` is at ``train_field``
+    run: the section's ``train_of(algo)`` where it has per-algorithm training (Meta-World I-PRL), else
+    the field itself."""
+    section = train_field.rpartition(".")[0]
+    node = field_at(cfg, section) if section else cfg
+    return node.train_of(algo) if hasattr(node, "train_of") else field_at(cfg, train_field)
 
 
 _CONFIG_CLASSES: dict[str, type] = {

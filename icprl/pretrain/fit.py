@@ -94,7 +94,8 @@ def fit_module(
     wrap: Callable[[nn.Module], nn.Module] | None = None,
 ) -> tuple[dict[str, torch.Tensor], dict[str, float], list[dict[str, float]]]:
     """AdamW on ``loss_fn`` over random batches of ``train_data`` with early stopping on
-    ``val_data``; returns the best state dict, a summary and the validation history."""
+    ``val_data`` (``tc.keep = "last"``: no early stop, the last step kept); returns the kept state dict,
+    a summary (``best_*``: the kept step's) and the validation history."""
     t0 = time.perf_counter()
     policy = wrap(core) if wrap else core
     val_all = len(val_data)
@@ -130,13 +131,13 @@ def fit_module(
             }
             history.append(row)
             running, n_run = 0.0, 0
-            if val < best_val - 1e-6:
-                best_val, best_step, bad = val, step, 0
+            improved = val < best_val - 1e-6
+            if improved or tc.keep == "last":  # "last": every validation's state replaces the kept one
+                best_val, best_step = val, step
                 best_state = copy.deepcopy(core.state_dict())
-            else:
-                bad += 1
+            bad = 0 if improved else bad + 1
             report(row, None)
-            if bad >= tc.patience:
+            if bad >= tc.patience and tc.keep == "best":
                 break
     core.load_state_dict(best_state)
     summary = {

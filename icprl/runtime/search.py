@@ -29,7 +29,7 @@ from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 from ray.util.placement_group import PlacementGroup
 
-from icprl.config import ExperimentConfig, field_at, from_dict, override, to_dict
+from icprl.config import ExperimentConfig, fit_train, from_dict, override, to_dict
 from icprl.report.records import Evaluation
 from icprl.runtime.fit import PLACEMENT_GROUP, fit_policy
 from icprl.store import storage
@@ -137,7 +137,7 @@ def validation_score(study: Study, ev: Evaluation) -> float:
 def _trial(config: dict[str, Any], base: dict[str, Any], study: Study, spec: SearchSpec, dataset: str, device: str):
     cfg = override(from_dict(ExperimentConfig, base), config)
     name = f"search-{study.name}-{spec.algo}-{tune.get_context().get_trial_id()}"
-    tc = field_at(cfg, study.train_field)
+    tc = fit_train(cfg, study.train_field, spec.algo)
     # no Train retry: when ASHA stops this trial, TrialLog removes the fit's placement group, and a
     # controller still alive to see its worker go would start a new group that nobody removes (the next
     # trials' workers then wait for CPUs forever; seen with the controller polling every 0.25 s)
@@ -180,7 +180,7 @@ def run_search(
     """The search; returns the best trial's settings, its score and the table of every trial (also
     written to ``out``: ``trials.csv``, and ``best_config.json``: the ``fixed`` settings the search ran
     with, as ``--set`` gave them, then the best trial's)."""
-    tc = field_at(cfg, study.train_field)
+    tc = fit_train(cfg, study.train_field, spec.algo)
     scheduler = None if why_no_asha(study, cfg, spec) else ASHAScheduler(
         metric="val_loss", mode="min", time_attr="step",
         # one past the fit's last step: ASHA stops a trial that reaches max_t, which would cut it off

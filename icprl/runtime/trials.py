@@ -12,7 +12,7 @@ import ray
 from ray import tune
 from ray.tune.integration.ray_train import TuneReportCallback
 
-from icprl.config import ExperimentConfig, from_dict
+from icprl.config import ExperimentConfig, fit_train, from_dict
 from icprl.pretrain.fit import TIMING_KEYS
 from icprl.report.records import Evaluation, Job, TrialTiming
 from icprl.runtime import evaluate as evaluation
@@ -258,6 +258,7 @@ def run_trials(
     pack_fits = all(bool(b.cfg_dict.get("pack_fits")) for b in batches)
     for i, b in enumerate(batches):
         store = storage.root(b.cfg_dict["storage"])
+        batch_cfg = from_dict(ExperimentConfig, b.cfg_dict)
         checkpoints: dict[Job, str] = {}
         evals: dict[Job, Any] = {}
         timings: dict[Job, TrialTiming] = {}
@@ -274,7 +275,8 @@ def run_trials(
                 storage.delete(trial_dir(store, name))
             grid.append({"batch": i, "algo": job[0], "seed": job[1], "run_name": name})
             names[name] = trial_label(b.study.name, labels[i], job)
-            steps[name] = (b.train.max_steps, view.stages.get((i, job[0]), ()))
+            own_steps = fit_train(batch_cfg, b.study.train_field, job[0]).max_steps
+            steps[name] = (own_steps, view.stages.get((i, job[0]), ()))
             key = f"{b.study.name}/{job[0]}/{job[1]}"
             if crash == key:
                 crash_after_fit.append(name)

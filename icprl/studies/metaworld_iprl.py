@@ -42,6 +42,7 @@ def build_policy(m: MetaWorldConfig, algo: str, obs_dim: int, act_dim: int) -> G
 
 def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
     m = cfg.metaworld
+    tc = m.train_of(algo)
     manifest = io.read_manifest(dataset)
     core = build_policy(m, algo, manifest["obs_dim"], manifest["act_dim"])
     train_data = mwdata.open_split(dataset, "train")
@@ -49,12 +50,12 @@ def problem(cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.devic
     core = core.to(device)
 
     def loss(policy: nn.Module, b: mwdata.MWBatch, training: bool) -> torch.Tensor:
-        n_queries = m.train.icpo_queries if training else 0
-        return losses.gaussian(policy, core, b, algo, m.train, m.gamma, n_queries)
+        n_queries = tc.icpo_queries if training else 0
+        return losses.gaussian(policy, core, b, algo, tc, m.gamma, n_queries)
 
     spec = {"algo": algo, "obs_dim": manifest["obs_dim"], "act_dim": manifest["act_dim"]}
     val_data = mwdata.open_split(dataset, "val")
-    return Problem(STUDY.name, core, spec, train_data, val_data, loss, m.train)
+    return Problem(STUDY.name, core, spec, train_data, val_data, loss, tc)
 
 
 def visited_expert_actions(
@@ -94,7 +95,7 @@ class MetaWorldIPRL(StudyBase):
         steps_eval = m.n_test_tasks * m.eval_contexts_per_task * len(QUALITIES) * m.horizon
         trials = tuple(
             estimate.TrialCost(
-                a, s, (estimate.Stage.of(a, m.model, m.train, tokens.get(a, m.horizon + m.queries_per_context)),),
+                a, s, (estimate.Stage.of(a, m.model, m.train_of(a), tokens.get(a, m.horizon + m.queries_per_context)),),
                 5 + steps_eval / 300,
             )
             for a in m.algos
