@@ -8,7 +8,7 @@ manifests, MLflow params) and to hash.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
 Quality = Literal["low", "medium", "high"]
@@ -377,14 +377,14 @@ class MetaWorldConfig:
         own = getattr(self.per_algo, algo, None)
         if own is None:
             return self.train
-        changes = {k: getattr(own, k) for k in ("max_steps", "eval_every", "patience", "keep") if getattr(own, k)}
+        changes = {f.name: getattr(own, f.name) for f in fields(own) if getattr(own, f.name)}
         return replace(self.train, **changes) if changes else self.train
 
     def length_problem(self, prefix: str = "metaworld.per_algo.") -> str | None:
         """The first :attr:`per_algo` entry no fit can train with, as one line naming it, or None."""
         for algo in ALGOS:
             own = getattr(self.per_algo, algo)
-            for key in ("max_steps", "eval_every", "patience"):
+            for key in (f.name for f in fields(own) if f.type == "int"):
                 if getattr(own, key) < 0:
                     return f"{prefix}{algo}.{key} = {getattr(own, key)}: must be >= 1, or 0 for metaworld.train's"
         return None

@@ -103,9 +103,8 @@ def one_fit(cfg: ExperimentConfig, algo_field: str, algo: str) -> ExperimentConf
     shares, the same fits. Where the algorithm's section trains each algorithm its own way
     (``MetaWorldConfig.per_algo``), its entry is folded into the section's ``train``."""
     cut = override(cfg, {algo_field: [algo], "seeds": []})
-    section = algo_field.rpartition(".")[0]
-    node = field_at(cut, section) if section else cut
-    if not hasattr(node, "train_of"):
+    section, node = _per_algo_section(cut, algo_field)
+    if node is None:
         return cut
     # its own training folded into ``train``: set there or per algorithm, the same training is one fit
     folded = dataclasses.replace(node, train=node.train_of(algo), per_algo=type(node.per_algo)())
@@ -116,9 +115,16 @@ def fit_train(cfg: ExperimentConfig, train_field: str, algo: str) -> Any:
     """The ``TrainConfig`` that ``algo``'s fits of the study whose ``TrainConfig`` is at ``train_field``
     run: the section's ``train_of(algo)`` where it has per-algorithm training (Meta-World I-PRL), else
     the field itself."""
-    section = train_field.rpartition(".")[0]
+    _, node = _per_algo_section(cfg, train_field)
+    return node.train_of(algo) if node is not None else field_at(cfg, train_field)
+
+
+def _per_algo_section(cfg: ExperimentConfig, dotted: str) -> tuple[str, Any]:
+    """The section holding the field at ``dotted`` (its path, and itself where it trains each algorithm
+    its own way, i.e. has ``train_of``; else None)."""
+    section = dotted.rpartition(".")[0]
     node = field_at(cfg, section) if section else cfg
-    return node.train_of(algo) if hasattr(node, "train_of") else field_at(cfg, train_field)
+    return section, (node if hasattr(node, "train_of") else None)
 
 
 _CONFIG_CLASSES: dict[str, type] = {
