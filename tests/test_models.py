@@ -31,6 +31,41 @@ def test_attention_mask_layout():
     assert m[4:, 4:].tolist() == torch.eye(3, dtype=torch.bool).tolist()
 
 
+def _joint_pass(m, ctx, q, vis, keep=None):
+    """The reference: context and queries in one sequence under ``attention_mask`` (the layout the
+    two-pass forward must equal)."""
+    c = ctx.shape[1]
+    x = torch.cat([m.ctx_in(ctx) + m.pos(torch.arange(c)), m.query_in(q) + m.pos.weight[m.max_context]], 1)
+    mask = tfm.with_keep(tfm.attention_mask(vis), keep, c)
+    for blk in m.blocks:
+        x = blk(x, mask)[0]
+    return m.ln_f(x[:, c:])
+
+
+@pytest.mark.parametrize("layout", ["prefix", "full", "random+keep"])
+def test_two_passes_equal_the_joint_pass_and_its_gradients(layout):
+    m = _model(2).train()
+    g = torch.Generator().manual_seed(0)
+    ctx, q = torch.randn(3, 10, 7, generator=g), torch.randn(3, 11, 3, generator=g)
+    keep = None
+    if layout == "prefix":
+        vis = tfm.prefix_visible(11, 10)  # query 0 sees no step: it attends to itself only
+    elif layout == "full":
+        vis = tfm.full_visible(11, 10)
+    else:
+        vis = torch.rand(11, 10, generator=g) > 0.5
+        keep = torch.rand(3, 10, generator=g) > 0.3
+    two = m(ctx, q, vis, keep)
+    ref = _joint_pass(m, ctx, q, vis, keep)
+    torch.testing.assert_close(two, ref, atol=1e-6, rtol=1e-5)
+    params = list(m.parameters())
+    g_two = torch.autograd.grad((two * ref.detach()).sum(), params)
+    g_ref = torch.autograd.grad((ref * ref.detach()).sum(), params)
+    for name, a, b in zip([n for n, _ in m.named_parameters()], g_two, g_ref, strict=True):
+        # float32 rounding: the sums run in another order (about 3e-6 of a gradient's largest entry)
+        torch.testing.assert_close(a, b, atol=2e-5 * b.abs().max().item(), rtol=1e-4, msg=name)
+
+
 def test_batched_queries_equal_one_at_a_time():
     m = _model()
     ctx, q = torch.randn(2, 10, 7), torch.randn(2, 5, 3)

@@ -1,13 +1,21 @@
-"""A GPT-2 style causal transformer (pre-norm, learned positions, ``scaled_dot_product_attention``)
-over *context tokens followed by query tokens*, with an explicit attention mask.
+"""A GPT-2 style causal transformer (pre-norm, learned positions) over *context tokens followed by
+query tokens*.
 
 Context tokens attend causally to earlier context tokens. Each query token attends to the context
 steps its row of ``visible`` allows, and to itself, never to other queries. So one forward pass scores
 many query states against one context (DESIGN.md, performance notes), and queries that see a prefix
 reproduce DPT's "predict at every context prefix" training.
+
+The pass runs in two parts, context then queries (docs/architecture.md, *The transformer's two
+passes*): the context's causal self-attention, then each query against the context's keys and values
+and its own. That is the joint pass over ``attention_mask(visible)`` without the work its mask throws
+away (the query x query block, zero but its diagonal, and the last layer's context outputs, which
+nothing reads); ``tests/test_models.py`` holds the two equal in outputs and gradients.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -91,28 +99,49 @@ class Block(nn.Module):
         x: torch.Tensor,
         mask: torch.Tensor | None,
         is_causal: bool = False,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns the block's output and its keys and values ``(B, n_head, T, E / n_head)``."""
+        outputs: bool = True,
+    ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
+        """Self-attention of ``x`` (the context) under ``mask``: the block's output (None where
+        ``outputs`` is False: only the keys and values are wanted) and its keys and values
+        ``(B, n_head, T, E / n_head)``."""
         q, k, v = self._heads(x)
+        if not outputs:
+            return None, k, v
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, is_causal=is_causal, dropout_p=self.dropout if self.training else 0.0
         )
         return self._finish(x, y), k, v
 
     def forward_queries(
-        self, x: torch.Tensor, k_ctx: torch.Tensor, v_ctx: torch.Tensor, keep: torch.Tensor | None = None
+        self, x: torch.Tensor, k_ctx: torch.Tensor, v_ctx: torch.Tensor, sees: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Query tokens ``(B, Q, E)`` against cached context keys/values; each sees all context (its kept
-        steps, ``keep`` ``(B, C)``) and itself."""
+        """Query tokens ``(B, Q, E)`` against the context's keys and values ``(B, n_head, C, E / n_head)``
+        and their own: each sees the context steps ``sees`` allows (bool, broadcast to ``(B, 1, Q, C)``;
+        None: all of them) and itself, no other query. A query that sees no step attends to itself."""
         q, k, v = self._heads(x)
-        n_q, c = x.shape[1], k_ctx.shape[2]
-        mask = torch.cat(
-            [torch.ones(n_q, c, dtype=torch.bool, device=x.device), torch.eye(n_q, dtype=torch.bool, device=x.device)],
-            dim=1,
-        )  # (Q, C + Q)
-        mask = with_keep(mask, keep, c)
-        y = F.scaled_dot_product_attention(q, torch.cat([k_ctx, k], 2), torch.cat([v_ctx, v], 2), attn_mask=mask)
+        c = k_ctx.shape[2]
+        scale = 1.0 / math.sqrt(q.shape[-1])
+        to_ctx = torch.matmul(q, k_ctx.transpose(-1, -2)) * scale  # (B, h, Q, C)
+        if sees is not None:
+            to_ctx = to_ctx.masked_fill(~sees, float("-inf"))
+        to_self = (q * k).sum(-1, keepdim=True) * scale  # (B, h, Q, 1)
+        p = torch.softmax(torch.cat([to_ctx, to_self], -1), -1)
+        if self.training and self.dropout:
+            p = F.dropout(p, self.dropout)
+        y = torch.matmul(p[..., :c].to(v_ctx.dtype), v_ctx) + p[..., c:] * v
         return self._finish(x, y)
+
+
+def query_sees(visible: torch.Tensor | None, keep: torch.Tensor | None) -> torch.Tensor | None:
+    """The context steps each query attends to, for :meth:`Block.forward_queries`: ``visible`` ``(Q, C)``
+    narrowed to the kept steps ``keep`` ``(B, C)``; None when both are None or ``visible`` is all True
+    and nothing is dropped (no mask at all)."""
+    if visible is not None and bool(visible.all()):
+        visible = None
+    if keep is None:
+        return visible
+    kept = keep[:, None, None, :]  # (B, 1, 1, C)
+    return kept if visible is None else kept & visible
 
 
 class ContextQueryTransformer(nn.Module):
@@ -139,14 +168,33 @@ class ContextQueryTransformer(nn.Module):
             raise ValueError(f"context of {c} steps exceeds the model's max_context {self.max_context}")
         if visible.shape != (q, c):
             raise ValueError(f"visible mask {tuple(visible.shape)} must be (queries, context) = {(q, c)}")
-        pos_c = self.pos(torch.arange(c, device=context.device))  # (C, E)
-        pos_q = self.pos.weight[self.max_context]  # (E,)
-        x = torch.cat([self.ctx_in(context) + pos_c, self.query_in(query) + pos_q], dim=1)  # (B, C+Q, E)
-        x = self.drop(x)
-        mask = with_keep(attention_mask(visible), keep, c)
-        for blk in self.blocks:
-            x = blk(x, mask)[0]
-        return self.ln_f(x[:, c:])  # (B, Q, E)
+        kv = self._context_pass(context, keep, last_outputs=False)
+        return self._query_pass(kv, query, query_sees(visible, keep))
+
+    def _context_pass(
+        self, context: torch.Tensor, keep: torch.Tensor | None, last_outputs: bool
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per-layer keys and values of the context (causal; steps ``keep`` drops seen by none but
+        themselves). The last layer's outputs are computed only where ``last_outputs``: no query reads them."""
+        c = context.shape[1]
+        x = self.drop(self.ctx_in(context) + self.pos(torch.arange(c, device=context.device)))  # (B, C, E)
+        causal = torch.ones(c, c, dtype=torch.bool, device=context.device).tril()
+        mask = None if keep is None else with_keep(causal, keep, c)
+        kv = []
+        for i, blk in enumerate(self.blocks):
+            out, k, v = blk(x, mask, is_causal=keep is None, outputs=last_outputs or i < len(self.blocks) - 1)
+            kv.append((k, v))
+            if out is not None:
+                x = out
+        return kv
+
+    def _query_pass(
+        self, kv: list[tuple[torch.Tensor, torch.Tensor]], query: torch.Tensor, sees: torch.Tensor | None
+    ) -> torch.Tensor:
+        x = self.drop(self.query_in(query) + self.pos.weight[self.max_context])  # (B, Q, E)
+        for blk, (k, v) in zip(self.blocks, kv, strict=True):
+            x = blk.forward_queries(x, k, v, sees)
+        return self.ln_f(x)  # (B, Q, E)
 
     @torch.no_grad()
     def encode_context(
@@ -154,25 +202,14 @@ class ContextQueryTransformer(nn.Module):
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-layer keys and values of the context. Context tokens never attend to queries, so this
         cache is exact: deployment encodes a context once and then scores one query per step."""
-        c = context.shape[1]
-        x = self.ctx_in(context) + self.pos(torch.arange(c, device=context.device))  # (B, C, E)
-        causal = torch.ones(c, c, dtype=torch.bool, device=context.device).tril()
-        mask = None if keep is None else with_keep(causal, keep, c)
-        cache = []
-        for blk in self.blocks:
-            x, k, v = blk(x, mask, is_causal=keep is None)
-            cache.append((k, v))
-        return cache
+        return self._context_pass(context, keep, last_outputs=False)
 
     @torch.no_grad()
     def query_cached(
         self, cache: list[tuple[torch.Tensor, torch.Tensor]], query: torch.Tensor, keep: torch.Tensor | None = None
     ) -> torch.Tensor:
         """Hidden states ``(B, Q, E)`` of queries that see the whole cached context (its kept steps)."""
-        x = self.query_in(query) + self.pos.weight[self.max_context]  # (B, Q, E)
-        for blk, (k, v) in zip(self.blocks, cache, strict=True):
-            x = blk.forward_queries(x, k, v, keep)
-        return self.ln_f(x)
+        return self._query_pass(cache, query, query_sees(None, keep))
 
 
 def _init(m: nn.Module) -> None:
