@@ -19,6 +19,9 @@ def test_benchmark_tiny(tmp_path):
     assert res["data"]["contexts_per_s_1_worker"] > 0 and res["data"]["contexts_per_s_2_workers"] > 0
     assert res["pretrain"][0]["size"] == "laptop" and res["pretrain"][0]["ours_step_ms"] > 0
     assert res["pretrain"][0]["ours_bf16_step_ms"] > 0  # train.precision=bf16 beside fp32
+    row = res["pretrain"][0]  # per token: ours carries the laptop's 26 query tokens, GPT2-DPT its 101 positions
+    assert (row["ours_tokens_per_sample"], row["hf_tokens_per_sample"]) == (126, 101)
+    assert row["speedup_per_token"] == pytest.approx(row["speedup"] * 126 / 101)
     assert res["deploy"]["episodes"] > 0 and res["sac"]["one_actor_steps_per_s"] > 0
     assert "env" in bench.format_report(res)
     (mem,) = res["memory"]  # a real TorchTrainer fit on columns read from disk

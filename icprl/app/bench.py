@@ -133,10 +133,13 @@ def bench_data(contexts_per_task: int, n_shards: int) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------- pretraining
+_CONTEXT = 100  # the DarkRoom horizon both pretraining steps carry
+
+
 def _ours_step(model_cfg: ModelConfig, batch: int, n_queries: int, precision: str = "fp32") -> Callable[[], None]:
     """One optimizer step of our DarkRoom policy, its forward pass and loss in ``precision`` (as a fit's)."""
 
-    h = 100
+    h = _CONTEXT
     policy = DiscretePolicy(PolicySpec("iprl", 10, 5, h), model_cfg)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(0)
@@ -167,7 +170,7 @@ def _hf_step(model_cfg: ModelConfig, batch: int) -> Callable[[], None] | None:
         from transformers import GPT2Config, GPT2Model
     except ImportError:
         return None
-    h, token_dim = 100, 51
+    h, token_dim = _CONTEXT, 51
     config = GPT2Config(
         n_positions=h + 1,
         n_embd=model_cfg.n_embd,
@@ -202,13 +205,16 @@ def _hf_step(model_cfg: ModelConfig, batch: int) -> Callable[[], None] | None:
 def bench_pretraining(
     sizes: dict[str, tuple[ModelConfig, TrainConfig, int]], min_seconds: float, bf16: bool
 ) -> list[dict[str, Any]]:
-    """``bf16``: time the bf16 autocast step too (NaN where not)."""
+    """``bf16``: time the bf16 autocast step too (NaN where not). Per sample both score the same number of
+    predictions against a 100-step context (ours: ``n_queries`` query tokens beside it; GPT2-DPT: its 101
+    positions, the query state first); per token divides by the tokens each carries."""
     rows = []
     for name, (mc, tc, n_queries) in sizes.items():
         t_ours = _timeit(_ours_step(mc, tc.batch_size, n_queries), min_seconds, 2)
         t_bf16 = _timeit(_ours_step(mc, tc.batch_size, n_queries, "bf16"), min_seconds, 2) if bf16 else float("nan")
         hf = _hf_step(mc, tc.batch_size)
         t_hf = _timeit(hf, min_seconds, 2) if hf else float("nan")
+        ours_tokens, hf_tokens = _CONTEXT + n_queries, _CONTEXT + 1  # per sample
         rows.append(
             {
                 "size": name,
@@ -216,6 +222,12 @@ def bench_pretraining(
                 "width": mc.n_embd,
                 "batch": tc.batch_size,
                 "ours_queries": n_queries,
+                "ours_tokens_per_sample": ours_tokens,
+                "hf_tokens_per_sample": hf_tokens,
+                "ours_tokens_per_s": tc.batch_size * ours_tokens / t_ours,
+                "hf_tokens_per_s": tc.batch_size * hf_tokens / t_hf,
+                "speedup_per_token": (t_hf / t_ours) * ours_tokens / hf_tokens,
+                "speedup_per_token_bf16": (t_hf / t_bf16) * ours_tokens / hf_tokens,
                 "ours_step_ms": 1e3 * t_ours,
                 "ours_bf16_step_ms": 1e3 * t_bf16,
                 "hf_gpt2_step_ms": 1e3 * t_hf,
@@ -368,7 +380,9 @@ def format_report(res: dict[str, Any]) -> str:
             f"pretrain {r['size']:6s} ({r['layers']}x{r['width']}, batch {r['batch']}): "
             f"ours {r['ours_step_ms']:.1f} ms/step ({r['ours_samples_per_s']:.0f} samples/s), "
             f"HF GPT2Model {r['hf_gpt2_step_ms']:.1f} ms/step, x{r['speedup']:.2f}; "
-            f"{'bf16 not timed (this CPU emulates it)' if math.isnan(r['ours_bf16_step_ms']) else bf16}"
+            f"{'bf16 not timed (this CPU emulates it)' if math.isnan(r['ours_bf16_step_ms']) else bf16}; "
+            f"per token ({r['ours_tokens_per_sample']} against {r['hf_tokens_per_sample']} a sample) "
+            f"x{r['speedup_per_token']:.2f} fp32, x{r['speedup_per_token_bf16']:.2f} bf16"
         )
     if "deploy" in res:
         d = res["deploy"]
