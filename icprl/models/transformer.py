@@ -168,21 +168,21 @@ class ContextQueryTransformer(nn.Module):
             raise ValueError(f"context of {c} steps exceeds the model's max_context {self.max_context}")
         if visible.shape != (q, c):
             raise ValueError(f"visible mask {tuple(visible.shape)} must be (queries, context) = {(q, c)}")
-        kv = self._context_pass(context, keep, last_outputs=False)
-        return self._query_pass(kv, query, query_sees(visible, keep))
+        return self._query_pass(self._context_pass(context, keep), query, query_sees(visible, keep))
 
     def _context_pass(
-        self, context: torch.Tensor, keep: torch.Tensor | None, last_outputs: bool
+        self, context: torch.Tensor, keep: torch.Tensor | None
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-layer keys and values of the context (causal; steps ``keep`` drops seen by none but
-        themselves). The last layer's outputs are computed only where ``last_outputs``: no query reads them."""
+        themselves). The last layer stops at its keys and values: no query reads its context outputs."""
         c = context.shape[1]
         x = self.drop(self.ctx_in(context) + self.pos(torch.arange(c, device=context.device)))  # (B, C, E)
-        causal = torch.ones(c, c, dtype=torch.bool, device=context.device).tril()
-        mask = None if keep is None else with_keep(causal, keep, c)
+        mask = None
+        if keep is not None:
+            mask = with_keep(torch.ones(c, c, dtype=torch.bool, device=context.device).tril(), keep, c)
         kv = []
         for i, blk in enumerate(self.blocks):
-            out, k, v = blk(x, mask, is_causal=keep is None, outputs=last_outputs or i < len(self.blocks) - 1)
+            out, k, v = blk(x, mask, is_causal=keep is None, outputs=i < len(self.blocks) - 1)
             kv.append((k, v))
             if out is not None:
                 x = out
@@ -202,7 +202,7 @@ class ContextQueryTransformer(nn.Module):
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-layer keys and values of the context. Context tokens never attend to queries, so this
         cache is exact: deployment encodes a context once and then scores one query per step."""
-        return self._context_pass(context, keep, last_outputs=False)
+        return self._context_pass(context, keep)
 
     @torch.no_grad()
     def query_cached(
