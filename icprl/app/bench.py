@@ -35,7 +35,7 @@ from icprl.deploy.darkroom import deploy_offline
 from icprl.models import transformer as tfm
 from icprl.models.policy import DiscretePolicy, PolicySpec
 from icprl.objectives.dpt import dpt_loss
-from icprl.pretrain.fit import autocast, native_bf16
+from icprl.pretrain.fit import autocast, keep_freed_memory, native_bf16
 from icprl.runtime import cluster
 from icprl.runtime import data as ray_data
 from icprl.tasks import darkroom as dr
@@ -324,6 +324,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "torch": torch.__version__,
             "cpus": torch.get_num_threads(),
             "tiny": tiny,
+            # as every fit's process does (icprl.pretrain.fit.fit_module); GPT2-DPT's steps get it too
+            "keep_freed_memory": keep_freed_memory(),
         }
     }
     try:  # one local Ray for the stages that use it (data, sac, memory): a start and end is 7 s here

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import ctypes
 import functools
 import resource
 import time
@@ -61,8 +62,19 @@ def native_bf16(device: torch.device) -> bool:
     return device.type != "cpu" or bool({"avx512_bf16", "amx_bf16"} & _cpu_flags())
 
 
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``TrainConfig.precision`` on ``device``: ``auto`` is bf16 where ``device`` computes it natively
+    (:func:`native_bf16`) and fp32 elsewhere; fp32 and bf16 are themselves."""
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"train.precision must be fp32, bf16 or auto, got {precision!r}")
+    return precision
+
+
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager[Any]:
     """The forward pass's precision (``TrainConfig.precision``): bf16 autocast on ``device``, or fp32."""
+    precision = resolve_precision(precision, device)
     if precision == "bf16":
         if not native_bf16(device):
             warnings.warn(
@@ -71,9 +83,34 @@ def autocast(precision: str, device: torch.device) -> contextlib.AbstractContext
                 RuntimeWarning, stacklevel=2,
             )  # fmt: skip
         return torch.autocast(device.type, dtype=torch.bfloat16)
-    if precision != "fp32":
-        raise ValueError(f"train.precision must be fp32 or bf16, got {precision!r}")
     return contextlib.nullcontext()
+
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+"""glibc's ``mallopt`` parameters (malloc.h)."""
+MMAP_THRESHOLD_MAX = 32 << 20
+"""The largest mmap threshold glibc accepts on 64-bit (its ``DEFAULT_MMAP_THRESHOLD_MAX``)."""
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed blocks of up to 32 MiB for reuse instead of handing them back to
+    the kernel; True where it applied (False off glibc: macOS, musl).
+
+    A training step allocates and frees the same activation and gradient tensors every time, several
+    of them megabytes large (T-PRL's reward estimator: 10 MiB attention scores per layer). By default
+    glibc maps blocks that large fresh and unmaps them on free, or trims its heap, so every step
+    touches its pages anew: 9,000-13,000 page faults a step for R_psi on a 2-core VM (15-22 ms of
+    kernel time in a 380-415 ms step), against 0-660 with this (0-1.4 ms; docs/results.md, *bf16 for
+    T-PRL, and page faults*). Results are unchanged to the bit: only where memory comes from changes.
+    The process keeps its peak working set resident, which a fit reaches anyway."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    # -1 as the trim threshold: never trim the heap's top (malloc(3), "M_TRIM_THRESHOLD")
+    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX)) and bool(mallopt(M_TRIM_THRESHOLD, -1))
 
 
 def peak_rss_mb() -> float:
@@ -97,6 +134,7 @@ def fit_module(
     ``val_data`` (``tc.keep = "last"``: no early stop, the last step kept); returns the kept state dict,
     a summary (``best_*``: the kept step's) and the validation history."""
     t0 = time.perf_counter()
+    keep_freed_memory()
     policy = wrap(core) if wrap else core
     val_all = len(val_data)
     if 0 < tc.val_rows < val_all:  # evenly spaced, so every task of an ordered split keeps its share
@@ -150,6 +188,7 @@ def fit_module(
         "val_seconds_total": val_time,
         "val_seconds_full": val_time / max(n_val, 1) * val_all / max(len(val_data), 1),
         "peak_rss_mb": peak_rss_mb(),
+        "bf16": float(resolve_precision(tc.precision, device) == "bf16"),  # what ``auto`` became here
     }
     return {k: v.cpu() for k, v in best_state.items()}, summary, history
 
