@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
+import textwrap
 from typing import NamedTuple
 
 import pytest
@@ -145,10 +148,24 @@ def test_bf16_autocast_fit_trains_and_keeps_fp32_weights(smoke_cfg, smoke_datase
     assert h16[-1]["train_loss"] < h16[0]["train_loss"] + 1e-3
     assert all(v.dtype == torch.float32 for v in fits["bf16"]["state_dict"].values() if v.is_floating_point())
     assert fits["bf16"]["config"]["train"]["precision"] == "bf16"
-    with pytest.raises(ValueError, match="train.precision must be fp32 or bf16, got 'fp16'"):
-        from icprl.pretrain.fit import autocast
+    assert fits["bf16"]["bf16"] == 1.0 and fits["fp32"]["bf16"] == 0.0  # what each fit reports
+    from icprl.pretrain.fit import autocast
 
+    with pytest.raises(ValueError, match="train.precision must be fp32, bf16 or auto, got 'fp16'"):
         autocast("fp16", torch.device("cpu"))
+
+
+def test_auto_precision_is_bf16_only_where_it_is_native(monkeypatch):
+    """``train.precision=auto``: bf16 on CUDA and on CPUs with AVX512-BF16 or AMX-BF16, fp32 on the rest
+    (where bf16 is emulated, many times slower)."""
+    from icprl.pretrain import fit
+
+    cpu = torch.device("cpu")
+    for flags, want in ((("avx2", "fma"), "fp32"), (("avx2", "avx512_bf16"), "bf16"), (("amx_bf16",), "bf16")):
+        monkeypatch.setattr(fit, "_cpu_flags", lambda flags=flags: frozenset(flags))
+        assert fit.resolve_precision("auto", cpu) == want, flags
+        assert fit.resolve_precision("fp32", cpu) == "fp32" and fit.resolve_precision("bf16", cpu) == "bf16"
+    assert fit.resolve_precision("auto", torch.device("cuda")) == "bf16"
 
 
 class _Rows(NamedTuple):
@@ -202,3 +219,44 @@ def test_capped_validation_scores_evenly_spaced_rows_and_projects_the_split():
     _, _, hist = fit_module(core, loss, val, _Rows(torch.tensor([0, 0, 5, 1, 9])), tc, 0, torch.device("cpu"),
                             lambda *a: None)  # fmt: skip
     assert hist[0]["val_loss"] == pytest.approx((0 + 5 + 9) / 3)  # rows 0, 2, 4
+
+
+_FAULTS = textwrap.dedent(
+    """
+    import resource, sys, torch
+    from icprl.config import ModelConfig
+    from icprl.models.transformer import ContextQueryTransformer, full_visible
+    from icprl.pretrain.fit import keep_freed_memory
+    torch.set_num_threads(1)
+    applied = keep_freed_memory() if sys.argv[1] == "keep" else False
+    torch.manual_seed(0)
+    net = ContextQueryTransformer(ModelConfig(n_layer=2, n_head=2, n_embd=64), 8, 8, 200)
+    ctx, qry, vis = torch.randn(4, 200, 8), torch.randn(4, 200, 8), full_visible(200, 200)
+    def step():
+        net(ctx, qry, vis).square().mean().backward()
+    for _ in range(2):
+        step()
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(3):
+        step()
+    print(applied, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 3)
+    """
+)
+
+
+def test_keep_freed_memory_stops_a_steps_page_faults():
+    """A training step of R_psi's shape (200 + 200 tokens) touches fresh pages every step under glibc's
+    default malloc; with ``keep_freed_memory`` it reuses the pages of the step before. Each setting runs
+    in a fresh interpreter (mallopt is process-wide)."""
+
+    def faults(mode: str) -> tuple[bool, float]:
+        out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, check=True)
+        applied, n = out.stdout.split()
+        return applied == "True", float(n)
+
+    applied, kept = faults("keep")
+    if not applied:
+        pytest.skip("not glibc: mallopt is unavailable")
+    _, default = faults("default")
+    assert default > 1000, default  # the default allocator refaults (2,276 a step measured)
+    assert kept < default / 4, (kept, default)  # 233 measured

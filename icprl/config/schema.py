@@ -124,9 +124,11 @@ class TrainConfig:
     smoke sweep on 2 cores, 0.5 did not help: a fit's ~40 s of process start-up is CPU-bound)."""
     torch_threads: int = 1
     """Intra-op threads per training worker (CPU)."""
-    precision: Literal["fp32", "bf16"] = "fp32"
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"
     """``bf16``: each step's forward pass and loss (and validation's) under ``torch.autocast`` in
     bfloat16; weights, gradients and the optimizer stay fp32, so do checkpoints and deployment.
+    ``auto``: bf16 where the device computes it natively (CUDA, or a CPU with AVX512-BF16 or AMX-BF16),
+    fp32 elsewhere; a fit reports which as ``bf16`` (1 or 0), so its MLflow run shows it.
     Measured on one core with AMX-BF16 (``python -m icprl.app.bench``, our DarkRoom model, batch 32):
     x0.5 at 4 x 32 (the laptop size), x0.97 at 4 x 64, x1.19 at 4 x 128, x1.3-1.6 at 6 x 256 (paper).
     On a CPU without AVX512-BF16 or AMX autocast emulates bf16: x0.035 at the paper size on a 2-core AVX2

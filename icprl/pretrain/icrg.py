@@ -296,6 +296,7 @@ def train_icrg(
         "steps_seconds_total": sum(s["steps_seconds_total"] for s in (r_sum, v_sum, p_sum)),
         "val_seconds_total": sum(s["val_seconds_total"] for s in (r_sum, v_sum, p_sum)),
         "peak_rss_mb": loop.peak_rss_mb(),
+        "bf16": r_sum["bf16"],
         "steps": int(r_sum["steps"] + v_sum["steps"] + p_sum["steps"]),
         "history": [{**h, "stage_index": float(i)} for i, hs in enumerate((r_hist, v_hist, p_hist)) for h in hs],
         "seconds": time.perf_counter() - t0,
@@ -336,7 +337,7 @@ def fit(
     if algo == "icrg":
         torch.manual_seed(seed)
         ckpt = train_icrg(dom, cfg, seed, dataset, device, report, rank, wrap)
-        keys = ("best_val_loss", "best_step", "steps", "step_seconds", "peak_rss_mb", *TIMING_KEYS)
+        keys = ("best_val_loss", "best_step", "steps", "step_seconds", "peak_rss_mb", "bf16", *TIMING_KEYS)
         report({k: ckpt[k] for k in keys}, ckpt)
         return ckpt
     return loop.train(lambda: dp2t_problem(dom, algo, dataset, device), cfg, algo, seed, device, report, rank, wrap)
