@@ -135,6 +135,7 @@ def fit_module(
     a summary (``best_*``: the kept step's) and the validation history."""
     t0 = time.perf_counter()
     keep_freed_memory()
+    precision = resolve_precision(tc.precision, device)  # what ``auto`` becomes here, once
     policy = wrap(core) if wrap else core
     val_all = len(val_data)
     if 0 < tc.val_rows < val_all:  # evenly spaced, so every task of an ordered split keeps its share
@@ -147,7 +148,7 @@ def fit_module(
     for step in range(1, tc.max_steps + 1):
         ts = time.perf_counter()
         idx = torch.randint(len(train_data), (tc.batch_size,), generator=gen)
-        with autocast(tc.precision, device):
+        with autocast(precision, device):
             loss = loss_fn(policy, to_device(select_rows(train_data, idx), device), True)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -157,7 +158,7 @@ def fit_module(
         step_time += time.perf_counter() - ts
         if step % tc.eval_every == 0 or step == tc.max_steps:
             tv = time.perf_counter()
-            with autocast(tc.precision, device):
+            with autocast(precision, device):
                 val = mean_loss(policy, loss_fn, val_data, device)
             val_time, n_val = val_time + time.perf_counter() - tv, n_val + 1
             row = {
@@ -188,7 +189,7 @@ def fit_module(
         "val_seconds_total": val_time,
         "val_seconds_full": val_time / max(n_val, 1) * val_all / max(len(val_data), 1),
         "peak_rss_mb": peak_rss_mb(),
-        "bf16": float(resolve_precision(tc.precision, device) == "bf16"),  # what ``auto`` became here
+        "bf16": float(precision == "bf16"),
     }
     return {k: v.cpu() for k, v in best_state.items()}, summary, history
 
