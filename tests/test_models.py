@@ -231,15 +231,15 @@ _FAULTS = textwrap.dedent(
     applied = keep_freed_memory() if sys.argv[1] == "keep" else False
     torch.manual_seed(0)
     net = ContextQueryTransformer(ModelConfig(n_layer=2, n_head=2, n_embd=64), 8, 8, 200)
-    ctx, qry, vis = torch.randn(4, 200, 8), torch.randn(4, 200, 8), full_visible(200, 200)
+    ctx, qry, vis = torch.randn(8, 200, 8), torch.randn(8, 200, 8), full_visible(200, 200)
     def step():
         net(ctx, qry, vis).square().mean().backward()
-    for _ in range(2):
+    for _ in range(4):
         step()
     f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(3):
+    for _ in range(10):
         step()
-    print(applied, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 3)
+    print(applied, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 10)
     """
 )
 
@@ -258,5 +258,7 @@ def test_keep_freed_memory_stops_a_steps_page_faults():
     if not applied:
         pytest.skip("not glibc: mallopt is unavailable")
     _, default = faults("default")
-    assert default > 1000, default  # the default allocator refaults (2,276 a step measured)
-    assert kept < default / 4, (kept, default)  # 233 measured
+    # batch 8, 10 steps after 4: default 1,691-3,926 a step over 8 runs, kept 0-188 (batch 4 over 3 steps
+    # gave 617-2,375 against 0-210, too close to the bounds)
+    assert default > 1000, default  # the default allocator refaults
+    assert kept < default / 4, (kept, default)
