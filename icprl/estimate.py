@@ -21,6 +21,7 @@ the estimate is meant as an upper-end figure of the right order, not a promise.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 from icprl.config import ModelConfig, SACConfig, TrainConfig
@@ -112,8 +113,8 @@ class TrialCost:
 
 
 def tprl_trials(
-    algos: tuple[str, ...], seeds: tuple[int, ...], model: ModelConfig, train: TrainConfig, horizon: int,
-    queries: int, eval_seconds: float,
+    algos: tuple[str, ...], seeds: tuple[int, ...], model: ModelConfig, train: Callable[[str], TrainConfig],
+    horizon: int, queries: int, eval_seconds: float,
 ) -> tuple[TrialCost, ...]:  # fmt: skip
     """A T-PRL study's trials: DP²T one model on the pair (2H steps) and its query states; ICRG three
     in turn: the reward estimator scoring a pair beside the conditioning pair (4H), Q and V side by
@@ -125,7 +126,7 @@ def tprl_trials(
     }
     return tuple(
         TrialCost(
-            a, s, tuple(Stage.of(n, model, train, k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))), eval_seconds
+            a, s, tuple(Stage.of(n, model, train(a), k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))), eval_seconds
         )
         for a in algos
         for s in seeds

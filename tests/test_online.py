@@ -174,6 +174,7 @@ def test_eval_split_validation_is_a_deployment_setting_the_studies_check():
     study = studies.get("darkroom_iprl_online")
     assert study.trials(cfg, None).names == study.trials(test, None).names  # the same fits
     assert deployment_key(study.name, "ds", to_dict(cfg)) != deployment_key(study.name, "ds", to_dict(test))
+    assert cli.check(cfg, "darkroom_tprl") is None  # its validation pairs (the fits' own validation tasks)
     err = cli.check(dataclasses.replace(test, eval=dataclasses.replace(test.eval, split="val")), "dueling_bandit")
     assert err.startswith("eval.split = 'val': dueling_bandit deploys on 'test' only")
     with pytest.raises(ValueError, match="eval.split"):

@@ -208,6 +208,7 @@ def test_full_sweep_smoke(tmp_path):
     assert trains["icpo"].data.metrics["best_step"] == 12
     assert [h.step for h in client.get_metric_history(trains["dpt"].info.run_id, "val_loss")] == [5, 10]
     assert trains["icpo"].data.params["metaworld.per_algo.icpo.keep"] == "last"
+    assert trains["icpo"].data.metrics["bf16"] == 0.0  # the precision each fit ran in (train.precision)
     # each method's mean action at the query states and on its own path, against the expert's, a line per method
     assert re.search(
         r"^icpo \(all\): arm_norm \S+, expert_arm_norm \S+, arm_cosine \S+, visited_arm_cosine \S+, "

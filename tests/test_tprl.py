@@ -21,6 +21,7 @@ from icprl.objectives import icrg
 from icprl.pretrain import checkpoint
 from icprl.pretrain import icrg as picrg
 from icprl.pretrain.fit import fit_module
+from icprl.store import io
 from icprl.studies import darkroom_tprl
 from icprl.tasks import darkroom as dr
 
@@ -213,6 +214,44 @@ def test_icrg_stages_and_deployment_run(smoke_tprl, tmp_path):
     assert -1.0 <= e.metrics["reward_pearson_dit"] <= 1.0
     # the checkpoint's gauge labels the behavior trajectory: its own config, not the caller's
     assert ck["config"]["tprl"]["reward_gauge"] == cfg.tprl.reward_gauge == "pair"
+
+
+def test_icrg_trains_in_its_own_precision_under_the_name_of_that_training(smoke_tprl, tmp_path):
+    """``tprl.per_algo.icrg.precision=bf16``: ICRG's three stages run in bf16 and DP²T stays fp32; ICRG's
+    fit is named as ``tprl.train.precision=bf16``'s, DP²T's as the default's. Its checkpoint deploys
+    on the validation tasks (``--eval-split validation``) as on the held-out ones."""
+    import dataclasses
+
+    from icprl.app import cli
+    from icprl.config import config_hash, one_fit, override
+
+    cfg, ds = smoke_tprl
+    own = override(cfg, {"tprl.per_algo.icrg.precision": "bf16"})
+    shared = override(cfg, {"tprl.train.precision": "bf16"})
+
+    def name(c, algo):
+        f = one_fit(c, "tprl.algos", algo)
+        return config_hash(f.env, f.data, f.tprl)
+
+    assert name(own, "icrg") == name(shared, "icrg") != name(cfg, "icrg")
+    assert name(own, "dp2t") == name(cfg, "dp2t") != name(shared, "dp2t")
+    assert own.tprl.train_of("icrg") == dataclasses.replace(cfg.tprl.train, precision="bf16")
+    assert own.tprl.train_of("dp2t") == cfg.tprl.train
+    bad = override(cfg, {"tprl.per_algo.dp2t.max_steps": -3})
+    assert cli.check(bad, "darkroom_tprl") == "tprl.per_algo.dp2t.max_steps = -3: must be >= 1, or 0 for tprl.train's"
+    dev = torch.device("cpu")
+    ck = darkroom_tprl.STUDY.fit(own, "icrg", 0, ds, dev, lambda m, c: None)
+    assert ck["bf16"] == 1.0 and {s["bf16"] for s in ck["stages"].values()} == {1.0}
+    assert darkroom_tprl.STUDY.fit(own, "dp2t", 0, ds, dev, lambda m, c: None)["bf16"] == 0.0
+    checkpoint.save(ck, tmp_path)
+    manifest = io.read_manifest(ds)
+    for split in ("val", "test"):
+        e = darkroom_tprl.STUDY.evaluate(own, str(tmp_path), str(ds), 0, split)
+        assert set(e.task_id) == set(manifest["splits"][split])
+        assert sorted(set(e.group)) == ["high", "low", "medium"]
+        assert 0.0 <= e.metrics["pref_accuracy"] <= 1.0
+    acc, n = darkroom_tprl.bayes_reference(str(ds), cfg, "val")
+    assert n > 0 and 0.5 <= acc <= 1.0
 
 
 def test_bayes_bound_closed_form_pieces():

@@ -26,6 +26,7 @@ from icprl.config import (
     config_hash,
     field_at,
     fit_config,
+    length_problem,
     locations,
     one_fit,
     override,
@@ -230,6 +231,12 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
         return f"{info.train_field}.val_rows = {tc.val_rows}: must be >= 0 (0: every validation row)"
     if not _algos(v):
         return f"{info.algo_field}: empty; the study has no algorithm to run"
+    section = info.train_field.rpartition(".")[0]
+    per_algo = getattr(field_at(cfg, section), "per_algo", None) if section else None
+    if per_algo is not None:  # metaworld, tprl, metaworld_tprl: each algorithm's own training
+        problem = length_problem(per_algo, f"{section}.per_algo.")
+        if problem:
+            return problem
     if study.startswith("metaworld"):
         m = cfg.metaworld
         if m.sac_scratch_episodes * m.horizon > m.sac.max_steps:
@@ -237,7 +244,7 @@ def check(cfg: ExperimentConfig, study: str) -> str | None:
                 f"metaworld.sac_scratch_episodes = {m.sac_scratch_episodes} needs "
                 f"{m.sac_scratch_episodes * m.horizon} SAC steps, more than metaworld.sac.max_steps = {m.sac.max_steps}"
             )
-        problem = m.length_problem() or m.sac.problem("metaworld.sac.")
+        problem = m.sac.problem("metaworld.sac.")
         if problem:
             return problem
         if m.n_test_tasks + m.n_val_tasks >= m.n_tasks:

@@ -99,7 +99,7 @@ def parser(doc: str | None = None) -> argparse.ArgumentParser:
         default=None,
         choices=("test", "validation"),
         help="deploy and report on the held-out tasks (default) or the validation ones, to choose settings "
-        "(eval.split; darkroom_iprl, metaworld_iprl and the online studies)",
+        "(eval.split; darkroom_iprl, darkroom_tprl, metaworld_iprl and the online studies)",
     )
     ap.add_argument("--resume", action="store_true", help="reuse the trials and fits a killed run finished")
     ap.add_argument("--dry-run", action="store_true", help="print the plan and the estimated time, start nothing")

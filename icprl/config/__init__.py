@@ -19,8 +19,11 @@ from icprl.config.schema import (
     Quality,
     SACConfig,
     TPRLConfig,
+    TPRLLengths,
     TrackingConfig,
     TrainConfig,
+    TrainLength,
+    length_problem,
 )
 from icprl.config.serde import (
     config_hash,
@@ -38,6 +41,6 @@ from icprl.config.serde import (
 __all__ = [
     "ALGOS", "QUALITIES", "Algo", "BanditConfig", "DataConfig", "EnvConfig", "EvalConfig", "ExperimentConfig",
     "MWTPRLConfig", "MetaWorldConfig", "ModelConfig", "OnlineConfig", "Quality", "SACConfig", "TPRLConfig",
-    "TrackingConfig", "TrainConfig", "config_hash", "field_at",
+    "TPRLLengths", "TrackingConfig", "TrainConfig", "TrainLength", "config_hash", "field_at", "length_problem",
     "fit_config", "fit_train", "flatten", "from_dict", "hash_view", "one_fit", "override", "preset", "to_dict",
 ]  # fmt: skip

@@ -302,13 +302,35 @@ class SACConfig:
 
 @dataclass(frozen=True)
 class TrainLength:
-    """How long one algorithm trains and which step it keeps, where it differs from its study's shared
-    ``train`` (0 or empty: the shared value)."""
+    """How long one algorithm trains, which step it keeps and in what precision, where it differs from
+    its study's shared ``train`` (0 or empty: the shared value)."""
 
     max_steps: int = 0
     eval_every: int = 0
     patience: int = 0
     keep: Literal["", "best", "last"] = ""
+    precision: Literal["", "fp32", "bf16", "auto"] = field(default="", metadata={NEUTRAL: True})
+    """As ``TrainConfig.precision``, for this algorithm's fits only."""
+
+
+def train_of(train: TrainConfig, own: TrainLength | None) -> TrainConfig:
+    """``train`` with ``own``'s non-zero, non-empty entries (None: ``train`` itself)."""
+    if own is None:
+        return train
+    changes = {f.name: getattr(own, f.name) for f in fields(own) if getattr(own, f.name)}
+    return replace(train, **changes) if changes else train
+
+
+def length_problem(per_algo: object, prefix: str) -> str | None:
+    """The first entry of a ``per_algo`` section (at ``prefix``, e.g. ``"tprl.per_algo."``) no fit can
+    train with, as one line naming it, or None."""
+    section = prefix.removesuffix("per_algo.").rstrip(".")
+    for f in fields(per_algo):  # type: ignore[arg-type]
+        own = getattr(per_algo, f.name)
+        for key in (g.name for g in fields(own) if g.type == "int"):
+            if getattr(own, key) < 0:
+                return f"{prefix}{f.name}.{key} = {getattr(own, key)}: must be >= 1, or 0 for {section}.train's"
+    return None
 
 
 @dataclass(frozen=True)
@@ -376,24 +398,34 @@ class MetaWorldConfig:
 
     def train_of(self, algo: str) -> TrainConfig:
         """The training ``algo``'s fits run: ``train`` with ``algo``'s non-zero :attr:`per_algo` entries."""
-        own = getattr(self.per_algo, algo, None)
-        if own is None:
-            return self.train
-        changes = {f.name: getattr(own, f.name) for f in fields(own) if getattr(own, f.name)}
-        return replace(self.train, **changes) if changes else self.train
+        return train_of(self.train, getattr(self.per_algo, algo, None))
 
     def length_problem(self, prefix: str = "metaworld.per_algo.") -> str | None:
         """The first :attr:`per_algo` entry no fit can train with, as one line naming it, or None."""
-        for algo in ALGOS:
-            own = getattr(self.per_algo, algo)
-            for key in (f.name for f in fields(own) if f.type == "int"):
-                if getattr(own, key) < 0:
-                    return f"{prefix}{algo}.{key} = {getattr(own, key)}: must be >= 1, or 0 for metaworld.train's"
-        return None
+        return length_problem(self.per_algo, prefix)
 
 
 @dataclass(frozen=True)
-class TPRLConfig:
+class TPRLLengths:
+    """Each T-PRL algorithm's own :class:`TrainLength` (ICRG's three stages share its entry)."""
+
+    dp2t: TrainLength = field(default_factory=TrainLength)
+    icrg: TrainLength = field(default_factory=TrainLength)
+
+
+class _PerAlgo:
+    """``train_of`` of a T-PRL section with ``train`` and ``per_algo``."""
+
+    train: TrainConfig
+    per_algo: TPRLLengths
+
+    def train_of(self, algo: str) -> TrainConfig:
+        """The training ``algo``'s fits run: ``train`` with ``algo``'s :attr:`per_algo` entries."""
+        return train_of(self.train, getattr(self.per_algo, algo, None))
+
+
+@dataclass(frozen=True)
+class TPRLConfig(_PerAlgo):
     """The DarkRoom T-PRL study (section 6.2, appendices F, H, J): trajectory-pair contexts, ICRG
     (in-context reward estimator + DIT) and DP²T. Tasks, horizon and behavior mixtures are ``env`` and
     ``data``'s (the I-PRL study's calibration)."""
@@ -425,11 +457,15 @@ class TPRLConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     """Every T-PRL transformer (reward estimator, Q, V, policies): appendix G's 4 x 32 x 4 for DarkRoom."""
     train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1200, patience=4))
-    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings."""
+    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings, but for
+    their ``per_algo`` entries."""
+    per_algo: TPRLLengths = field(default_factory=TPRLLengths, metadata={NEUTRAL: True})
+    """Training of each algorithm where it differs from ``train`` (``tprl.per_algo.icrg.precision=bf16``);
+    folded into ``train`` to name its fits, as ``metaworld.per_algo``."""
 
 
 @dataclass(frozen=True)
-class MWTPRLConfig:
+class MWTPRLConfig(_PerAlgo):
     """The Meta-World reach T-PRL study (section 7, appendices F, H, J): pairs of rollouts of each
     task's 50 %-return SAC checkpoint, labelled by Bradley-Terry on their true returns; ICRG and DP²T.
     Tasks, split, experts, horizon and what the policies see are ``metaworld``'s (the experts are
@@ -465,7 +501,11 @@ class MWTPRLConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     """Every transformer of the study (reward estimator, Q, V, policies); appendix G: 8 x 256 x 8."""
     train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_steps=1000, patience=4))
-    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings."""
+    """Each of ICRG's stages (reward, values, policy) and DP²T train with these settings, but for
+    their ``per_algo`` entries."""
+    per_algo: TPRLLengths = field(default_factory=TPRLLengths, metadata={NEUTRAL: True})
+    """Training of each algorithm where it differs from ``train`` (``metaworld_tprl.per_algo.icrg.precision=bf16``);
+    folded into ``train`` to name its fits, as ``metaworld.per_algo``."""
 
 
 @dataclass(frozen=True)

@@ -224,6 +224,7 @@ def train_icrg(
     """The three ICRG stages; one checkpoint with the reward estimator, Q/V and the DIT policy."""
     t0 = time.perf_counter()
     t = dom.t
+    tc = t.train_of("icrg")  # the three stages' training (``per_algo.icrg`` over ``train``)
     tr_b, tr_m = dom.open(dataset, "train")
     va_b, va_m = dom.open(dataset, "val")
     codec = dom.codec(tr_b)
@@ -251,7 +252,7 @@ def train_icrg(
         return reward_loss(m, reward, to_device(ex, device))
 
     r_state, r_sum, r_hist = fit_module(
-        reward, r_loss, Rows(torch.arange(len(tr_b))), Rows(torch.arange(len(va_b))), t.train, seed, device,
+        reward, r_loss, Rows(torch.arange(len(tr_b))), Rows(torch.arange(len(va_b))), tc, seed, device,
         staged("reward"), rank, wrap,
     )  # fmt: skip
     labelled = {}
@@ -265,7 +266,7 @@ def train_icrg(
         return icrg.value_loss(*model(d), d.t_return)
 
     v_state, v_sum, v_hist = fit_module(
-        qv, qv_loss, labelled["train"], labelled["val"], t.train, seed + 1, device, staged("values"), rank, wrap
+        qv, qv_loss, labelled["train"], labelled["val"], tc, seed + 1, device, staged("values"), rank, wrap
     )
     for name in labelled:
         labelled[name] = labelled[name].with_advantages(advantages(qv, labelled[name]))
@@ -275,7 +276,7 @@ def train_icrg(
         return dom.dit_loss(m, policy, d, icrg.dit_weights(d.t_adv, t.eta, t.weight_clip))
 
     p_state, p_sum, p_hist = fit_module(
-        policy, pol_loss, labelled["train"], labelled["val"], t.train, seed + 2, device, staged("policy"), rank, wrap
+        policy, pol_loss, labelled["train"], labelled["val"], tc, seed + 2, device, staged("policy"), rank, wrap
     )
     adv = labelled["train"].t_adv
     return {
@@ -312,7 +313,8 @@ def dp2t_problem(dom: Domain, algo: str, dataset: Path, device: torch.device) ->
     def loss(policy: nn.Module, c: PairBatch, _: bool) -> torch.Tensor:
         return dom.dp2t_loss(policy(core.context_tokens(c), c.query_obs), c.query_action)
 
-    return Problem(dom.study, core, {"algo": "dp2t", **dom.spec}, data["train"], data["val"], loss, dom.t.train)
+    spec = {"algo": "dp2t", **dom.spec}
+    return Problem(dom.study, core, spec, data["train"], data["val"], loss, dom.t.train_of("dp2t"))
 
 
 def load_models(dom: Domain, ckpt: dict[str, Any]) -> dict[str, nn.Module]:

@@ -63,10 +63,10 @@ def domain(cfg: ExperimentConfig) -> icrg.Domain:
     )
 
 
-def bayes_reference(dataset: str, cfg: ExperimentConfig) -> tuple[float, int]:
-    """``pref_accuracy`` of the Bayes-optimal in-context estimator on the held-out pairs and the
-    number of pairs it scored: the ceiling for R_psi's."""
-    b, m = tdata.load(dataset, "test")
+def bayes_reference(dataset: str, cfg: ExperimentConfig, split: str = "test") -> tuple[float, int]:
+    """``pref_accuracy`` of the Bayes-optimal in-context estimator on the pairs of ``split`` (the held-out
+    ones by default) and the number of pairs it scored: the ceiling for R_psi's."""
+    b, m = tdata.load(dataset, split)
     calibration = io.read_manifest(dataset)["calibration"]
     n = lambda x: x.numpy()  # noqa: E731
     post = bayes_bound.goal_posterior(
@@ -81,6 +81,7 @@ class DarkRoomTPRL(TPRLStudyBase):
     name, title, env, setting = "darkroom_tprl", "DarkRoom T-PRL", "darkroom", "tprl"
     algo_field, train_field = "tprl.algos", "tprl.train"
     sections = ("env", "data", "eval", "tprl")
+    eval_splits = ("test", "val")
 
     def rows(self, cfg: ExperimentConfig) -> dict[str, dict[str, int]]:
         t = cfg.tprl
@@ -88,9 +89,10 @@ class DarkRoomTPRL(TPRLStudyBase):
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         t = cfg.tprl
-        episodes = cfg.env.n_test_tasks * t.eval_pairs_per_task * len(QUALITIES) * cfg.eval.episodes_per_context
+        pairs = build.split_rows(cfg.env, cfg.data, t.pairs_per_task, t.eval_pairs_per_task)[cfg.eval.split]
+        episodes = pairs * cfg.eval.episodes_per_context
         trials = estimate.tprl_trials(
-            t.algos, cfg.seeds, t.model, t.train, cfg.env.horizon, t.queries_per_context, 3 + episodes / 400
+            t.algos, cfg.seeds, t.model, t.train_of, cfg.env.horizon, t.queries_per_context, 3 + episodes / 400
         )
         return estimate.StudyCost(5 + (cfg.env.n_tasks * t.pairs_per_task) / 2000, (), 0, trials, 10)
 
@@ -166,24 +168,26 @@ class DarkRoomTPRL(TPRLStudyBase):
         )  # fmt: skip
 
     def report(self, ctx: Context) -> StudyReport:
-        cfg, t = ctx.cfg, ctx.cfg.tprl
+        cfg, t, split = ctx.cfg, ctx.cfg.tprl, ctx.cfg.eval.split
+        where = "held-out" if split == "test" else "validation"
         reward_metrics = reward_summaries(ctx.evals, cfg.seeds, t.algos)
         if imported.is_imported(ctx.manifest):
             # no calibrated mixtures: the behavior line is the pairs' own returns, and the Bayes bound
             # (a posterior over goals under those mixtures) does not exist
-            behavior, optimum = reference_returns(dict(ctx.manifest), cfg, contexts=tdata.load(ctx.dataset, "test")[1])
+            contexts = tdata.load(ctx.dataset, split)[1]
+            behavior, optimum = reference_returns(dict(ctx.manifest), cfg, contexts=contexts, split=split)
             bound = float("nan")
         else:
-            behavior, optimum = reference_returns(dict(ctx.manifest), cfg)
+            behavior, optimum = reference_returns(dict(ctx.manifest), cfg, split=split)
             # after the trials, not before: the driver computes it while nothing waits on it
-            bound, bound_pairs = bayes_reference(ctx.dataset, cfg)
-            ctx.say(f"Bayes-optimal in-context pref_accuracy {bound:.3f} on {bound_pairs} held-out pairs")
+            bound, bound_pairs = bayes_reference(ctx.dataset, cfg, split)
+            ctx.say(f"Bayes-optimal in-context pref_accuracy {bound:.3f} on {bound_pairs} {where} pairs")
         figures = []
         if reward_metrics:
             figures.append(
                 plots.reward_estimates(
                     ctx.out / "reward_estimates.png",
-                    f"DarkRoom T-PRL: R_psi on held-out behavior trajectories ({cfg.preset})",
+                    f"DarkRoom T-PRL: R_psi on {where} behavior trajectories ({cfg.preset})",
                     {s: dict(ctx.evals[("icrg", s)].metrics) for s in cfg.seeds},
                 )
             )

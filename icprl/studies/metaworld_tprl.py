@@ -86,7 +86,7 @@ class MetaWorldTPRL(TPRLStudyBase):
         m, t = cfg.metaworld, cfg.metaworld_tprl
         steps_eval = m.n_test_tasks * t.eval_pairs_per_task * len(QUALITIES) * m.horizon
         trials = estimate.tprl_trials(
-            t.algos, cfg.seeds, t.model, t.train, m.horizon, t.queries_per_context, 5 + steps_eval / 300
+            t.algos, cfg.seeds, t.model, t.train_of, m.horizon, t.queries_per_context, 5 + steps_eval / 300
         )
         data = 5 + m.n_tasks * t.pairs_per_task * 2 * m.horizon / estimate.MUJOCO_STEPS_PER_S
         return estimate.StudyCost(data, mwdata.expert_digests(m), estimate.expected_sac_steps(m.sac), trials, 10)

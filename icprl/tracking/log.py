@@ -91,8 +91,9 @@ def _train_runs(
             "best_step": ckpt["best_step"],
             "train_seconds": ckpt["seconds"],
         }
-        # a fit's mean optimizer-step time and its Train worker's peak memory (checkpoints of older icprl lack them)
-        figures |= {k: ckpt[k] for k in ("step_seconds", "peak_rss_mb") if k in ckpt}
+        # a fit's mean optimizer-step time, its Train worker's peak memory and whether it ran in bf16
+        # (``train.precision``; checkpoints of older icprl lack them)
+        figures |= {k: ckpt[k] for k in ("step_seconds", "peak_rss_mb", "bf16") if k in ckpt}
         rid = tr.record(
             f"train-{algo}-s{seed}",
             {**tags, "kind": "train", "algo": algo, "seed": str(seed), "checkpoint": str(ck)},
