@@ -139,6 +139,20 @@ def test_cached_rewards_equal_one_joint_pass_per_trajectory():
     torch.testing.assert_close(gauge, own, atol=1e-5, rtol=1e-5)
     (gauged,) = reward_labels.label_rewards(core, b, (t3,), "pair")
     torch.testing.assert_close(gauged, joint["t3"] - own, atol=1e-5, rtol=1e-5)
+    # one conditioning pair (row 2) for every row: encoded once and broadcast, as row 2 repeated
+    one = b.__class__(*(x[2:3] for x in b))
+    rep = b.__class__(*(x[[2] * n] for x in b))
+    shared = reward_labels.score_shared(core, one, (t3, t1), chunk=4)
+    for got, want in zip(shared, reward_labels.score(core, rep, (t3, t1))[0], strict=True):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_conditioning_rows_take_the_first_pairs_of_each_quality():
+    task = np.array([0] * 7 + [1] * 2)
+    quality = np.array(["low", "medium", "high"] * 3)  # cycling, as the validation pairs
+    got = [(rows.tolist(), cond.tolist()) for rows, cond in dpairs.conditioning_rows(task, quality, 2)]
+    assert got == [([0, 1, 2, 3, 4, 5, 6], [0, 1, 2, 3, 4, 5]), ([7, 8], [7, 8])]
+    assert [c.tolist() for _, c in dpairs.conditioning_rows(task, quality)] == [list(range(7)), [7, 8]]
 
 
 def test_pair_gauge_removes_the_per_context_offset():

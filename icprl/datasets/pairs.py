@@ -3,6 +3,7 @@ which other row of the same task conditions each one."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -88,3 +89,19 @@ def same_task_partners(task_id: np.ndarray) -> np.ndarray:
         rows = np.flatnonzero(task_id == t)
         partner[rows] = np.roll(rows, -1) if len(rows) > 1 else rows
     return partner
+
+
+def conditioning_rows(
+    task_id: np.ndarray, quality: np.ndarray | None = None, per_quality: int | None = None
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """For each task: its rows, and those of them that condition the ranking of its other pairs
+    (``preference_metrics``, the Bayes bound): every row, or with ``per_quality`` the first
+    ``per_quality`` rows of each quality. A validation task holds 100 pairs at the laptop preset, so
+    ranking from all of them would be 100 x 99 scorings a task against a held-out task's 12 x 11."""
+    for t in np.unique(task_id):
+        rows = np.flatnonzero(task_id == t)
+        if per_quality is None or quality is None:
+            yield rows, rows
+            continue
+        q = np.asarray(quality)[rows]
+        yield rows, np.sort(np.concatenate([rows[q == v][:per_quality] for v in np.unique(q)]))

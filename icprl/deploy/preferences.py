@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from icprl.datasets.loader import select_rows
-from icprl.datasets.pairs import PairBatch
-from icprl.models.reward_labels import estimate_rewards, score
+from icprl.datasets.pairs import PairBatch, conditioning_rows
+from icprl.models.reward_labels import estimate_rewards, score_shared
 from icprl.models.tprl import RewardEstimator
 
 
@@ -18,7 +18,7 @@ def _pearson(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def preference_metrics(
-    reward: RewardEstimator, b: PairBatch, m: Any, labels: torch.Tensor | None = None
+    reward: RewardEstimator, b: PairBatch, m: Any, labels: torch.Tensor | None = None, per_quality: int | None = None
 ) -> dict[str, float]:
     """R_psi conditioned on each held-out pair, scoring every *other* pair of the same task:
     ``pref_accuracy`` over pairs with unequal true returns (ties carry no preference), and with
@@ -26,17 +26,20 @@ def preference_metrics(
     between the estimated rewards of the behavior trajectory (centred per context: eq. 10 fixes
     rewards up to a constant) and the true rewards; ``reward_pearson_dit`` between the rewards DIT is
     handed (``labels``: the behavior trajectories' :func:`label_rewards`, not centred, as the policy
-    sees them; default R_psi's own) and the true ones, across all held-out contexts."""
+    sees them; default R_psi's own) and the true ones, across all held-out contexts. ``per_quality``:
+    only the first that many pairs of each task and quality condition a ranking
+    (:func:`~icprl.datasets.pairs.conditioning_rows`; the validation split's 100 pairs a task)."""
     correct, correct_all, n, n_all = 0, 0, 0, 0
-    for t in np.unique(m.task_id):
-        rows = np.flatnonzero(m.task_id == t)
-        for c in rows:
+    for rows, conditioning in conditioning_rows(m.task_id, m.quality, per_quality):
+        for c in conditioning:
             others = torch.as_tensor(rows[rows != c])
             if len(others) == 0:
                 continue
-            ctx = select_rows(b, torch.full((len(others),), int(c)))
             tgt = select_rows(b, others)
-            r1, r2 = (r.sum(1) for r in score(reward, ctx, (tgt.traj(1), tgt.traj(2)))[0])
+            r1, r2 = (
+                r.sum(1)
+                for r in score_shared(reward, select_rows(b, torch.tensor([int(c)])), (tgt.traj(1), tgt.traj(2)))
+            )
             pred = (r1 > r2).long()
             true1, true2 = tgt.reward_1.sum(1), tgt.reward_2.sum(1)
             strict = (true1 != true2) & true1.isfinite() & true2.isfinite()  # NaN: a brought pair's unknown rewards

@@ -52,6 +52,24 @@ def score(
     return [torch.cat(o) for o in outs], torch.cat(own) if gauge else None
 
 
+@torch.no_grad()
+def score_shared(
+    core: RewardEstimator, ctx: PairBatch, targets: tuple[Traj, ...], chunk: int = 128
+) -> list[torch.Tensor]:
+    """As :func:`score` with one conditioning pair (``ctx``, one row) for every row of ``targets``: its
+    encoding is computed once and broadcast over them, not once a row."""
+    core.eval()
+    dev = _device(core)
+    pos, neg = (_slice(t, slice(None), dev) for t in ctx.ordered_rows(slice(0, 1)))
+    cache = core.encode_context(core.context_tokens(tuple(pos), tuple(neg)))  # batch 1: broadcast
+    outs: list[list[torch.Tensor]] = [[] for _ in targets]
+    for lo in range(0, len(targets[0].obs) if targets else 0, chunk):
+        for out, target in zip(outs, targets, strict=True):
+            tgt = _slice(target, slice(lo, lo + chunk), dev)
+            out.append(core.rewards_cached(cache, tgt.obs, tgt.action).cpu())
+    return [torch.cat(o) for o in outs]
+
+
 def estimate_rewards(core: RewardEstimator, ctx: Pairs, target: Traj) -> torch.Tensor:
     """R_psi(s, a | ctx pair) at every step of ``target`` ``(B, H)`` (on the CPU); row i of ctx
     conditions row i."""

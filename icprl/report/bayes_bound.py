@@ -16,6 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from icprl.datasets.pairs import conditioning_rows
 from icprl.tasks import darkroom as dr
 
 
@@ -60,16 +61,15 @@ def goal_posterior(
 
 def bayes_pref_accuracy(
     posterior: np.ndarray, returns_1: np.ndarray, returns_2: np.ndarray, true_1: np.ndarray, true_2: np.ndarray,
-    task_id: np.ndarray,
+    task_id: np.ndarray, quality: np.ndarray | None = None, per_quality: int | None = None,
 ) -> tuple[float, int]:  # fmt: skip
     """Accuracy (and the number of pairs scored) of ranking every other pair of a task by the
     posterior of each row conditioning them, over pairs with unequal true returns (ties: the second
-    trajectory, as :func:`icprl.deploy.preferences.preference_metrics` does). ``returns_k`` are
-    :func:`goal_returns` of trajectory k ``(N, G)``; ``true_k`` the true returns ``(N,)``."""
+    trajectory, as :func:`icprl.deploy.preferences.preference_metrics` does; its ``per_quality`` too).
+    ``returns_k`` are :func:`goal_returns` of trajectory k ``(N, G)``; ``true_k`` the true returns ``(N,)``."""
     correct = n = 0
-    for t in np.unique(task_id):
-        rows = np.flatnonzero(task_id == t)
-        for c in rows:
+    for rows, conditioning in conditioning_rows(task_id, quality, per_quality):
+        for c in conditioning:
             o = rows[rows != c]
             p1 = (posterior[c] * (returns_1[o] > returns_2[o])).sum(1)
             p2 = (posterior[c] * (returns_2[o] > returns_1[o])).sum(1)

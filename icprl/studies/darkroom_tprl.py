@@ -74,7 +74,14 @@ def bayes_reference(dataset: str, cfg: ExperimentConfig, split: str = "test") ->
         [calibration[q]["p"] for q in QUALITIES], cfg.env.size, cfg.tprl.bt_temperature,
     )  # fmt: skip
     r1, r2 = (bayes_bound.goal_returns(n(x), cfg.env.size) for x in (b.next_obs_1, b.next_obs_2))
-    return bayes_bound.bayes_pref_accuracy(post, r1, r2, n(b.reward_1.sum(1)), n(b.reward_2.sum(1)), m.task_id)
+    true = (n(b.reward_1.sum(1)), n(b.reward_2.sum(1)))
+    return bayes_bound.bayes_pref_accuracy(post, r1, r2, *true, m.task_id, m.quality, ranking_contexts(cfg, split))
+
+
+def ranking_contexts(cfg: ExperimentConfig, split: str) -> int | None:
+    """Pairs of each task and quality that condition R_psi's (and the Bayes bound's) ranking of the others:
+    all of a held-out task's, as many of a validation task's (100 pairs) as a held-out one has."""
+    return None if split == "test" else cfg.tprl.eval_pairs_per_task
 
 
 class DarkRoomTPRL(TPRLStudyBase):
@@ -156,7 +163,7 @@ class DarkRoomTPRL(TPRLStudyBase):
             reward = models["reward"]
             # Algorithm 2: label the behavior trajectory (with the gauge the policy was trained with)
             (rhat,) = label_rewards(reward, b, (b.traj(3),), ckpt["config"]["tprl"]["reward_gauge"])  # type: ignore[arg-type]
-            extra = preference_metrics(reward, b, m, rhat)  # type: ignore[arg-type]
+            extra = preference_metrics(reward, b, m, rhat, ranking_contexts(cfg, split))  # type: ignore[arg-type]
             contexts = ContextBatch(b.obs_3, b.next_obs_3, b.query_obs, b.query_action, action=b.action_3, reward=rhat)
         returns = deploy_offline(
             models["policy"], contexts, goals, cfg.eval.episodes_per_context, cfg.env.start,  # type: ignore[arg-type]
