@@ -17,6 +17,7 @@ from icprl.config.schema import (
     OnlineConfig,
     SACConfig,
     TPRLConfig,
+    TPRLLengths,
     TrainConfig,
     TrainLength,
 )
@@ -111,6 +112,11 @@ def preset(name: str) -> ExperimentConfig:
                 pairs_per_task=100,
                 model=ModelConfig(n_embd=64),
                 train=TrainConfig(lr=1e-3, batch_size=32, max_steps=1500, eval_every=100, patience=4),
+                # ICRG's stages in bf16 where the CPU or GPU computes it natively, DP²T in fp32: on the
+                # validation tasks (seeds 0 and 1, an AVX512-BF16 EPYC) ICRG returned 52.7 / 90.8 / 93.5
+                # in bf16 against 42.4 / 78.0 / 89.1 in fp32, in 26 min a fit against 33-40; DP²T in
+                # bf16 fell on the held-out tasks (docs/results.md)
+                per_algo=TPRLLengths(icrg=TrainLength(precision="auto")),
             ),
             metaworld_tprl=MWTPRLConfig(
                 pairs_per_task=100,
