@@ -343,8 +343,19 @@ class MetaWorldLengths:
     icpo: TrainLength = field(default_factory=TrainLength)
 
 
+class _PerAlgo:
+    """``train_of`` of a section with ``train`` and ``per_algo`` (Meta-World I-PRL, both T-PRL studies)."""
+
+    train: TrainConfig
+    per_algo: MetaWorldLengths | TPRLLengths
+
+    def train_of(self, algo: str) -> TrainConfig:
+        """The training ``algo``'s fits run: ``train`` with ``algo``'s non-zero :attr:`per_algo` entries."""
+        return train_of(self.train, getattr(self.per_algo, algo, None))
+
+
 @dataclass(frozen=True)
-class MetaWorldConfig:
+class MetaWorldConfig(_PerAlgo):
     """The Meta-World reach I-PRL study (appendices D-F): tasks, experts, data, model and training."""
 
     env_name: str = "reach-v3"
@@ -396,10 +407,6 @@ class MetaWorldConfig:
     (:func:`icprl.config.serde.one_fit` folds its algorithm's entry into ``train``), so the same fit
     set through ``train`` or here is one fit, and one algorithm's entry renames no other's fits."""
 
-    def train_of(self, algo: str) -> TrainConfig:
-        """The training ``algo``'s fits run: ``train`` with ``algo``'s non-zero :attr:`per_algo` entries."""
-        return train_of(self.train, getattr(self.per_algo, algo, None))
-
     def length_problem(self, prefix: str = "metaworld.per_algo.") -> str | None:
         """The first :attr:`per_algo` entry no fit can train with, as one line naming it, or None."""
         return length_problem(self.per_algo, prefix)
@@ -411,17 +418,6 @@ class TPRLLengths:
 
     dp2t: TrainLength = field(default_factory=TrainLength)
     icrg: TrainLength = field(default_factory=TrainLength)
-
-
-class _PerAlgo:
-    """``train_of`` of a T-PRL section with ``train`` and ``per_algo``."""
-
-    train: TrainConfig
-    per_algo: TPRLLengths
-
-    def train_of(self, algo: str) -> TrainConfig:
-        """The training ``algo``'s fits run: ``train`` with ``algo``'s :attr:`per_algo` entries."""
-        return train_of(self.train, getattr(self.per_algo, algo, None))
 
 
 @dataclass(frozen=True)
