@@ -3,22 +3,39 @@
 Every setting of an experiment lives in one :class:`ExperimentConfig`. Models' settings are kept
 apart from training's (``ModelConfig`` vs ``TrainConfig``), and nothing crosses a module boundary as
 a free-form dict: :func:`to_dict` / :func:`from_dict` are only used to serialise (checkpoints, dataset
-manifests, MLflow params) and to hash.
+manifests, MLflow params) and to hash. The leaves every study shares (the model, training, each
+algorithm's own length) are in :mod:`.common` and the SAC experts' settings in :mod:`.sac`; this module
+re-exports them, so ``icprl.config.schema.TrainConfig`` still names the class (stored pickles too).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
-Quality = Literal["low", "medium", "high"]
-QUALITIES: tuple[Quality, ...] = ("low", "medium", "high")
-Algo = Literal["dpt", "dp2t", "icpo"]
-ALGOS: tuple[Algo, ...] = ("dpt", "dp2t", "icpo")
-NEUTRAL = "hash_neutral_at_default"
-"""Field metadata of a setting added after stores were named by the config's hashes: at its default it
-is left out of them (:func:`icprl.config.serde.hash_view`), so adding it renames no dataset and no fit
-(its value is still recorded everywhere else: manifests, checkpoints, MLflow params)."""
+from icprl.config.common import (
+    ALGOS,
+    NEUTRAL,
+    QUALITIES,
+    Algo,
+    MetaWorldLengths,
+    ModelConfig,
+    PerAlgo,
+    Quality,
+    TPRLLengths,
+    TrainConfig,
+    TrainLength,
+    length_problem,
+    train_of,
+)
+from icprl.config.sac import SACConfig
+
+__all__ = [
+    "ALGOS", "NEUTRAL", "QUALITIES", "Algo", "BanditConfig", "DataConfig", "EnvConfig", "EvalConfig",
+    "ExperimentConfig", "MWTPRLConfig", "MetaWorldConfig", "MetaWorldLengths", "ModelConfig", "OnlineConfig",
+    "PerAlgo", "Quality", "SACConfig", "TPRLConfig", "TPRLLengths", "TrackingConfig", "TrainConfig",
+    "TrainLength", "length_problem", "train_of",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -70,69 +87,6 @@ class DataConfig:
     one taken, and the context ``horizon`` steps of two consecutive episodes, so it crosses an episode's
     reset as the online window does. The rest are eq. 2's (a mixture action against a uniform one, one
     episode). Held-out contexts are always eq. 2's. At 0 (the paper) it names no store differently."""
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """GPT-2 style causal transformer (appendix G)."""
-
-    n_layer: int = 4
-    n_head: int = 2
-    n_embd: int = 32
-    dropout: float = 0.0
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    lr: float = 3e-4
-    """Adam learning rate (appendix G)."""
-    weight_decay: float = 1e-4
-    batch_size: int = 64
-    max_steps: int = 2000
-    """Upper bound on optimiser steps; early stopping usually ends training first."""
-    eval_every: int = 100
-    """Validation (on held-apart *pretraining* tasks) every this many steps."""
-    patience: int = 5
-    """Stop after this many validations without improvement; the best checkpoint is kept."""
-    keep: Literal["best", "last"] = field(default="best", metadata={NEUTRAL: True})
-    """Which step a fit keeps: the best validation loss's, stopping early after ``patience`` validations
-    without improvement (default), or the last of ``max_steps`` (validation every ``eval_every`` steps is
-    still logged; no early stop). Meta-World I-PRL keeps its last: ICPO's validation loss there is
-    miscalibrated, and all three methods deployed better from their last step (docs/results.md)."""
-    val_rows: int = field(default=0, metadata={NEUTRAL: True})
-    """Score at most this many rows of the validation split per validation, evenly spaced through it
-    (0: every row, the default; at 0 it leaves fit names unchanged). The paper check (``--check``) sets
-    256: a pass costs the same per row, and the check projects the whole split's pass from them
-    (``val_seconds_full``)."""
-    beta: float = 1.0
-    """ICPO inverse temperature beta (eq. 9)."""
-    lam: float = 0.1
-    """ICPO lambda scaling the non-preferred log-probability (eq. 9; appendix L)."""
-    icpo_query_mask: Literal["leave_one_out", "prefix"] = "prefix"
-    """Which context steps an ICPO query state s_h sees: the steps before h (default), or all but h.
-    ``leave_one_out`` leaks the label: step h+1's token holds s_{h+1}, the result of the preferred action."""
-    icpo_queries: int = 50
-    """Context steps scored per ICPO training batch (a random subset); 0 scores all of them."""
-    grad_clip: float = 1.0
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """Chosen once by :func:`icprl.runtime.cluster.resolve_device`."""
-    num_workers: int = 1
-    """Ray Train workers per fit (at least 1: Train's in-process local mode, 0, cannot run inside a
-    Tune trial, where ``ray.train.get_context`` raises; measured with ray 2.60)."""
-    cpus_per_worker: float = 1.0
-    """CPUs each Train worker books (fractions let several small fits share a core; measured on the
-    smoke sweep on 2 cores, 0.5 did not help: a fit's ~40 s of process start-up is CPU-bound)."""
-    torch_threads: int = 1
-    """Intra-op threads per training worker (CPU)."""
-    precision: Literal["fp32", "bf16", "auto"] = "fp32"
-    """``bf16``: each step's forward pass and loss (and validation's) under ``torch.autocast`` in
-    bfloat16; weights, gradients and the optimizer stay fp32, so do checkpoints and deployment.
-    ``auto``: bf16 where the device computes it natively (CUDA, or a CPU with AVX512-BF16 or AMX-BF16),
-    fp32 elsewhere; a fit reports which as ``bf16`` (1 or 0), so its MLflow run shows it.
-    Measured on one core with AMX-BF16 (``python -m icprl.app.bench``, our DarkRoom model, batch 32):
-    x0.5 at 4 x 32 (the laptop size), x0.97 at 4 x 64, x1.19 at 4 x 128, x1.3-1.6 at 6 x 256 (paper).
-    On a CPU without AVX512-BF16 or AMX autocast emulates bf16: x0.035 at the paper size on a 2-core AVX2
-    EPYC (77 s a step against 2.7 s), so a fit warns there (``icprl.pretrain.fit.native_bf16``)."""
 
 
 @dataclass(frozen=True)
@@ -205,157 +159,7 @@ class BanditConfig:
 
 
 @dataclass(frozen=True)
-class SACConfig:
-    """Stable-Baselines3 SAC for the per-task Meta-World experts (SB3 defaults unless stated).
-
-    Width, batch, learning rate and warm-up are not SB3's defaults ([256, 256], 256, 3e-4, 100): on
-    reach-v3 here the defaults first succeeded at about 40k steps at 76-88 steps/s, these at 4-8k
-    at 97-109 steps/s (docs/results.md, "SAC experts for Meta-World reach")."""
-
-    max_steps: int = 150_000
-    """Environment steps at most (the ``paper`` preset: 1000 episodes of 150 steps)."""
-    eval_every: int = 1000
-    """Evaluate the policy and snapshot the actor every this many steps (after ``dense_eval_until``)."""
-    dense_eval_every: int = 500
-    """... and every this many steps up to ``dense_eval_until``: the low-quality snapshots (20 % of the
-    converged return) lie in the first few thousand steps."""
-    dense_eval_until: int = 5000
-    eval_episodes: int = 10
-    """Stochastic episodes per evaluation: a snapshot's return is their mean (contexts sample the
-    behavior policies), and the converged return is the mean of the last three evaluations."""
-    converge_patience: int = 0
-    """0: train for ``max_steps``. Otherwise stop once the evaluated return has not improved by more
-    than ``converge_tol`` (relative) for this many evaluations in a row *and* each had a success rate
-    of at least ``converge_success``."""
-    converge_tol: float = 0.02
-    converge_success: float = 0.9
-    converge_min_steps: int = 0
-    """No convergence before this many steps: reach's success comes well before its return's plateau
-    (one task succeeded at 10k steps with return 880 and plateaued at 1350 from 16k)."""
-    best_window: int = 3
-    """A run with a convergence criterion (``converge_patience`` > 0) that reaches ``max_steps``
-    without meeting it keeps the networks at the end of its best window of this many evaluations in a
-    row (the highest mean success, then the highest mean return) instead of its last: SAC on reach can
-    succeed and then drift a few cm off the goal (docs/results.md, "best window"). The converged
-    return is that window's mean, and the behavior snapshots come from before its end. 0: keep the
-    last. Runs without a criterion (``converge_patience`` = 0, a fixed budget) keep their last."""
-    learning_rate: float = 1e-3
-    final_learning_rate: float = field(default=0.0, metadata={NEUTRAL: True})
-    """0: a constant ``learning_rate``. Otherwise the learning rate falls linearly from
-    ``learning_rate`` at step 0 to this at ``max_steps`` (set for each training chunk, between
-    evaluations), so that a run that has found the goal drifts less off it."""
-    batch_size: int = 128
-    buffer_size: int = 1_000_000
-    learning_starts: int = 1500
-    """Uniform random actions for this many steps before the first update (10 episodes of 150)."""
-    net_arch: tuple[int, ...] = (128, 128)
-    train_freq: int = 1
-    """Environment steps between updates (SB3's ``train_freq``; ``gradient_steps`` updates each)."""
-    gradient_steps: int = 1
-    fused_adam: bool = True
-    """Adam's fused kernel for the actor and critic: 7.8 ms per SAC step on a CPU core instead of 9.0
-    (the same update up to rounding)."""
-    refine_every: int = 100
-    """Where the return jumped past a snapshot's target between two evaluations, branch training from
-    the evaluation before the jump and evaluate every this many steps until it passes the target
-    (reach's return can climb from 40 % to 90 % of the converged return within 500 steps). 0: off."""
-    refine_tol: float = 0.05
-    """... for snapshots further than this (a fraction of the converged return) from their target."""
-    seed: int = 0
-    retries: int = field(default=0, metadata={NEUTRAL: True})
-    """A run whose kept networks succeed less than ``converge_success`` of the time (the mean of its
-    last, or best, window) is trained again from scratch with the next seed (``seed + 1``, ...), up to
-    this many times; the expert is the attempt with the highest success, then return. Attempt 0 is the
-    expert of the same settings without retries, so turning this on reuses every cached expert and
-    trains only the retries. SAC from scratch (the baseline) is always attempt 0."""
-    device: Literal["auto", "cpu", "cuda"] = "cpu"
-    """SB3's device. Small MLPs at batch 128 run faster on a CPU core than on a GPU; ``auto`` takes CUDA."""
-    gpus_per_expert: float = 0.0
-    """Ray GPU share of each expert actor (set with ``device: cuda`` on GPU nodes)."""
-    max_actors: int = 0
-    """Expert actors alive at once; 0 = one per CPU of the cluster now (a local Ray: its cores)."""
-
-    def problem(self, prefix: str = "sac.") -> str | None:
-        """The first setting an expert cannot train with, as one line naming ``prefix + field``, or None
-        (the CLI asks before Ray starts; ``train_expert`` before it trains)."""
-        for key in ("eval_every", "dense_eval_every", "eval_episodes"):
-            if getattr(self, key) < 1:
-                return f"{prefix}{key} = {getattr(self, key)}: must be >= 1"
-        if not 0 <= self.final_learning_rate <= self.learning_rate:
-            return (
-                f"{prefix}final_learning_rate = {self.final_learning_rate}: must be 0 (off) or in "
-                f"(0, {prefix}learning_rate = {self.learning_rate}]"
-            )
-        if self.best_window < 0:
-            return f"{prefix}best_window = {self.best_window}: must be >= 0"
-        if self.retries < 0:
-            return f"{prefix}retries = {self.retries}: must be >= 0"
-        if self.refine_every < 0 or self.refine_tol < 0:
-            return f"{prefix}refine_every = {self.refine_every}, refine_tol = {self.refine_tol}: must be >= 0"
-        if self.refine_every and self.buffer_size < self.max_steps:
-            return (
-                f"{prefix}buffer_size = {self.buffer_size} is below max_steps = {self.max_steps}: snapshot "
-                f"refinement rewinds the replay buffer, which must never wrap (set {prefix}refine_every=0)"
-            )
-        return None
-
-
-@dataclass(frozen=True)
-class TrainLength:
-    """How long one algorithm trains, which step it keeps and in what precision, where it differs from
-    its study's shared ``train`` (0 or empty: the shared value)."""
-
-    max_steps: int = 0
-    eval_every: int = 0
-    patience: int = 0
-    keep: Literal["", "best", "last"] = ""
-    precision: Literal["", "fp32", "bf16", "auto"] = field(default="", metadata={NEUTRAL: True})
-    """As ``TrainConfig.precision``, for this algorithm's fits only."""
-
-
-def train_of(train: TrainConfig, own: TrainLength | None) -> TrainConfig:
-    """``train`` with ``own``'s non-zero, non-empty entries (None: ``train`` itself)."""
-    if own is None:
-        return train
-    changes = {f.name: getattr(own, f.name) for f in fields(own) if getattr(own, f.name)}
-    return replace(train, **changes) if changes else train
-
-
-def length_problem(per_algo: object, prefix: str) -> str | None:
-    """The first entry of a ``per_algo`` section (at ``prefix``, e.g. ``"tprl.per_algo."``) no fit can
-    train with, as one line naming it, or None."""
-    section = prefix.removesuffix("per_algo.").rstrip(".")
-    for f in fields(per_algo):  # type: ignore[arg-type]
-        own = getattr(per_algo, f.name)
-        for key in (g.name for g in fields(own) if g.type == "int"):
-            if getattr(own, key) < 0:
-                return f"{prefix}{f.name}.{key} = {getattr(own, key)}: must be >= 1, or 0 for {section}.train's"
-    return None
-
-
-@dataclass(frozen=True)
-class MetaWorldLengths:
-    """Each Meta-World I-PRL algorithm's own :class:`TrainLength` (chosen on the validation tasks:
-    docs/results.md)."""
-
-    dpt: TrainLength = field(default_factory=TrainLength)
-    dp2t: TrainLength = field(default_factory=TrainLength)
-    icpo: TrainLength = field(default_factory=TrainLength)
-
-
-class _PerAlgo:
-    """``train_of`` of a section with ``train`` and ``per_algo`` (Meta-World I-PRL, both T-PRL studies)."""
-
-    train: TrainConfig
-    per_algo: MetaWorldLengths | TPRLLengths
-
-    def train_of(self, algo: str) -> TrainConfig:
-        """The training ``algo``'s fits run: ``train`` with ``algo``'s non-zero :attr:`per_algo` entries."""
-        return train_of(self.train, getattr(self.per_algo, algo, None))
-
-
-@dataclass(frozen=True)
-class MetaWorldConfig(_PerAlgo):
+class MetaWorldConfig(PerAlgo):
     """The Meta-World reach I-PRL study (appendices D-F): tasks, experts, data, model and training."""
 
     env_name: str = "reach-v3"
@@ -413,15 +217,7 @@ class MetaWorldConfig(_PerAlgo):
 
 
 @dataclass(frozen=True)
-class TPRLLengths:
-    """Each T-PRL algorithm's own :class:`TrainLength` (ICRG's three stages share its entry)."""
-
-    dp2t: TrainLength = field(default_factory=TrainLength)
-    icrg: TrainLength = field(default_factory=TrainLength)
-
-
-@dataclass(frozen=True)
-class TPRLConfig(_PerAlgo):
+class TPRLConfig(PerAlgo):
     """The DarkRoom T-PRL study (section 6.2, appendices F, H, J): trajectory-pair contexts, ICRG
     (in-context reward estimator + DIT) and DP²T. Tasks, horizon and behavior mixtures are ``env`` and
     ``data``'s (the I-PRL study's calibration)."""
@@ -461,7 +257,7 @@ class TPRLConfig(_PerAlgo):
 
 
 @dataclass(frozen=True)
-class MWTPRLConfig(_PerAlgo):
+class MWTPRLConfig(PerAlgo):
     """The Meta-World reach T-PRL study (section 7, appendices F, H, J): pairs of rollouts of each
     task's 50 %-return SAC checkpoint, labelled by Bradley-Terry on their true returns; ICRG and DP²T.
     Tasks, split, experts, horizon and what the policies see are ``metaworld``'s (the experts are
