@@ -23,7 +23,7 @@ import sys
 import numpy as np
 
 from icprl.app import flags
-from icprl.behavior import sac_experts
+from icprl.behavior.expert import Expert
 from icprl.config import locations, preset, settings
 from icprl.runtime import cluster, experts
 from icprl.store import storage
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---|---|---|---|---|---|---|")
     for t in ids:
-        expert = sac_experts.Expert.load(paths[t])
+        expert = Expert.load(paths[t])
         e = expert.manifest
         det_ret, det_succ = mw.episodes(expert.act, [mw.make_env(m.env_name, vecs[t], m.horizon)])
         envs = [mw.make_env(m.env_name, vecs[t], m.horizon) for _ in range(args.episodes)]

@@ -15,6 +15,7 @@ import ray
 import torch
 
 from icprl import estimate
+from icprl.behavior import expert as ex
 from icprl.behavior import sac_experts as se
 from icprl.behavior import sac_schedule as ss
 from icprl.config import (
@@ -141,14 +142,14 @@ def test_advantage_estimator_on_a_closed_form_critic():
     def sample(o):
         return m + sigma * torch.randn(o.shape[0], d, generator=gen)
 
-    got = se.critic_advantage(q, sample, obs, acts, n_samples=200_000)
+    got = ex.critic_advantage(q, sample, obs, acts, n_samples=200_000)
     want = (m - obs).pow(2).sum(-1) + d * sigma**2 - (acts - obs).pow(2).sum(-1)
     torch.testing.assert_close(got, want, atol=0.01, rtol=0)
     # a deterministic policy: exactly Q(s, a) - Q(s, m)
-    exact = se.critic_advantage(q, lambda o: m.expand(o.shape[0], d), obs, acts, n_samples=1)
+    exact = ex.critic_advantage(q, lambda o: m.expand(o.shape[0], d), obs, acts, n_samples=1)
     torch.testing.assert_close(exact, q(obs, acts) - q(obs, m.expand(2, d)))
     with pytest.raises(ValueError, match="advantage_samples"):
-        se.critic_advantage(q, sample, obs, acts, 0)
+        ex.critic_advantage(q, sample, obs, acts, 0)
 
 
 def test_snapshot_choice_convergence_and_scratch_baseline():
@@ -216,14 +217,14 @@ def test_an_unconverged_run_keeps_its_best_window(tmp_path):
         seed=1,
     )
     path = se.train_expert(dataclasses.replace(TINY, sac=sac), 0, task, tmp_path, progress=lambda s: None)
-    man, hist = io.read_manifest(path), se.Expert.load(path).history()
+    man, hist = io.read_manifest(path), ex.Expert.load(path).history()
     assert [h["step"] for h in hist] == [0, 100, 200, 300, 400, 500] and not man["converged"]
     best = max(range(1, 6), key=lambda i: (hist[i]["success"], hist[i]["return"], i))  # trained: step > 50
     assert best < 5, "this seed's best evaluation is its last: the test would not tell the rules apart"
     assert man["kept_step"] == hist[best]["step"] and man["steps"] == 500
     assert man["converged_return"] == hist[best]["return"]
     assert all(c["step"] <= hist[best]["step"] for c in man["checkpoints"].values())
-    expert = se.Expert.load(path)
+    expert = ex.Expert.load(path)
     det, _ = mw.episodes(expert.act, [mw.make_env(TINY.env_name, task, TINY.horizon)])
     assert det[0] == hist[best]["det_return"] != hist[5]["det_return"]
 
@@ -301,7 +302,7 @@ def test_an_expert_trains_at_the_scheduled_learning_rate(tmp_path):
     task = mw.task_vectors(TINY.env_name, TINY.n_tasks, TINY.split_seed)[0]
     sac = dataclasses.replace(TINY.sac, max_steps=300, final_learning_rate=1e-4, refine_every=0)
     path = se.train_expert(dataclasses.replace(TINY, sac=sac), 0, task, tmp_path, progress=lambda s: None)
-    model = SAC.load(Path(path) / se.MODEL_FILE, device="cpu")
+    model = SAC.load(Path(path) / ex.MODEL_FILE, device="cpu")
     want = ss.learning_rate_at(sac.learning_rate, 1e-4, 200, 300)  # the last chunk: steps 200-300
     for opt in (model.actor.optimizer, model.critic.optimizer):
         assert [g["lr"] for g in opt.param_groups] == [pytest.approx(want)]
@@ -450,7 +451,7 @@ def test_expert_files_cache_and_labels(tiny_expert, tmp_path):
     assert all(c["step"] > TINY.sac.learning_starts for c in manifest["checkpoints"].values())
     ck = manifest["checkpoints"]["0.2"]
     assert ck["fraction"] == pytest.approx(ck["return"] / manifest["converged_return"])
-    hist = se.Expert.load(path).history()
+    hist = ex.Expert.load(path).history()
     assert [h["step"] for h in hist] == [0, 100, 200] and {"det_return", "det_success"} <= set(hist[0])
     assert not list(path.parent.glob(".tmp-*"))  # nothing half-written left behind
     lines = []
@@ -459,7 +460,7 @@ def test_expert_files_cache_and_labels(tiny_expert, tmp_path):
     other = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, learning_rate=3e-4))
     assert se.expert_digest(other, task) != se.expert_digest(TINY, task)  # settings are in the key
 
-    expert = se.Expert.load(path)
+    expert = ex.Expert.load(path)
     obs = np.stack([mw.make_env("reach-v3", task, 5).reset(seed=0)[0]] * 4).astype(np.float32)
     assert expert.sample(0.2, obs).shape == (4, 4) and np.abs(expert.sample(0.8, obs)).max() <= 1.0
     acts = expert.act(obs)
@@ -478,7 +479,7 @@ def test_refined_snapshots_leave_the_converged_expert_unchanged(tiny_expert, tmp
     refined = se.train_expert(dataclasses.replace(TINY, sac=sac), 0, task, tmp_path / "a", progress=lambda s: None)
     plain_cfg = dataclasses.replace(TINY, sac=dataclasses.replace(sac, refine_every=0))
     plain = se.train_expert(plain_cfg, 0, task, tmp_path / "b", progress=lambda s: None)
-    a, b = se.Expert.load(refined), se.Expert.load(plain)
+    a, b = ex.Expert.load(refined), ex.Expert.load(plain)
     timeless = lambda e: [{k: v for k, v in h.items() if k != "seconds"} for h in e.history()]  # noqa: E731
     assert timeless(a) == timeless(b)
     for x, y in zip(a.model.policy.state_dict().values(), b.model.policy.state_dict().values(), strict=True):
@@ -512,7 +513,7 @@ def test_label_quality_replays_the_context_and_branches(tiny_expert):
     path, task = tiny_expert
     tab = mwdata.shard_table(mwdata.MWShard("val", 0, "mixed", (0.2, 0.8), 1, (0, 3)), TINY, str(path), task)
     row = {n: np.asarray(tab.column(n).to_pylist()[0], np.float32) for n in ("obs", "action", "action_a", "action_b")}
-    expert = se.Expert.load(path)
+    expert = ex.Expert.load(path)
     disc, plain, err = mw_labels.branch_returns(expert, TINY.env_name, task, TINY.horizon, row, [0, 7, 19], 0.99)
     assert disc.shape == plain.shape == (3, 2) and err < 1e-4  # the replay rebuilt the recorded states
     assert (plain >= disc - 1e-9).all() and np.all(plain[2] <= 10.0)  # one step left at t = 19: one reward

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from icprl.behavior import sac_experts as se
-from icprl.behavior.sac_experts import Expert
+from icprl.behavior.expert import Expert
 from icprl.config import MWTPRLConfig, SACConfig, preset
 from icprl.datasets import build
 from icprl.datasets import metaworld as mwdata

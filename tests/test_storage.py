@@ -16,6 +16,7 @@ import ray
 from conftest import job_env, sweep_command
 
 from icprl.behavior import sac_experts
+from icprl.behavior.expert import Expert
 from icprl.config import MetaWorldConfig, SACConfig
 from icprl.runtime import cluster, experts
 from icprl.runtime import data as ray_data
@@ -125,7 +126,7 @@ def test_experts_are_trained_into_the_bucket_and_loaded_from_it(s3, ray_local):
     ref = paths[0]
     assert ref == f"{root}/{sac_experts.expert_digest(m, task[0])}" and io.is_complete(ref)
     assert not list((storage.cache_dir() / "staging").glob("*"))  # the local staging folder is gone
-    expert = sac_experts.Expert.load(ref)  # through this node's copy
+    expert = Expert.load(ref)  # through this node's copy
     assert expert.manifest["hash"] == storage.name(ref) and set(expert.actors) == {
         f"{f:g}" for f in m.checkpoint_fractions
     }

@@ -120,5 +120,6 @@ def add_set(ap: argparse.ArgumentParser, example: str) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help=f"override one config field, e.g. --set {example} (repeatable; fields: icprl/config/schema.py, common.py, sac.py)",
+        help=f"override one config field, e.g. --set {example} (repeatable; fields: icprl/config/schema.py, "
+        "common.py, sac.py)",
     )

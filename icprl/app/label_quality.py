@@ -17,7 +17,7 @@ import pyarrow.dataset as pads
 from rich.console import Console
 from rich.table import Table
 
-from icprl.behavior.sac_experts import Expert
+from icprl.behavior.expert import Expert
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets import mw_labels
 from icprl.store import io, schema

@@ -11,7 +11,8 @@ kept. The converged policy and its twin critic give the advantage labels:
 A*(s, a) ~ Q(s, a) - E_{a'~pi}[Q(s, a')], Q the minimum of the twin critics (appendix F).
 
 An expert is written to ``<root>/<hash>/`` through a staging folder and committed with its manifest
-last, so a rerun finds it (cache hit) and a killed actor leaves nothing that is read back.
+last, so a rerun finds it (cache hit) and a killed actor leaves nothing that is read back. What the
+datasets use of a trained expert (:class:`Expert`, loaded from that folder) is :mod:`.expert`.
 """
 
 from __future__ import annotations
@@ -21,13 +22,13 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
+from icprl.behavior.expert import ACTORS_FILE, HISTORY_FILE, MODEL_FILE
 from icprl.behavior.sac_schedule import (
     best_attempt,
     best_window_end,
@@ -45,8 +46,6 @@ from icprl.tasks import metaworld_reach as mw
 
 if TYPE_CHECKING:  # SB3 (with pandas: 0.7 s) loads where an expert trains or loads, not with the studies
     from stable_baselines3 import SAC
-
-MODEL_FILE, ACTORS_FILE, HISTORY_FILE = "sac_final.zip", "actors.pt", "history.json"
 
 
 def _sac_state(model: SAC) -> dict[str, Any]:
@@ -86,25 +85,6 @@ def _attr(obj: Any, dotted: str) -> Any:
     for part in dotted.split("."):
         obj = getattr(obj, part)
     return obj
-
-
-def critic_advantage(
-    q: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-    sample: Callable[[torch.Tensor], torch.Tensor],
-    obs: torch.Tensor,
-    actions: torch.Tensor,
-    n_samples: int,
-) -> torch.Tensor:
-    """A(s, a) = Q(s, a) - mean_k Q(s, a'_k), a'_k = ``sample(s)`` drawn ``n_samples`` times.
-
-    ``q(obs (N, o), act (N, d)) -> (N,)``; ``sample(obs (N, o)) -> (N, d)``; returns ``(N,)``.
-    """
-    if n_samples < 1:
-        raise ValueError(f"advantage_samples must be >= 1, got {n_samples}")
-    n = obs.shape[0]
-    rep = obs.repeat(n_samples, 1)  # (k N, o), sample k of row i at k * N + i
-    baseline = q(rep, sample(rep)).reshape(n_samples, n).mean(0)
-    return q(obs, actions) - baseline
 
 
 # ---------------------------------------------------------------------------------------- training
@@ -399,71 +379,3 @@ def scratch_baseline(history: list[dict[str, float]], budget_steps: int) -> dict
         raise ValueError(f"no SAC evaluation within {budget_steps} steps")
     best = max(within, key=lambda h: h["return"])
     return {"return": best["return"], "success": best["success"], "step": best["step"]}
-
-
-# ------------------------------------------------------------------------------------------ using
-def _seen(obs: np.ndarray) -> torch.Tensor:
-    """What an expert's networks see of ``obs``: the goal hidden, as in its training (the datasets'
-    environments record the goal for the ``goal_visible`` ablation)."""
-    return torch.from_numpy(mw.hide_goal(obs))
-
-
-@dataclass
-class Expert:
-    """A trained expert on CPU: its behavior snapshots, converged actor and twin critic. Every method
-    takes observations with or without the goal, and hides it."""
-
-    path: Path
-    manifest: dict[str, Any]
-    model: Any
-    actors: dict[str, Any]
-
-    @classmethod
-    def load(cls, path: str | Path) -> Expert:
-        path = storage.local(path, last=io.MANIFEST)  # an object-store expert: this node's copy
-        manifest = io.read_manifest(path)
-        from stable_baselines3 import SAC
-
-        model = SAC.load(path / MODEL_FILE, device="cpu")
-        actors = {}
-        for frac, state in torch.load(path / ACTORS_FILE, map_location="cpu", weights_only=False).items():
-            actor = copy.deepcopy(model.actor)
-            actor.load_state_dict(state)
-            actors[frac] = actor.eval()
-        model.actor.eval()
-        model.critic.eval()
-        return cls(path, manifest, model, actors)
-
-    def history(self) -> list[dict[str, float]]:
-        return json.loads((self.path / HISTORY_FILE).read_text())
-
-    @torch.no_grad()
-    def sample(self, fraction: float | str, obs: np.ndarray) -> np.ndarray:
-        """Stochastic actions ``(N, d)`` of the behavior snapshot at ``fraction``."""
-        key = fraction if isinstance(fraction, str) else f"{fraction:g}"
-        if key not in self.actors:
-            raise KeyError(f"expert {self.path} has no checkpoint {key!r}; it has {sorted(self.actors)}")
-        return self.actors[key](_seen(obs), deterministic=False).numpy()
-
-    @torch.no_grad()
-    def sample_converged(self, obs: np.ndarray) -> np.ndarray:
-        """Stochastic actions ``(N, d)`` of the converged policy."""
-        return self.model.actor(_seen(obs), deterministic=False).numpy()
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """The converged expert's deterministic actions ``(N, d)`` (DPT's optimal-action labels)."""
-        return self.model.actor(_seen(obs), deterministic=True).numpy()
-
-    @torch.no_grad()
-    def advantage(self, obs: np.ndarray, actions: np.ndarray, n_samples: int) -> np.ndarray:
-        """A*(s, a) from the converged twin critic, the expectation over ``n_samples`` policy actions."""
-
-        def q(o: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-            return torch.min(torch.cat(self.model.critic(o, a), dim=1), dim=1).values
-
-        def sample(o: torch.Tensor) -> torch.Tensor:
-            return self.model.actor(o, deterministic=False)
-
-        o = _seen(obs)
-        return critic_advantage(q, sample, o, torch.as_tensor(actions, dtype=torch.float32), n_samples).numpy()

@@ -23,7 +23,7 @@ import pyarrow as pa
 import torch
 
 from icprl.behavior import sac_experts
-from icprl.behavior.sac_experts import Expert
+from icprl.behavior.expert import Expert
 from icprl.config import QUALITIES, MetaWorldConfig, config_hash, hash_view, to_dict
 from icprl.store import columns, io, schema, storage
 from icprl.tasks import metaworld_reach as mw

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from icprl.behavior.sac_experts import Expert
+from icprl.behavior.expert import Expert
 from icprl.tasks import metaworld_reach as mw
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from icprl.behavior.sac_experts import Expert
+from icprl.behavior.expert import Expert
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, MWTPRLConfig, to_dict
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets.metaworld import PRETRAIN, ExpertPlan, manifest_of, pretrain_chunks, tasks_and_split, trajectories

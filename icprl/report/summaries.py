@@ -95,9 +95,9 @@ class MetaWorldRow:
 
 def expert_history(expert: str) -> list[dict[str, float]]:
     """An expert's SAC evaluation history (read from this node's copy of an object-store expert)."""
-    from icprl.behavior import sac_experts  # here: it imports SB3 and Meta-World, which a fit's workers don't need
+    from icprl.behavior.expert import HISTORY_FILE  # here: it imports Meta-World, which a fit's workers don't need
 
-    return json.loads((storage.local(expert) / sac_experts.HISTORY_FILE).read_text())
+    return json.loads((storage.local(expert) / HISTORY_FILE).read_text())
 
 
 def metaworld_references(

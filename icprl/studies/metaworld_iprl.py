@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.behavior.sac_experts import Expert
+from icprl.behavior.expert import Expert
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
 from icprl.deploy import metaworld as deploy
