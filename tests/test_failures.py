@@ -86,16 +86,17 @@ def test_a_local_ray_whose_gcs_died_is_seen_as_unresponsive():
     probe = (
         "import os, signal\n"
         "from pathlib import Path\n"
-        "assert not g['ray_unresponsive']()\n"
+        "from icprl.app import lifecycle\n"
+        "assert not lifecycle.ray_unresponsive()\n"
         "import ray\n"
         "ray.init(num_cpus=1, include_dashboard=False)\n"
-        "assert not g['ray_unresponsive'](), 'a running Ray seen as dead'\n"
+        "assert not lifecycle.ray_unresponsive(), 'a running Ray seen as dead'\n"
         "me = str(os.getpid())\n"
         "for stat in Path('/proc').glob('[0-9]*/stat'):\n"
         "    name, rest = stat.read_text().rsplit(')', 1)\n"
         "    if rest.split()[1] == me and name.endswith('(gcs_server'):\n"
         "        os.kill(int(stat.parent.name), signal.SIGKILL)\n"
-        "assert g['ray_unresponsive'](), 'a Ray without its GCS seen as alive'\n"
+        "assert lifecycle.ray_unresponsive(), 'a Ray without its GCS seen as alive'\n"
         "print('probed', flush=True)\n"
         "os._exit(0)\n"
     )
@@ -109,10 +110,11 @@ def test_the_exit_handlers_get_a_bound_and_a_sigterm_is_reported_as_one():
     when a plain KeyboardInterrupt arrived first."""
     probe = (
         "import atexit, time\n"
-        "g['SIGTERMS'].append(15)\n"
-        "code = g['interrupted'](KeyboardInterrupt())\n"
+        "from icprl.app import lifecycle\n"
+        "lifecycle.SIGTERMS.append(15)\n"
+        "code = lifecycle.interrupted(KeyboardInterrupt())\n"
         "atexit.register(lambda: (print('handler started', flush=True), time.sleep(600)))\n"
-        "g['exit_now'](code, bound=1.0)\n"
+        "lifecycle.exit_now(code, bound=1.0)\n"
     )
     p = sweep_probe(probe)
     assert p.returncode == 143, p.stderr[-2000:]
