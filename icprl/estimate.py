@@ -32,8 +32,12 @@ FLOPS = 1.0e11
 """Effective FLOP/s of one torch thread on these CPUs for our transformer shapes."""
 FIT_STARTUP = 30.0
 """Seconds of Ray Train start-up per fit, in wall time with two fits side by side on 2 cores."""
-MUJOCO_STEPS_PER_S = 1300.0
-"""Meta-World rollout steps a second over 2 Ray workers (the bench: 2,627 contexts of 150 steps in 299 s)."""
+MUJOCO_STEPS_PER_S = 1900.0
+"""Meta-World rollout steps a second over 2 Ray workers in a study's data stage, per row of 150 steps
+(the laptop I-PRL study: 4,672 rows in 378 s, 2026-12-18; 9,272 at 400 contexts per task in 691 s,
+2026-12-25; at 1,300 the estimate said 22 min for the latter)."""
+CACHED_DATA_SECONDS = 1.0
+"""A study's data stage when its dataset is already in storage (its manifest is read, nothing made)."""
 SAC_STEPS_PER_S = 88.0
 """SB3 SAC environment steps per second per expert actor, evaluations and snapshot branches included
 (the laptop preset's 28 experts, two actors on 2 cores: 546k steps in 103.7 actor-minutes, 2026-12-18)."""
@@ -158,7 +162,8 @@ def sweep_seconds(
 ) -> dict[str, float]:
     """``{"data": ..., "experts": ..., "trials": ..., "report": ..., "total": ...}`` in seconds. ``packed``
     (``pack_fits``): every fit in turn in one trial, which pays ``FIT_STARTUP`` once, their
-    evaluations side by side on ``concurrent`` evaluation actors."""
+    evaluations side by side on ``concurrent`` evaluation actors. The experts of ``cached_experts`` are
+    in storage already."""
     concurrent = max(1, int(cpus // max(fit_cpus, 1e-9)))
     todo: dict[str, int] = {}
     for c in costs:

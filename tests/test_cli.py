@@ -189,6 +189,56 @@ def test_estimate_grows_with_the_plan(in_tmp):
     assert unpacked["trials"] == pytest.approx((12 * estimate.FIT_STARTUP + fits + evals) / 2, rel=0.1)
 
 
+def test_a_meta_world_dataset_already_in_storage_costs_no_data_time(in_tmp):
+    """Once every expert is in storage (a retry's where attempt 0 missed the bar) the estimate knows the
+    Meta-World datasets' digests, the ones the data stage's plans give them, and prices a dataset whose
+    manifest is in storage as read, not made (it printed "data 22 min" for one, 2026-12-25)."""
+    from icprl import studies
+    from icprl.behavior import sac_experts
+    from icprl.datasets import metaworld as mwdata
+    from icprl.datasets import mw_tprl as mtdata
+    from icprl.store import schema
+
+    argv = ["--preset", "smoke", "--studies", "metaworld_iprl,metaworld_tprl", "--set", "metaworld.sac.retries=1"]
+    plan = cli.build(argv)
+
+    def digests(p):
+        return [studies.get(v.study).stored_dataset(v.cfg) for v in p.variants]
+
+    assert digests(plan) == ["", ""]  # no experts yet: not known
+    m = plan.cfg.metaworld
+    root = Path(storage.root(plan.cfg.storage))
+
+    def expert(task, attempt, success):
+        d = root / "experts" / sac_experts.expert_digest(m, task, attempt)
+        d.mkdir(parents=True)
+        manifest = {"converged_success": success, "converged_return": 1.0, "schema_version": schema.SCHEMA_VERSION}
+        (d / "manifest.json").write_text(json.dumps(manifest))
+        return str(d)
+
+    tasks = mwdata.tasks_and_split(m)[0]
+    kept = {t: expert(task, 0, 0.2 if t == 1 else 1.0) for t, task in enumerate(tasks)}
+    assert digests(plan) == ["", ""]  # task 1 missed the bar: its retry is not there
+    kept[1] = expert(tasks[1], 1, 1.0)  # the retry the experts stage keeps
+    before = cli.estimate_seconds(plan, 2)
+    cs = cli.costs(plan)
+    for v, digest in zip(plan.variants, digests(plan), strict=True):
+        made = (
+            mwdata.plan(v.cfg.metaworld, kept, v.cfg.data.teacher, v.cfg.eval.teacher)
+            if v.study == "metaworld_iprl"
+            else mtdata.plan(v.cfg, kept)
+        )
+        assert digest == made.digest
+    more = cli.build([*argv, "--set", "metaworld.contexts_per_task=8"])
+    assert digests(more)[0] != digests(plan)[0] and cli.costs(more)[0].data_seconds > cs[0].data_seconds
+    assert digests(more)[1] == digests(plan)[1]  # the T-PRL pairs do not read contexts_per_task
+    (root / "datasets" / digests(plan)[0]).mkdir(parents=True)
+    (root / "datasets" / digests(plan)[0] / "manifest.json").write_text("{}")
+    after = cli.estimate_seconds(cli.build(argv), 2)
+    assert after["data"] == pytest.approx(before["data"] - cs[0].data_seconds + estimate.CACHED_DATA_SECONDS)
+    assert after["trials"] == before["trials"] and after["experts"] == before["experts"] == 0
+
+
 def test_locations_resolve_against_the_base(tmp_path, monkeypatch):
     base = tmp_path / "here"
     assert locations.resolve_path("icprl_store", base) == str(base / "icprl_store")

@@ -293,13 +293,27 @@ def costs(plan: Plan) -> list[estimate.StudyCost]:
 
 
 def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None = None) -> dict[str, float]:
-    """The sweep's estimated time by phase, with the experts already in storage counted as cached;
+    """The sweep's estimated time by phase, with the experts and datasets already in storage counted as cached;
     ``cs`` are the plan's :func:`costs` where the caller has them already."""
     cs = costs(plan) if cs is None else cs
     root = storage.root(plan.cfg.storage)
     cached = {e for c in cs for e in c.experts if storage.exists(storage.join(root, "experts", e, "manifest.json"))}
+    cs = [
+        dataclasses.replace(c, data_seconds=estimate.CACHED_DATA_SECONDS)
+        if not plan.args.dataset and _dataset_made(v, root)
+        else c
+        for v, c in zip(plan.variants, cs, strict=True)
+    ]
     fit_cpus = max(_train(v).num_workers * _train(v).cpus_per_worker for v in plan.variants)
     return estimate.sweep_seconds(cs, cpus, fit_cpus, cached, packed=plan.cfg.pack_fits)
+
+
+def _dataset_made(v: Variant, root: str) -> bool:
+    """Whether the variant's dataset is in storage already, where its study knows the digest before its
+    data stage (``stored_dataset``: Meta-World's, once every expert is there)."""
+    known = getattr(studies.get(v.study), "stored_dataset", None)
+    digest = known(v.cfg) if known is not None else ""
+    return bool(digest) and storage.exists(storage.join(root, "datasets", digest, "manifest.json"))
 
 
 def describe_estimate(est: dict[str, float], cpus: int) -> str:

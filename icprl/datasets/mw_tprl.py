@@ -12,6 +12,7 @@ expert's deterministic action (DP²T). True per-step rewards are stored for the 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -151,6 +152,20 @@ class Plan(ExpertPlan):
         return manifest_of("metaworld_tprl", self, configs, row_counts, seconds)
 
 
+def _data_part(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The settings the dataset depends on, as its digest names them."""
+    return {
+        "metaworld": mwdata.data_fields(cfg.metaworld, MW_DATA_FIELDS),
+        "metaworld_tprl": mwdata.data_fields(cfg.metaworld_tprl, TPRL_DATA_FIELDS),
+    }
+
+
+def dataset_digest(cfg: ExperimentConfig, experts: Mapping[int, str]) -> str:
+    """The digest :func:`plan` gives the dataset on these experts, without building the plan."""
+    pre, dep = teachers.pair(cfg.data.teacher, cfg.eval.teacher, "tprl", scale_known=False)
+    return mwdata.digests(_data_part(cfg), TABLE, experts, len(experts), pre, dep)[1]
+
+
 def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
     """Shards of the dataset (100 pairs at most each), given every task's trained expert."""
     m, t = cfg.metaworld, cfg.metaworld_tprl
@@ -169,11 +184,7 @@ def plan(cfg: ExperimentConfig, experts: dict[int, str]) -> Plan:
     for task in splits["test"]:
         for qi, (q, f) in enumerate(zip(QUALITIES, m.quality_fractions, strict=True)):
             shards.append(MWTPRLShard("test", task, q, f, t.eval_pairs_per_task, (m.data_seed, 12, task, qi), dep.name))
-    data = {
-        "metaworld": mwdata.data_fields(m, MW_DATA_FIELDS),
-        "metaworld_tprl": mwdata.data_fields(t, TPRL_DATA_FIELDS),
-    }
-    fit_digest, digest = mwdata.digests(data, TABLE, experts, len(tasks), pre, dep)
+    fit_digest, digest = mwdata.digests(_data_part(cfg), TABLE, experts, len(tasks), pre, dep)
     return Plan(
         digest, cfg, tasks, splits, experts, tuple(shards), mw.spaces(m.env_name), teachers.record(pre, dep, None),
         fit_digest,

@@ -101,8 +101,15 @@ class MetaWorldIPRL(StudyBase):
             for a in m.algos
             for s in cfg.seeds
         )  # fmt: skip
-        data = 5 + m.n_tasks * m.contexts_per_task * m.horizon / estimate.MUJOCO_STEPS_PER_S
+        data = 5 + sum(self.rows(cfg)[mwdata.TABLE].values()) * m.horizon / estimate.MUJOCO_STEPS_PER_S
         return estimate.StudyCost(data, mwdata.expert_digests(m), estimate.expected_sac_steps(m.sac), trials, 10)
+
+    def stored_dataset(self, cfg: ExperimentConfig) -> str:
+        """The digest of the dataset the data stage will make, once every expert is in storage (a retry's
+        where attempt 0 missed: not the config's alone), else empty; the estimate's check for a dataset
+        made already."""
+        made = mwdata.stored_experts(cfg.metaworld, cfg.storage)
+        return mwdata.dataset_digest(cfg.metaworld, made, cfg.data.teacher, cfg.eval.teacher) if made else ""
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:
         m = cfg.metaworld

@@ -88,8 +88,14 @@ class MetaWorldTPRL(TPRLStudyBase):
         trials = estimate.tprl_trials(
             t.algos, cfg.seeds, t.model, t.train_of, m.horizon, t.queries_per_context, 5 + steps_eval / 300
         )
-        data = 5 + m.n_tasks * t.pairs_per_task * 2 * m.horizon / estimate.MUJOCO_STEPS_PER_S
+        # a row is a pair: two trajectories
+        data = 5 + sum(self.rows(cfg)[mtdata.TABLE].values()) * 2 * m.horizon / estimate.MUJOCO_STEPS_PER_S
         return estimate.StudyCost(data, mwdata.expert_digests(m), estimate.expected_sac_steps(m.sac), trials, 10)
+
+    def stored_dataset(self, cfg: ExperimentConfig) -> str:
+        """As the I-PRL study's: the dataset's digest once every expert is in storage, else empty."""
+        made = mwdata.stored_experts(cfg.metaworld, cfg.storage)
+        return mtdata.dataset_digest(cfg, made) if made else ""
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:
         return Experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0])
