@@ -173,6 +173,11 @@ class StudyBase:
     online_contexts = False
     """Whether its pretraining contexts can be made online-like (``data.online_share``, DarkRoom I-PRL)."""
 
+    def stored_dataset(self, cfg: ExperimentConfig) -> str:
+        """The digest of the dataset its data stage will make, where known before that stage (the sweep's
+        estimate then prices one already in storage as read); empty: not known (the default)."""
+        return ""
+
     def problem(self, cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
         raise NotImplementedError(f"{type(self).__name__} defines neither problem() nor fit()")
 
