@@ -36,6 +36,9 @@ MUJOCO_STEPS_PER_S = 1900.0
 """Meta-World rollout steps a second over 2 Ray workers in a study's data stage, per row of 150 steps
 (the laptop I-PRL study: 4,672 rows in 378 s, 2026-12-18; 9,272 at 400 contexts per task in 691 s,
 2026-12-25; at 1,300 the estimate said 22 min for the latter)."""
+TPRL_TRAJECTORY_COST = 1.15
+"""A Meta-World T-PRL trajectory's generation time over an I-PRL context's, both 150 steps (one process,
+200 pretraining rows each: 0.156 s against 0.136 s, 2026-12-25)."""
 CACHED_DATA_SECONDS = 1.0
 """A study's data stage when its dataset is already in storage (its manifest is read, nothing made)."""
 SAC_STEPS_PER_S = 88.0

@@ -89,7 +89,8 @@ class MetaWorldTPRL(TPRLStudyBase):
             t.algos, cfg.seeds, t.model, t.train_of, m.horizon, t.queries_per_context, 5 + steps_eval / 300
         )
         # a row is a pair: two trajectories
-        data = 5 + sum(self.rows(cfg)[mtdata.TABLE].values()) * 2 * m.horizon / estimate.MUJOCO_STEPS_PER_S
+        steps = sum(self.rows(cfg)[mtdata.TABLE].values()) * 2 * m.horizon * estimate.TPRL_TRAJECTORY_COST
+        data = 5 + steps / estimate.MUJOCO_STEPS_PER_S
         return estimate.StudyCost(data, mwdata.expert_digests(m), estimate.expected_sac_steps(m.sac), trials, 10)
 
     def stored_dataset(self, cfg: ExperimentConfig) -> str:
