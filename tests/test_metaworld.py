@@ -312,16 +312,16 @@ def test_each_algorithm_trains_its_own_length_under_the_name_of_the_training_it_
     cfg = preset("laptop")
     at_default = preset("laptop").metaworld.train
     assert "per_algo" not in hash_view(MetaWorldConfig, to_dict(MetaWorldConfig()))  # default: renames no fit
-    sets = ["metaworld.per_algo.icpo.max_steps=5000", "metaworld.per_algo.icpo.eval_every=500"]
+    sets = ["metaworld.per_algo.icpo.max_steps=5000", "metaworld.per_algo.icpo.eval_every=250"]
     own = settings.apply(cfg, [*sets, "metaworld.per_algo.icpo.keep=best"])
     assert own.metaworld.train_of("icpo") == dataclasses.replace(
-        at_default, max_steps=5000, eval_every=500, keep="best"
+        at_default, max_steps=5000, eval_every=250, keep="best"
     )
     assert own.metaworld.train_of("dpt") == at_default and own.metaworld.train == at_default
     assert fit_train(own, "metaworld.train", "icpo").max_steps == 5000
     assert fit_train(own, "metaworld.train", "dp2t").max_steps == at_default.max_steps
     shared = override(
-        cfg, {"metaworld.train.max_steps": 5000, "metaworld.train.eval_every": 500, "metaworld.train.keep": "best"}
+        cfg, {"metaworld.train.max_steps": 5000, "metaworld.train.eval_every": 250, "metaworld.train.keep": "best"}
     )
 
     def name(c, algo):

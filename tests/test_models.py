@@ -197,6 +197,23 @@ def test_a_fit_keeps_its_best_validation_step_or_its_last():
         assert summary["best_val_loss"] == pytest.approx((kept_w - 2) ** 2, abs=1e-3)
 
 
+def test_under_keep_last_the_kept_weights_do_not_depend_on_how_often_validation_runs(smoke_cfg, smoke_dataset):
+    """Validation scores every query and draws no random numbers (ICPO samples its training queries from
+    torch's generator, Meta-World's and DarkRoom's alike), so a fit that keeps its last step ends on the
+    same weights, to the bit, whether it validated every step or once: Meta-World I-PRL validates every 500
+    steps for it, not 100 (validation was 21 % of its fits' time)."""
+    for algo in ("icpo", "dpt"):
+        kept, logged = [], []
+        for every in (1, smoke_cfg.train.max_steps):
+            train = dataclasses.replace(smoke_cfg.train, keep="last", eval_every=every, icpo_queries=3)
+            cfg = dataclasses.replace(smoke_cfg, train=train)
+            ck = darkroom_iprl.STUDY.fit(cfg, algo, 1, smoke_dataset, torch.device("cpu"), lambda m, c: None)
+            kept.append(ck["state_dict"])
+            logged.append(len(ck["history"]))
+        assert logged == [smoke_cfg.train.max_steps, 1], algo
+        assert kept[0].keys() == kept[1].keys() and all(torch.equal(kept[0][k], kept[1][k]) for k in kept[0]), algo
+
+
 def test_capped_validation_scores_evenly_spaced_rows_and_projects_the_split():
     """``train.val_rows = 4`` of 10 validation rows whose loss is their value: rows 0, 3, 6, 9, so the
     validation loss is their mean, 4.5; the whole split's pass is projected at 10 / 4 of the timed one."""

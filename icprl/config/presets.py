@@ -100,9 +100,11 @@ def preset(name: str) -> ExperimentConfig:
                 sac_scratch_episodes=100,
                 # the last of 3,000 steps, not the best validation loss's (a step-200-500 checkpoint for
                 # ICPO, whose validation loss is miscalibrated): on the validation tasks every method
-                # deployed better from it (docs/results.md, "each method's last of 3,000 steps")
+                # deployed better from it (docs/results.md, "each method's last of 3,000 steps"). Its
+                # weights do not depend on eval_every, so validation (the logged curve) runs every 500 steps:
+                # at 100 it took 21 % of the fits' time (docs/results.md, "validation every 500 steps")
                 train=TrainConfig(
-                    lr=1e-3, batch_size=32, max_steps=3000, eval_every=100, patience=4, lam=1.0, keep="last"
+                    lr=1e-3, batch_size=32, max_steps=3000, eval_every=500, patience=4, lam=1.0, keep="last"
                 ),
             ),
             # 4 x 64 x 2 rather than appendix G's 4 x 32: on the validation tasks the reward estimator's
