@@ -102,7 +102,7 @@ def preset(name: str) -> ExperimentConfig:
                 # ICPO, whose validation loss is miscalibrated): on the validation tasks every method
                 # deployed better from it (docs/results.md, "each method's last of 3,000 steps"). Its
                 # weights do not depend on eval_every, so validation (the logged curve) runs every 500 steps:
-                # at 100 it took 21 % of the fits' time (docs/results.md, "validation every 500 steps")
+                # at 100 it cost 10 % more trial-seconds (docs/results.md, "validating every 500 steps")
                 train=TrainConfig(
                     lr=1e-3, batch_size=32, max_steps=3000, eval_every=500, patience=4, lam=1.0, keep="last"
                 ),
