@@ -152,6 +152,14 @@ def cached_expert(m: MetaWorldConfig, task: np.ndarray, root: str | Path) -> Pat
     return None if done is None else _kept(done)[0]
 
 
+def stored_experts(m: MetaWorldConfig, tasks: np.ndarray, store: str) -> dict[int, str] | None:
+    """Every task's expert folder under ``<store>/experts`` as :func:`cached_expert` takes it (a retry's
+    where attempt 0 missed the bar: its digest is not the config's alone), or None unless all are there."""
+    root = storage.join(storage.root(store), "experts")
+    found = {t: cached_expert(m, task, root) for t, task in enumerate(tasks)}
+    return None if any(f is None for f in found.values()) else {t: str(f) for t, f in found.items()}
+
+
 def first_attempt(m: MetaWorldConfig, expert: dict[str, Any]) -> Path | str:
     """The folder of attempt 0 of an expert (``expert``: its manifest with its folder as ``path``), the
     SAC-from-scratch baseline's run: a retry is kept for its success, which would flatter SAC."""

@@ -335,21 +335,11 @@ def plan(m: MetaWorldConfig, experts: dict[int, str], pretrain_teacher: str = te
     )  # fmt: skip
 
 
-def dataset_digest(
-    m: MetaWorldConfig, experts: Mapping[int, str], pretrain_teacher: str = teachers.DEFAULT, deploy_teacher: str = ""
-) -> str:
+def dataset_digest(m: MetaWorldConfig, experts: Mapping[int, str], pretrain_teacher: str, deploy_teacher: str) -> str:
     """The digest :func:`plan` gives the dataset on these experts, without building the plan (the
     estimate's check for a dataset already in storage)."""
     pre, dep = teachers.pair(pretrain_teacher, deploy_teacher, "iprl", scale_known=False)
     return digests(data_fields(m, DATA_FIELDS), TABLE, experts, len(experts), pre, dep)[1]
-
-
-def stored_experts(m: MetaWorldConfig, store: str) -> dict[int, str] | None:
-    """Every task's expert folder under ``<store>/experts`` as the experts stage will take it (a retry's
-    where attempt 0 missed the bar: its digest is not the config's alone), or None unless all are there."""
-    root = storage.join(storage.root(store), "experts")
-    found = {t: sac_experts.cached_expert(m, task, root) for t, task in enumerate(tasks_and_split(m)[0])}
-    return None if any(f is None for f in found.values()) else {t: str(f) for t, f in found.items()}
 
 
 def digests(

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
+from icprl.behavior import sac_experts
 from icprl.behavior.expert import Expert
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
@@ -108,7 +109,7 @@ class MetaWorldIPRL(StudyBase):
         """The digest of the dataset the data stage will make, once every expert is in storage (a retry's
         where attempt 0 missed: not the config's alone), else empty; the estimate's check for a dataset
         made already."""
-        made = mwdata.stored_experts(cfg.metaworld, cfg.storage)
+        made = sac_experts.stored_experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0], cfg.storage)
         return mwdata.dataset_digest(cfg.metaworld, made, cfg.data.teacher, cfg.eval.teacher) if made else ""
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:

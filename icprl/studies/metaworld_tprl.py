@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from icprl import estimate
+from icprl.behavior import sac_experts
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets import mw_tprl as mtdata
@@ -95,7 +96,7 @@ class MetaWorldTPRL(TPRLStudyBase):
 
     def stored_dataset(self, cfg: ExperimentConfig) -> str:
         """As the I-PRL study's: the dataset's digest once every expert is in storage, else empty."""
-        made = mwdata.stored_experts(cfg.metaworld, cfg.storage)
+        made = sac_experts.stored_experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0], cfg.storage)
         return mtdata.dataset_digest(cfg, made) if made else ""
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:
