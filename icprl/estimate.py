@@ -4,10 +4,14 @@ Each study states its work (:class:`StudyCost`: its data stage, SAC experts to t
 the optimiser steps and sequence length of every training stage); this module prices it with a
 model of this kind of machine and of Ray's fixed costs:
 
-- one optimiser step, on one torch thread: ``STEP_OVERHEAD * n_layer + FLOPs / FLOPS``, with
-  ``FLOPs = 6 B T (12 L d^2) + 6 B L T^2 d`` (weights and attention, forward and backward). The two
-  constants fit the bench's two measured steps (``python -m icprl.app.bench``: 4 x 32 at batch 64 and
-  126 tokens, 110 ms; 6 x 256 at batch 32 and 201 tokens, 2,016 ms);
+- one optimiser step, on one torch thread, of a transformer that runs its ``C`` context tokens and then
+  its ``Q`` query tokens (each query sees the context and itself: ``models/transformer.py``'s two
+  passes): ``STEP_OVERHEAD * n_layer + FLOPs / FLOPS + QUERY_SCORE_SECONDS * B L h Q (C + 1)``, with
+  ``FLOPs = 6 B (C + Q) (12 L d^2) + 6 B L d C (C + Q)`` (weights and attention, forward and backward).
+  The last term is the query pass's attention outside SDPA (a masked matmul, softmax and their
+  gradients over ``(B, h, Q, C + 1)`` scores), which costs far more per score than its FLOPs say. The
+  constants fit steps measured inside laptop sweeps, two fits side by side on 2 cores (the
+  :data:`CALIBRATION` table);
 - each fit pays ``FIT_STARTUP`` seconds of Ray Train start-up (measured on the smoke sweep: a
   controller, a worker and helper actors, about 24 s of CPU on 2 cores) and its evaluation;
 - SAC experts run ``SAC_STEPS_PER_S`` environment steps a second per actor, their evaluations
@@ -28,8 +32,18 @@ from icprl.config import ModelConfig, SACConfig, TrainConfig
 
 STEP_OVERHEAD = 0.02
 """Seconds per optimiser step and layer that do not scale with FLOPs (kernel launches, Python)."""
-FLOPS = 1.0e11
-"""Effective FLOP/s of one torch thread on these CPUs for our transformer shapes."""
+FLOPS = 6.7e10
+"""Effective FLOP/s of one torch thread for our transformer shapes, two fits side by side (fitted with
+``QUERY_SCORE_SECONDS`` to :data:`CALIBRATION` by least squares of the relative error, ``STEP_OVERHEAD`` kept;
+the paper-size bench step, 6 x 256 alone on one thread, ran at 7e10 on the same host)."""
+QUERY_SCORE_SECONDS = 3.9e-8
+"""Seconds per query-pass attention score (batch row x layer x head x query x context key, the query's own
+key included), forward and backward: about 1.2 ms per query of a Meta-World I-PRL step (ICPO at 50 and
+150 queries: 0.203 and 0.325 s); the FLOP count alone (the model before) priced them at 0.109 and 0.130 s."""
+VAL_CHUNK = 256
+"""Rows a validation pass scores at a time (``pretrain.fit.mean_loss``)."""
+VALIDATION_COST = 0.5
+"""A validation chunk's forward pass, as a share of a training step's forward and backward at the same shapes."""
 FIT_STARTUP = 30.0
 """Seconds of Ray Train start-up per fit, in wall time with two fits side by side on 2 cores."""
 MUJOCO_STEPS_PER_S = 1900.0
@@ -51,6 +65,36 @@ CONVERGED_AFTER = 1.35
 MISSED_BAR = 3 / 28
 """The share of expert runs whose kept networks succeed less than ``converge_success`` (the laptop
 preset's v4 experts, seed 0: 3 of 28, 2026-12-21), each trained again under ``sac.retries``."""
+
+
+@dataclass(frozen=True)
+class MeasuredStep:
+    """One training step measured inside a sweep (the checkpoint's ``step_seconds``: steps only, validation
+    apart), two fits side by side on the 2-core AVX2 AMD EPYC, fp32, one torch thread each."""
+
+    what: str
+    model: ModelConfig
+    batch: int
+    context: int
+    queries: int
+    seconds: float
+
+
+_LAPTOP = ModelConfig(n_layer=4, n_head=2, n_embd=32)
+CALIBRATION: tuple[MeasuredStep, ...] = (
+    # the median of 3 seeds' fits. python jobs/full_sweep.py --preset laptop --studies metaworld_iprl (2026-12-25)
+    MeasuredStep("Meta-World I-PRL DPT", _LAPTOP, 32, 150, 16, 0.123),
+    MeasuredStep("Meta-World I-PRL DP²T", _LAPTOP, 32, 150, 16, 0.122),
+    MeasuredStep("Meta-World I-PRL ICPO, 50 queries", _LAPTOP, 32, 150, 50, 0.203),
+    # the same, --eval-split validation --set metaworld.contexts_per_task=400 --set metaworld.train.icpo_queries=150
+    MeasuredStep("Meta-World I-PRL ICPO, 150 queries", _LAPTOP, 32, 150, 150, 0.325),
+    # python jobs/full_sweep.py --preset laptop --studies darkroom_iprl,dueling_bandit (2026-12-25)
+    MeasuredStep("dueling bandits ICPO", _LAPTOP, 32, 200, 50, 0.256),
+    MeasuredStep("DarkRoom I-PRL DPT", _LAPTOP, 64, 100, 26, 0.199),
+    MeasuredStep("DarkRoom I-PRL DP²T", _LAPTOP, 64, 100, 26, 0.188),
+    MeasuredStep("DarkRoom I-PRL ICPO", _LAPTOP, 64, 100, 50, 0.260),
+)
+"""The steps :func:`step_seconds`'s constants were fitted to (``tests/test_math.py`` holds each within 25 %)."""
 
 
 def expected_sac_steps(sac: SACConfig) -> int:
@@ -77,11 +121,12 @@ def duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def step_seconds(model: ModelConfig, batch: int, tokens: int) -> float:
-    """Estimated seconds of one training step of ``model`` on ``batch`` sequences of ``tokens``."""
-    L, d, B, T = model.n_layer, model.n_embd, batch, tokens  # noqa: N806 - the formula's names
-    flops = 6 * B * T * 12 * L * d * d + 6 * B * L * T * T * d
-    return STEP_OVERHEAD * L + flops / FLOPS
+def step_seconds(model: ModelConfig, batch: int, context: int, queries: int = 0) -> float:
+    """Estimated seconds of one training step of ``model`` on ``batch`` rows of ``context`` context
+    tokens and ``queries`` query tokens."""
+    L, d, h, B, C, Q = model.n_layer, model.n_embd, model.n_head, batch, context, queries  # noqa: N806 - the formula's names
+    flops = 6 * B * (C + Q) * 12 * L * d * d + 6 * B * L * d * C * (C + Q)
+    return STEP_OVERHEAD * L + flops / FLOPS + QUERY_SCORE_SECONDS * B * L * h * Q * (C + 1)
 
 
 @dataclass(frozen=True)
@@ -94,12 +139,32 @@ class Stage:
     eval_every: int
 
     @classmethod
-    def of(cls, name: str, model: ModelConfig, train: TrainConfig, tokens: int, models: int = 1) -> Stage:
-        """``models`` transformers trained side by side on each step (ICRG's Q and V)."""
-        per = models * step_seconds(model, train.batch_size, tokens)
-        # each validation pass scores about 8 batches' worth of held-apart rows, forward only
-        per *= 1 + 8 / 3 / max(1, train.eval_every)
-        return cls(name, train.max_steps, per, train.eval_every)
+    def of(
+        cls, name: str, model: ModelConfig, train: TrainConfig, context: int, queries: int, models: int = 1,
+        val_rows: int = 0, val_queries: int | None = None,
+    ) -> Stage:  # fmt: skip
+        """``models`` transformers trained side by side on each step (ICRG's Q and V), each on ``context``
+        context and ``queries`` query tokens a row; every ``train.eval_every`` steps a validation pass
+        scores ``val_rows`` rows (at most ``train.val_rows``) with ``val_queries`` queries each (ICPO
+        scores every step there; default ``queries``), or where ``val_rows`` is 0 about 8 batches."""
+        step = step_seconds(model, train.batch_size, context, queries)
+        rows = min(val_rows, train.val_rows) if train.val_rows > 0 else val_rows
+        if rows <= 0:
+            val = 8 / 3 * step
+        else:  # pretrain.fit.mean_loss: chunks of VAL_CHUNK rows, forward only
+            q = queries if val_queries is None else val_queries
+            full, rest = divmod(rows, VAL_CHUNK)
+            val = full * step_seconds(model, VAL_CHUNK, context, q)
+            val = VALIDATION_COST * (val + (step_seconds(model, rest, context, q) if rest else 0.0))
+        return cls(name, train.max_steps, models * (step + val / max(1, train.eval_every)), train.eval_every)
+
+
+def iprl_stage(algo: str, model: ModelConfig, train: TrainConfig, context: int, queries: int, val_rows: int) -> Stage:
+    """An I-PRL fit's one stage: ICPO trains on ``train.icpo_queries`` sampled context steps (0: every one)
+    and validates on every one; DPT and DP²T score ``queries`` query states a row in both."""
+    if algo == "icpo":
+        return Stage.of(algo, model, train, context, train.icpo_queries or context, 1, val_rows, context)
+    return Stage.of(algo, model, train, context, queries, 1, val_rows)
 
 
 @dataclass(frozen=True)
@@ -123,21 +188,24 @@ def tprl_trials(
     algos: tuple[str, ...], seeds: tuple[int, ...], model: ModelConfig, train: Callable[[str], TrainConfig],
     horizon: int, queries: int, eval_seconds: float,
 ) -> tuple[TrialCost, ...]:  # fmt: skip
-    """A T-PRL study's trials: DP²T one model on the pair (2H steps) and its query states; ICRG three
-    in turn: the reward estimator scoring a pair beside the conditioning pair (4H), Q and V side by
-    side, and the policy (a trajectory's context and the target trajectory's steps, 3H)."""
+    """A T-PRL study's trials: DP²T one model on the pair (2H context steps) and its query states; ICRG
+    three in turn: the reward estimator (the conditioning pair's 2H steps, a scored pair's 2H as
+    queries), Q and V side by side and then the policy (a trajectory's H steps, the target
+    trajectory's H as queries)."""
     h = horizon
     stages = {
-        "dp2t": (("dp2t", 2 * h + queries, 1),),
-        "icrg": (("reward", 4 * h, 1), ("values", 3 * h, 2), ("policy", 3 * h, 1)),
+        "dp2t": (("dp2t", 2 * h, queries, 1),),
+        "icrg": (("reward", 2 * h, 2 * h, 1), ("values", h, h, 2), ("policy", h, h, 1)),
     }
     return tuple(
         TrialCost(
-            a, s, tuple(Stage.of(n, model, train(a), k, q) for n, k, q in stages.get(a, ((a, 2 * h, 1),))), eval_seconds
+            a, s,
+            tuple(Stage.of(n, model, train(a), c, q, k) for n, c, q, k in stages.get(a, ((a, 2 * h, queries, 1),))),
+            eval_seconds,
         )
         for a in algos
         for s in seeds
-    )
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -155,3 +155,35 @@ def test_estimate_runs_shared_deployments_beside_the_reports():
     b = estimate.StudyCost(1.0, (), 0, (), report_seconds=2.0, remote_seconds=20.0)
     assert estimate.sweep_seconds([a, b], 2, 1.0, set())["report"] == 10.0  # 20 s of deployments on 2 CPUs
     assert estimate.sweep_seconds([a, b], 8, 1.0, set())["report"] == 6.0  # the reports' 4 + 2 s
+
+
+def test_a_step_prices_the_context_and_each_query_apart():
+    """The two-pass transformer's step: with no queries, the context's FLOPs and the per-layer overhead
+    alone; each query adds its weights' FLOPs, its attention over the context and the query-pass
+    scores' own cost, the same for every query (linear in Q), and a longer context makes each
+    query dearer."""
+    from icprl import estimate
+    from icprl.config import ModelConfig
+
+    m = ModelConfig(n_layer=4, n_head=2, n_embd=32)
+    b, c = 32, 150
+    base = estimate.step_seconds(m, b, c, 0)
+    flops = 6 * b * c * 12 * 4 * 32 * 32 + 6 * b * 4 * 32 * c * c
+    assert base == pytest.approx(estimate.STEP_OVERHEAD * 4 + flops / estimate.FLOPS)
+    one = estimate.step_seconds(m, b, c, 1) - base
+    per_query = (6 * b * 12 * 4 * 32 * 32 + 6 * b * 4 * 32 * c) / estimate.FLOPS
+    assert one == pytest.approx(per_query + estimate.QUERY_SCORE_SECONDS * b * 4 * 2 * (c + 1))
+    assert estimate.step_seconds(m, b, c, 50) - base == pytest.approx(50 * one)
+    assert estimate.step_seconds(m, b, 2 * c, 1) - estimate.step_seconds(m, b, 2 * c, 0) > one
+
+
+def test_the_step_model_matches_the_sweeps_it_was_fitted_to():
+    """Every step the constants were fitted to (inside laptop sweeps, two fits side by side on 2 cores)
+    is priced within 25 % of what it measured, so a change of formula or constant that no longer fits
+    them fails here rather than in a user's start line."""
+    from icprl import estimate
+
+    assert len(estimate.CALIBRATION) >= 6
+    for c in estimate.CALIBRATION:
+        priced = estimate.step_seconds(c.model, c.batch, c.context, c.queries)
+        assert priced == pytest.approx(c.seconds, rel=0.25), c.what

@@ -151,9 +151,9 @@ def test_packs_put_every_job_in_one_trial_in_order():
 
 
 def test_unpacked_trials_start_longest_first_as_the_estimate_schedules_them():
-    """The laptop DarkRoom studies: T-PRL's ICRG fits (three stages on 400-token sequences, about 27
-    min each by the estimate) go ahead of its DP²T fits (5.5 min) and of I-PRL's (2.9-3.0 min: a tie in
-    whole minutes, so they keep the sweep's order, as the smoke preset's 34 s fits do)."""
+    """The laptop DarkRoom studies: T-PRL's ICRG fits (three stages, about 42 min each by the estimate)
+    go ahead of its DP²T fits (8 min) and of I-PRL's, ICPO's (5.5 min: its 50 queries a row) before
+    DPT's (4 min); the smoke preset's fits tie in whole minutes, so they keep the sweep's order."""
     cfg = to_dict(preset("laptop"))
 
     def batch(c: dict, name: str, algos: tuple[str, ...], seeds: tuple[int, ...], tag: str) -> trials.TrialBatch:
@@ -170,12 +170,12 @@ def test_unpacked_trials_start_longest_first_as_the_estimate_schedules_them():
     ]
     order = [g["run_name"] for g in trials.longest_first(grid, batches)]
     assert order[:4] == ["t-icrg-0", "t-icrg-1", "t-dp2t-0", "t-dp2t-1"], order
-    assert order[4:] == ["i-dpt-0", "i-dpt-1", "i-icpo-0", "i-icpo-1"], order
+    assert order[4:] == ["i-icpo-0", "i-icpo-1", "i-dpt-0", "i-dpt-1"], order
     planned = trials.planned_seconds(batches)  # the console's ETA reads the same prices
     assert planned["t-icrg-0"] > 4 * planned["t-dp2t-0"] > 4 * planned["i-dpt-0"] > 0, planned
     small = [batch(to_dict(preset("smoke")), "darkroom_iprl", ("dpt", "dp2t", "icpo"), (0,), "")]
     grid = [{"batch": 0, "algo": a, "seed": 0, "run_name": f"{a}-0"} for a in ("dpt", "dp2t", "icpo")]
-    assert trials.longest_first(grid, small) == grid  # ICPO's estimate is 0.01 s longer: the same minute
+    assert trials.longest_first(grid, small) == grid  # seconds apart: the same minute
 
 
 def test_studies_report_in_the_order_their_remote_work_is_done():

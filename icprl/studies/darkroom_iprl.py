@@ -73,15 +73,14 @@ class DarkRoomIPRL(StudyBase):
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         h, d = cfg.env.horizon, cfg.data
-        tokens = {
-            "dpt": h + (d.queries_per_context or h + 1),
-            "dp2t": h + (d.queries_per_context or h + 1),
-            "icpo": h + (cfg.train.icpo_queries or h),
-        }
+        val = build.split_rows(cfg.env, d, d.contexts_per_task)["val"]
         episodes = cfg.env.n_test_tasks * d.eval_contexts_per_task * len(QUALITIES) * cfg.eval.episodes_per_context
         trials = tuple(
             estimate.TrialCost(
-                a, s, (estimate.Stage.of(a, cfg.model, cfg.train, tokens.get(a, h)),), 3 + episodes / 400
+                a,
+                s,
+                (estimate.iprl_stage(a, cfg.model, cfg.train, h, d.queries_per_context or h + 1, val),),
+                3 + episodes / 400,
             )
             for a in cfg.algos
             for s in cfg.seeds

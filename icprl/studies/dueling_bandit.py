@@ -78,12 +78,8 @@ class DuelingBandit(StudyBase):
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         bc = cfg.bandit
-        tokens = {"dpt": bc.horizon + bc.dpt_queries, "icpo": bc.horizon + (bc.train.icpo_queries or bc.horizon)}
-        trials = tuple(
-            estimate.TrialCost(a, s, (estimate.Stage.of(a, bc.model, bc.train, tokens.get(a, bc.horizon)),), 5)
-            for a in bc.algos
-            for s in cfg.seeds
-        )
+        stage = {a: estimate.iprl_stage(a, bc.model, bc.train, bc.horizon, bc.dpt_queries, bc.n_val) for a in bc.algos}
+        trials = tuple(estimate.TrialCost(a, s, (stage[a],), 5) for a in bc.algos for s in cfg.seeds)
         # DTS runs once per seed after the trials, on every held-out problem and context kind
         dts = len(cfg.seeds) * bc.n_test * len(bdata.KINDS) * bc.horizon / 20_000
         return estimate.StudyCost(5 + bc.n_train / 2000, (), 0, trials, 5 + dts)

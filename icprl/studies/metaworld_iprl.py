@@ -92,11 +92,11 @@ class MetaWorldIPRL(StudyBase):
 
     def cost(self, cfg: ExperimentConfig) -> estimate.StudyCost:
         m = cfg.metaworld
-        tokens = {"icpo": m.horizon + (m.train.icpo_queries or m.horizon)}
+        val = self.rows(cfg)[mwdata.TABLE]["val"]
         steps_eval = m.n_test_tasks * m.eval_contexts_per_task * len(QUALITIES) * m.horizon
         trials = tuple(
             estimate.TrialCost(
-                a, s, (estimate.Stage.of(a, m.model, m.train_of(a), tokens.get(a, m.horizon + m.queries_per_context)),),
+                a, s, (estimate.iprl_stage(a, m.model, m.train_of(a), m.horizon, m.queries_per_context, val),),
                 5 + steps_eval / 300,
             )
             for a in m.algos
