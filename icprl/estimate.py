@@ -18,17 +18,21 @@ model of this kind of machine and of Ray's fixed costs:
   included, for :func:`expected_sac_steps` steps (their retries' expected share included);
 - trials run ``concurrent`` at a time (the sweep's rule: cluster CPUs // CPUs per fit).
 
-Early stopping usually ends a fit before ``max_steps``, which the estimate assumes it reaches, so
-the estimate is meant as an upper-end figure of the right order, not a promise.
+The model assumes every fit reaches ``max_steps``; one that stops early takes less. Its constants are
+one host's, so :func:`calibrate` prices a plan's fits from a store's records of them where it has some
+(the fits it ran before at their measured time, the others at this machine's pace). An estimate of the
+right order, not a promise.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import statistics
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 
 from icprl.config import ModelConfig, SACConfig, TrainConfig
+from icprl.pretrain.fit import VAL_CHUNK
 
 STEP_OVERHEAD = 0.02
 """Seconds per optimiser step and layer that do not scale with FLOPs (kernel launches, Python)."""
@@ -40,8 +44,6 @@ QUERY_SCORE_SECONDS = 3.9e-8
 """Seconds per query-pass attention score (batch row x layer x head x query x context key, the query's own
 key included), forward and backward: about 1.2 ms per query of a Meta-World I-PRL step (ICPO at 50 and
 150 queries: 0.203 and 0.325 s); the FLOP count alone (the model before) priced them at 0.109 and 0.130 s."""
-VAL_CHUNK = 256
-"""Rows a validation pass scores at a time (``pretrain.fit.mean_loss``)."""
 VALIDATION_COST = 0.5
 """A validation chunk's forward pass, as a share of a training step's forward and backward at the same shapes."""
 FIT_STARTUP = 30.0
@@ -173,6 +175,10 @@ class TrialCost:
     seed: int
     stages: tuple[Stage, ...]
     eval_seconds: float
+    measured: float | None = None
+    """Its seconds as measured (:func:`calibrate`), which replace the model's."""
+    scale: float = 1.0
+    """The model's seconds times this (:func:`calibrate`: this machine's pace)."""
 
     @property
     def max_steps(self) -> int:
@@ -180,8 +186,13 @@ class TrialCost:
         return max(s.max_steps for s in self.stages)
 
     @property
-    def seconds(self) -> float:
+    def modelled(self) -> float:
+        """The model's seconds: Train's start-up, every stage to ``max_steps``, the evaluation."""
         return FIT_STARTUP + sum(s.max_steps * s.seconds_per_step for s in self.stages) + self.eval_seconds
+
+    @property
+    def seconds(self) -> float:
+        return self.measured if self.measured is not None else self.scale * self.modelled
 
 
 def tprl_trials(
@@ -226,6 +237,58 @@ class StudyCost:
     def deploying_for(self, seconds: float) -> StudyCost:
         """The same study whose every fit deploys for ``seconds`` (the online studies' own deployments)."""
         return replace(self, trials=tuple(replace(t, eval_seconds=seconds) for t in self.trials))
+
+
+TrialKey = tuple[int, str, int]
+"""A trial of a plan's costs: its study's index in them, its algorithm and its seed."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """How :func:`calibrate` priced the plan's fits from a store's records of the same fits."""
+
+    measured: int = 0
+    """Fits that ran before in this store (their record's time): each priced at it."""
+    reused: int = 0
+    """Fits ``--resume`` reuses: each priced at its evaluation alone."""
+    factor: float = 1.0
+    """The other fits' model seconds times this: the median, over the fits measured, of their measured
+    seconds over the model's (1 where none was)."""
+    scaled: int = 0
+    """The other fits: priced by the model times ``factor``."""
+
+
+def calibrate(
+    costs: list[StudyCost], measured: Mapping[TrialKey, float], reused: Mapping[TrialKey, float]
+) -> tuple[list[StudyCost], Calibration]:
+    """``costs`` priced from a store's records of the same fits: ``measured`` gives the seconds a fit
+    took before (its Train fit and its evaluation), ``reused`` the evaluation seconds of a fit that is in
+    storage and will be reused (``--resume``). Every other fit's model time is scaled by the fits
+    measured (their median ratio): the model's constants are one machine's (:data:`CALIBRATION`), and a
+    store's own fits say how fast this one is, early stopping included."""
+    ratios = [
+        measured[k] / t.modelled
+        for i, c in enumerate(costs)
+        for t in c.trials
+        if (k := (i, t.algo, t.seed)) in measured and t.modelled > 0
+    ]
+    factor = statistics.median(ratios) if ratios else 1.0
+    out, n_measured, n_reused = [], 0, 0
+    for i, c in enumerate(costs):
+        trials = []
+        for t in c.trials:
+            k = (i, t.algo, t.seed)
+            if k in reused:
+                trials.append(replace(t, measured=reused[k]))
+                n_reused += 1
+            elif k in measured:
+                trials.append(replace(t, measured=measured[k]))
+                n_measured += 1
+            else:
+                trials.append(replace(t, scale=factor))
+        out.append(replace(c, trials=tuple(trials)))
+    n_all = sum(len(c.trials) for c in costs)
+    return out, Calibration(n_measured, n_reused, factor, n_all - n_measured - n_reused)
 
 
 def sweep_seconds(

@@ -220,7 +220,9 @@ def _run(plan: cli.Plan, name: str, logs: Path, logger) -> int:
             for t in c.trials
         }
         try:
-            view = progress.TrialView(console, labels, stages, est["trials"])
+            view = progress.TrialView(
+                console, labels, stages, est.phases["trials"], est.priced.by_name, est.priced.calibration.factor
+            )
             results = driver.run_studies(
                 runs, view, lambda i, s: console.study(heads[i], s, len(costs[i].trials)), logger
             )

@@ -172,21 +172,60 @@ def test_check_cuts_the_preset_and_refuses_a_space(in_tmp):
 
 
 def test_estimate_grows_with_the_plan(in_tmp):
-    smoke = cli.estimate_seconds(cli.build(["--preset", "smoke"]), 2)
-    laptop = cli.estimate_seconds(cli.build([]), 2)
-    longer = cli.estimate_seconds(cli.build(["--preset", "smoke", "--set", "train.max_steps=3000"]), 2)
+    smoke = cli.estimate_seconds(cli.build(["--preset", "smoke"]), 2).phases
+    laptop = cli.estimate_seconds(cli.build([]), 2).phases
+    longer = cli.estimate_seconds(cli.build(["--preset", "smoke", "--set", "train.max_steps=3000"]), 2).phases
     assert 60 < smoke["total"] < 20 * 60 < laptop["total"]
     assert longer["trials"] > smoke["trials"] and longer["data"] == smoke["data"]
-    assert cli.estimate_seconds(cli.build(["--preset", "smoke"]), 4)["trials"] < smoke["trials"]
+    assert cli.estimate_seconds(cli.build(["--preset", "smoke"]), 4).phases["trials"] < smoke["trials"]
     # the smoke preset packs its 12 fits into one trial (pack_fits): one Train start-up instead of twelve,
     # its fits in turn (on 2 CPUs, unpacked, two at a time) and their evaluations two at a time
-    unpacked = cli.estimate_seconds(cli.build(["--preset", "smoke", "--set", "pack_fits=false"]), 2)
+    unpacked = cli.estimate_seconds(cli.build(["--preset", "smoke", "--set", "pack_fits=false"]), 2).phases
     plan = cli.build(["--preset", "smoke"])
     trials = [t for c in cli.costs(plan) for t in c.trials]
     fits = sum(t.seconds - estimate.FIT_STARTUP - t.eval_seconds for t in trials)
     evals = sum(t.eval_seconds for t in trials)
     assert smoke["trials"] == pytest.approx(estimate.FIT_STARTUP + fits + evals / 2)
     assert unpacked["trials"] == pytest.approx((12 * estimate.FIT_STARTUP + fits + evals) / 2, rel=0.1)
+
+
+def test_the_start_line_prices_fits_from_the_stores_records(in_tmp):
+    """A fit this store ran before (its trial record) is priced at its measured time, the plan's other fits
+    at the model's times that pace; under ``--resume`` the recorded fit costs its evaluation alone. The run
+    names the estimate looks up are the ones the studies' trials get from their data plans."""
+    import numpy as np
+
+    from icprl import studies
+    from icprl.app import pricing
+    from icprl.report.records import Evaluation, TrialTiming
+    from icprl.runtime.trial_records import write_trial
+
+    argv = ["--studies", "darkroom_iprl,darkroom_tprl,dueling_bandit"]
+    plan = cli.build(argv)
+    for v in plan.variants:
+        info = studies.get(v.study)
+        assert pricing.fit_names(v.study, v.cfg) == info.trials(v.cfg, info.data(v.cfg, {}, lambda _: None)).names
+    model = cli.estimate_seconds(plan, 2)
+    assert model.priced.calibration == estimate.Calibration(scaled=plan.n_trials)
+    assert "a rough estimate from the plan" in cli.describe_estimate(model, 2)
+    (dpt,) = [t for t in model.priced.costs[0].trials if (t.algo, t.seed) == ("dpt", 0)]
+    name = pricing.fit_names("darkroom_iprl", plan.variants[0].cfg)[("dpt", 0)]
+    ev = Evaluation(np.zeros((1, 1)), np.zeros(1, dtype=np.int64), np.array(["low"]), 4.0, 1)
+    write_trial(
+        plan.cfg.storage, name, {"job": ("dpt", 0), "eval": ev, "timing": TrialTiming(2 * dpt.modelled - 4, 4.0)}
+    )
+    again = cli.estimate_seconds(cli.build(argv), 2)
+    assert again.priced.calibration == estimate.Calibration(measured=1, factor=2.0, scaled=plan.n_trials - 1)
+    assert again.phases["trials"] == pytest.approx(2 * model.phases["trials"])
+    assert again.priced.by_name[name] == pytest.approx(2 * dpt.modelled)
+    assert (
+        f"1 fit(s) at their time in this store's records, the other {plan.n_trials - 1} at the model's time x 2.00"
+        in (cli.describe_estimate(again, 2))
+    )
+    resumed = cli.estimate_seconds(cli.build([*argv, "--resume"]), 2)
+    assert resumed.priced.calibration == estimate.Calibration(reused=1, factor=2.0, scaled=plan.n_trials - 1)
+    assert resumed.priced.by_name[name] == 4.0
+    assert "1 reused by --resume, their evaluation only" in cli.describe_estimate(resumed, 2)
 
 
 def test_a_meta_world_dataset_already_in_storage_costs_no_data_time(in_tmp):
@@ -219,8 +258,12 @@ def test_a_meta_world_dataset_already_in_storage_costs_no_data_time(in_tmp):
     tasks = mwdata.tasks_and_split(m)[0]
     kept = {t: expert(task, 0, 0.2 if t == 1 else 1.0) for t, task in enumerate(tasks)}
     assert digests(plan) == ["", ""]  # task 1 missed the bar: its retry is not there
+    assert [studies.get(v.study).fit_names(v.cfg) for v in plan.variants] == [None, None]  # named by the experts
     kept[1] = expert(tasks[1], 1, 1.0)  # the retry the experts stage keeps
-    before = cli.estimate_seconds(plan, 2)
+    for v in plan.variants:  # the names the fits get from the data plan on the kept experts
+        info = studies.get(v.study)
+        assert info.fit_names(v.cfg) == info.trials(v.cfg, info.data(v.cfg, kept, lambda _: None)).names
+    before = cli.estimate_seconds(plan, 2).phases
     cs = cli.costs(plan)
     for v, digest in zip(plan.variants, digests(plan), strict=True):
         made = (
@@ -234,7 +277,7 @@ def test_a_meta_world_dataset_already_in_storage_costs_no_data_time(in_tmp):
     assert digests(more)[1] == digests(plan)[1]  # the T-PRL pairs do not read contexts_per_task
     (root / "datasets" / digests(plan)[0]).mkdir(parents=True)
     (root / "datasets" / digests(plan)[0] / "manifest.json").write_text("{}")
-    after = cli.estimate_seconds(cli.build(argv), 2)
+    after = cli.estimate_seconds(cli.build(argv), 2).phases
     assert after["data"] == pytest.approx(before["data"] - cs[0].data_seconds + estimate.CACHED_DATA_SECONDS)
     assert after["trials"] == before["trials"] and after["experts"] == before["experts"] == 0
 

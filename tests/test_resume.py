@@ -75,6 +75,12 @@ def test_killed_sweep_resumes_without_redoing_finished_fits(resumed):
     assert set(finished) <= set(reused.split(", "))
     for job in reused.split(", "):
         assert f"trial started: darkroom_iprl {job}" not in out
+    # the start line prices them (and any fit that finished unevaluated) at their evaluation, the rest at
+    # the model's time scaled by how long the recorded ones took
+    line = re.search(
+        r"estimated time: .*fits: (\d+) reused by --resume, their evaluation only(, the other (\d+) at)?", out
+    )
+    assert line and int(line[1]) >= len(reused.split(", ")) and int(line[1]) + int(line[3] or 0) == 3, out[:3000]
     assert {f: f.stat().st_mtime_ns for f in stamps} == stamps  # their records were not rewritten
     assert "| method | low | medium | high |  (return, n = 20)" in out
     assert "icpo seed 0" not in reused  # the grid's third trial: never among the first two

@@ -15,10 +15,10 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from icprl import estimate, studies
-from icprl.app import provenance, rerun, spaces
+from icprl.app import pricing, provenance, rerun, spaces
 from icprl.app.flags import UsageError, parser
 from icprl.config import (
     ExperimentConfig,
@@ -292,9 +292,18 @@ def costs(plan: Plan) -> list[estimate.StudyCost]:
     return out
 
 
-def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None = None) -> dict[str, float]:
-    """The sweep's estimated time by phase, with the experts and datasets already in storage counted as cached;
-    ``cs`` are the plan's :func:`costs` where the caller has them already."""
+class PlanEstimate(NamedTuple):
+    phases: dict[str, float]
+    """Seconds by phase (:func:`icprl.estimate.sweep_seconds`)."""
+    priced: pricing.Priced
+    """The fits as priced, the store's records of them included."""
+
+
+def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None = None) -> PlanEstimate:
+    """The sweep's estimated time by phase, with the experts and datasets already in storage counted as cached
+    and the fits priced from the store's records of them where it has some (:mod:`icprl.app.pricing`; not
+    for packed fits, whose records share one start-up); ``cs`` are the plan's :func:`costs` where the caller
+    has them already."""
     cs = costs(plan) if cs is None else cs
     root = storage.root(plan.cfg.storage)
     cached = {e for c in cs for e in c.experts if storage.exists(storage.join(root, "experts", e, "manifest.json"))}
@@ -304,8 +313,12 @@ def estimate_seconds(plan: Plan, cpus: int, cs: list[estimate.StudyCost] | None 
         else c
         for v, c in zip(plan.variants, cs, strict=True)
     ]
+    if plan.cfg.pack_fits or plan.args.dataset:  # a brought dataset's fits are named by its digest too
+        priced = pricing.Priced(cs, estimate.Calibration(), {})
+    else:
+        priced = pricing.from_store([(v.study, v.cfg) for v in plan.variants], cs, plan.args.resume)
     fit_cpus = max(_train(v).num_workers * _train(v).cpus_per_worker for v in plan.variants)
-    return estimate.sweep_seconds(cs, cpus, fit_cpus, cached, packed=plan.cfg.pack_fits)
+    return PlanEstimate(estimate.sweep_seconds(priced.costs, cpus, fit_cpus, cached, packed=plan.cfg.pack_fits), priced)
 
 
 def _dataset_made(v: Variant, root: str) -> bool:
@@ -316,9 +329,12 @@ def _dataset_made(v: Variant, root: str) -> bool:
     return bool(digest) and storage.exists(storage.join(root, "datasets", digest, "manifest.json"))
 
 
-def describe_estimate(est: dict[str, float], cpus: int) -> str:
-    parts = ", ".join(f"{k} {estimate.duration(v)}" for k, v in est.items() if k != "total" and v >= 1)
-    return f"about {estimate.duration(est['total'])} on {cpus} CPUs ({parts}; a rough estimate from the plan)"
+def describe_estimate(est: PlanEstimate, cpus: int) -> str:
+    phases = est.phases
+    parts = ", ".join(f"{k} {estimate.duration(v)}" for k, v in phases.items() if k != "total" and v >= 1)
+    store = pricing.describe(est.priced.calibration)
+    how = f"fits: {store}" if store else "a rough estimate from the plan"
+    return f"about {estimate.duration(phases['total'])} on {cpus} CPUs ({parts}; {how})"
 
 
 def describe_plan(plan: Plan, cpus: int, logs: Path) -> str:

@@ -199,8 +199,12 @@ def spaced_rows(n: int, k: int) -> torch.Tensor:
     return torch.linspace(0, n - 1, k).round().long()
 
 
+VAL_CHUNK = 256
+"""Rows a validation pass scores at a time (the estimate prices its passes by it)."""
+
+
 @torch.no_grad()
-def mean_loss(policy: nn.Module, loss_fn: Loss, data: Any, device: torch.device, chunk: int = 256) -> float:
+def mean_loss(policy: nn.Module, loss_fn: Loss, data: Any, device: torch.device, chunk: int = VAL_CHUNK) -> float:
     """Mean loss over ``data`` in chunks moved to ``device`` (every query scored), in eval mode."""
     policy.eval()
     total, n = 0.0, 0

@@ -4,6 +4,7 @@ failure (the job's live console, or plain lines), fed by a Tune callback in the 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import Any, NamedTuple, Protocol
 
 from ray.tune import Callback as TuneCallback
@@ -162,3 +163,9 @@ class TrialView(NamedTuple):
     labels: list[str]
     stages: dict[tuple[int, str], tuple[str, ...]]
     estimate: float = 0.0
+    """The trial phase's estimated seconds: for every trial of the plan, or (with ``priced``) for the
+    trials the sweep will run, a ``--resume``'s reused fits priced already."""
+    priced: Mapping[str, float] = MappingProxyType({})
+    """Each fit's priced seconds by run name, from the store's records (``icprl.app.pricing``); a fit not
+    named here is the model's (:func:`icprl.runtime.trials.planned_seconds`) times ``scale``."""
+    scale: float = 1.0

@@ -290,7 +290,8 @@ def run_trials(
         outcomes.append(Outcome(checkpoints, evals, timings))
     if grid:
         concurrent = max(1, int(slots // fit_cost))
-        priced = planned_seconds(batches)  # once, for the trial order and the console's ETA
+        # once, for the trial order and the console's ETA: the start line's prices where it has them
+        priced = {n: view.priced.get(n, s * view.scale) for n, s in planned_seconds(batches).items()}
         if not pack_fits:
             grid = longest_first(grid, batches, priced)
         if pack_fits and len({(b.device, b.train.num_workers, b.train.cpus_per_worker) for b in batches}) > 1:
@@ -337,10 +338,11 @@ def run_trials(
                 verbose=0,
             ),
         )
-        # the estimate priced every job; under --resume only the grid's run, so it is scaled by their share
+        # the model's estimate priced every job; under --resume only the grid's run, so it is scaled by their
+        # share (the start line's prices, where it has them, price the reused ones at their evaluation already)
         planned = {names[g["run_name"]]: priced[g["run_name"]] for g in grid if g["run_name"] in priced}
         every = sum(priced.values())
-        share = sum(planned.values()) / every if every > 0 else 1.0
+        share = 1.0 if view.priced or every <= 0 else sum(planned.values()) / every
         display.trials_planned(len(grid), view.estimate * share, planned)
         if early is not None and len(trials) < concurrent:
             # the slots no trial takes, at most as many as the trials' own actors: a lone pack evaluates

@@ -158,6 +158,20 @@ class Study(Protocol):
     def report(self, ctx: Context) -> StudyReport: ...
 
 
+class _DataUnknownError(LookupError):
+    pass
+
+
+class _NoData:
+    """A data plan not made yet: a study's ``trials`` that reads one raises :class:`_DataUnknownError`."""
+
+    def __getattr__(self, name: str) -> Any:
+        raise _DataUnknownError(name)
+
+
+_NO_DATA = _NoData()
+
+
 class StudyBase:
     """Defaults: no prerequisites, no baselines, and ``fit`` as one model through the generic loop
     (:func:`icprl.pretrain.fit.train`) on the study's ``problem(cfg, algo, dataset, device)``."""
@@ -177,6 +191,15 @@ class StudyBase:
         """The digest of the dataset its data stage will make, where known before that stage (the sweep's
         estimate then prices one already in storage as read); empty: not known (the default)."""
         return ""
+
+    def fit_names(self, cfg: ExperimentConfig) -> Mapping[Job, str] | None:
+        """The run names its fits will have, where known before its data stage (the estimate looks for their
+        records in storage); None where they depend on the data. The default: its ``trials``' names, where
+        they read nothing of the data plan."""
+        try:
+            return self.trials(cfg, _NO_DATA).names  # type: ignore[attr-defined]
+        except _DataUnknownError:
+            return None
 
     def problem(self, cfg: ExperimentConfig, algo: str, dataset: Path, device: torch.device) -> Problem:
         raise NotImplementedError(f"{type(self).__name__} defines neither problem() nor fit()")

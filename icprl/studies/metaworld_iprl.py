@@ -80,6 +80,17 @@ def visited_expert_actions(
     return out
 
 
+def stored_experts(cfg: ExperimentConfig) -> dict[int, str] | None:
+    """Every task's expert in ``cfg.storage`` (a retry's where attempt 0 missed the bar), or None unless all are."""
+    return sac_experts.stored_experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0], cfg.storage)
+
+
+def names_once_trained(study: StudyBase, cfg: ExperimentConfig) -> Mapping[tuple[str, int], str] | None:
+    """A Meta-World study's run names, from its data plan on the stored experts (None unless all are there)."""
+    made = stored_experts(cfg)
+    return study.trials(cfg, study.data(cfg, made, lambda _: None)).names if made else None  # type: ignore[attr-defined]
+
+
 class MetaWorldIPRL(StudyBase):
     name, title, env, setting = "metaworld_iprl", "Meta-World reach I-PRL", "metaworld_reach", "iprl"
     algo_field, train_field = "metaworld.algos", "metaworld.train"
@@ -109,8 +120,12 @@ class MetaWorldIPRL(StudyBase):
         """The digest of the dataset the data stage will make, once every expert is in storage (a retry's
         where attempt 0 missed: not the config's alone), else empty; the estimate's check for a dataset
         made already."""
-        made = sac_experts.stored_experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0], cfg.storage)
+        made = stored_experts(cfg)
         return mwdata.dataset_digest(cfg.metaworld, made, cfg.data.teacher, cfg.eval.teacher) if made else ""
+
+    def fit_names(self, cfg: ExperimentConfig) -> Mapping[tuple[str, int], str] | None:
+        """Its fits' run names once every expert is in storage (they name the experts), else None."""
+        return names_once_trained(self, cfg)
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:
         m = cfg.metaworld

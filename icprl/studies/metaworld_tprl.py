@@ -19,7 +19,6 @@ import torch
 from torch import nn
 
 from icprl import estimate
-from icprl.behavior import sac_experts
 from icprl.config import QUALITIES, ExperimentConfig, MetaWorldConfig, config_hash, from_dict, one_fit
 from icprl.datasets import metaworld as mwdata
 from icprl.datasets import mw_tprl as mtdata
@@ -38,6 +37,7 @@ from icprl.report.records import Evaluation, StudyReport
 from icprl.report.summaries import metaworld_rows, reward_summaries
 from icprl.store import io
 from icprl.studies.base import Context, DataPlan, Experts, Say, TPRLStudyBase, Trials
+from icprl.studies.metaworld_iprl import names_once_trained, stored_experts
 from icprl.tasks import metaworld_reach as mw
 
 
@@ -96,8 +96,11 @@ class MetaWorldTPRL(TPRLStudyBase):
 
     def stored_dataset(self, cfg: ExperimentConfig) -> str:
         """As the I-PRL study's: the dataset's digest once every expert is in storage, else empty."""
-        made = sac_experts.stored_experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0], cfg.storage)
+        made = stored_experts(cfg)
         return mtdata.dataset_digest(cfg, made) if made else ""
+
+    def fit_names(self, cfg: ExperimentConfig) -> Mapping[tuple[str, int], str] | None:
+        return names_once_trained(self, cfg)
 
     def prerequisites(self, cfg: ExperimentConfig) -> Experts:
         return Experts(cfg.metaworld, mwdata.tasks_and_split(cfg.metaworld)[0])
