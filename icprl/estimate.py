@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 from icprl.config import ModelConfig, SACConfig, TrainConfig
 from icprl.pretrain.fit import VAL_CHUNK
@@ -252,28 +252,35 @@ class Calibration:
     reused: int = 0
     """Fits ``--resume`` reuses: each priced at its evaluation alone."""
     factor: float = 1.0
-    """The other fits' model seconds times this: the median, over the fits measured, of their measured
-    seconds over the model's (1 where none was)."""
+    """The median, over every fit measured, of its measured seconds over the model's (1 where none was)."""
     scaled: int = 0
-    """The other fits: priced by the model times ``factor``."""
+    """The other fits: priced by the model times their study's pace."""
+    paces: Mapping[str, float] = field(default_factory=dict)
+    """The pace each study of the scaled fits took: the median ratio of its own measured fits, or
+    ``factor`` where it has none."""
 
 
 def calibrate(
-    costs: list[StudyCost], measured: Mapping[TrialKey, float], reused: Mapping[TrialKey, float]
+    costs: list[StudyCost],
+    measured: Mapping[TrialKey, float],
+    reused: Mapping[TrialKey, float],
+    studies: Sequence[str] | None = None,
 ) -> tuple[list[StudyCost], Calibration]:
     """``costs`` priced from a store's records of the same fits: ``measured`` gives the seconds a fit
     took before (its Train fit and its evaluation), ``reused`` the evaluation seconds of a fit that is in
-    storage and will be reused (``--resume``). Every other fit's model time is scaled by the fits
-    measured (their median ratio): the model's constants are one machine's (:data:`CALIBRATION`), and a
-    store's own fits say how fast this one is, early stopping included."""
-    ratios = [
-        measured[k] / t.modelled
-        for i, c in enumerate(costs)
-        for t in c.trials
-        if (k := (i, t.algo, t.seed)) in measured and t.modelled > 0
-    ]
-    factor = statistics.median(ratios) if ratios else 1.0
-    out, n_measured, n_reused = [], 0, 0
+    storage and will be reused (``--resume``). Every other fit's model time is scaled by its study's
+    measured fits (their median ratio; ``studies`` names each cost's study), or by all of them where
+    its study has none: the model's constants are one machine's (:data:`CALIBRATION`) and err by study
+    (their shapes), and a store's own fits say how fast this one is, early stopping included."""
+    groups = list(studies) if studies is not None else [""] * len(costs)
+    ratios: dict[str, list[float]] = {}
+    for i, c in enumerate(costs):
+        for t in c.trials:
+            if (k := (i, t.algo, t.seed)) in measured and t.modelled > 0:
+                ratios.setdefault(groups[i], []).append(measured[k] / t.modelled)
+    every = [r for rs in ratios.values() for r in rs]
+    factor = statistics.median(every) if every else 1.0
+    out, n_measured, n_reused, paces = [], 0, 0, {}
     for i, c in enumerate(costs):
         trials = []
         for t in c.trials:
@@ -285,10 +292,11 @@ def calibrate(
                 trials.append(replace(t, measured=measured[k]))
                 n_measured += 1
             else:
-                trials.append(replace(t, scale=factor))
+                pace = paces[groups[i]] = statistics.median(ratios[groups[i]]) if groups[i] in ratios else factor
+                trials.append(replace(t, scale=pace))
         out.append(replace(c, trials=tuple(trials)))
     n_all = sum(len(c.trials) for c in costs)
-    return out, Calibration(n_measured, n_reused, factor, n_all - n_measured - n_reused)
+    return out, Calibration(n_measured, n_reused, factor, n_all - n_measured - n_reused, paces)
 
 
 def sweep_seconds(

@@ -206,7 +206,9 @@ def test_the_start_line_prices_fits_from_the_stores_records(in_tmp):
         info = studies.get(v.study)
         assert pricing.fit_names(v.study, v.cfg) == info.trials(v.cfg, info.data(v.cfg, {}, lambda _: None)).names
     model = cli.estimate_seconds(plan, 2)
-    assert model.priced.calibration == estimate.Calibration(scaled=plan.n_trials)
+    assert model.priced.calibration == estimate.Calibration(
+        scaled=plan.n_trials, paces=dict.fromkeys(plan.studies, 1.0)
+    )
     assert "a rough estimate from the plan" in cli.describe_estimate(model, 2)
     (dpt,) = [t for t in model.priced.costs[0].trials if (t.algo, t.seed) == ("dpt", 0)]
     name = pricing.fit_names("darkroom_iprl", plan.variants[0].cfg)[("dpt", 0)]
@@ -215,15 +217,23 @@ def test_the_start_line_prices_fits_from_the_stores_records(in_tmp):
         plan.cfg.storage, name, {"job": ("dpt", 0), "eval": ev, "timing": TrialTiming(2 * dpt.modelled - 4, 4.0)}
     )
     again = cli.estimate_seconds(cli.build(argv), 2)
-    assert again.priced.calibration == estimate.Calibration(measured=1, factor=2.0, scaled=plan.n_trials - 1)
+    paces = {
+        "darkroom_iprl": 2.0,
+        "darkroom_tprl": 2.0,
+        "dueling_bandit": 2.0,
+    }  # its own record; the others' (none): every study's
+    assert again.priced.calibration == estimate.Calibration(
+        measured=1, factor=2.0, scaled=plan.n_trials - 1, paces=paces
+    )
     assert again.phases["trials"] == pytest.approx(2 * model.phases["trials"])
     assert again.priced.by_name[name] == pytest.approx(2 * dpt.modelled)
-    assert (
-        f"1 fit(s) at their time in this store's records, the other {plan.n_trials - 1} at the model's time x 2.00"
-        in (cli.describe_estimate(again, 2))
-    )
+    line = cli.describe_estimate(again, 2)
+    assert f"1 fit(s) at their time in this store's records, the other {plan.n_trials - 1} at the model's" in line
+    assert "time x this store's pace (darkroom_iprl x 2.00, darkroom_tprl x 2.00, dueling_bandit x 2.00)" in line
     resumed = cli.estimate_seconds(cli.build([*argv, "--resume"]), 2)
-    assert resumed.priced.calibration == estimate.Calibration(reused=1, factor=2.0, scaled=plan.n_trials - 1)
+    assert resumed.priced.calibration == estimate.Calibration(
+        reused=1, factor=2.0, scaled=plan.n_trials - 1, paces=paces
+    )
     assert resumed.priced.by_name[name] == 4.0
     assert "1 reused by --resume, their evaluation only" in cli.describe_estimate(resumed, 2)
 

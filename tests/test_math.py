@@ -191,8 +191,9 @@ def test_the_step_model_matches_the_sweeps_it_was_fitted_to():
 
 def test_a_stores_records_price_their_own_fits_and_pace_the_others():
     """``calibrate``: a fit with a record costs what it took, one ``--resume`` reuses its evaluation, and
-    every other fit the model's time times the measured fits' median ratio (here 0.5 and 1.5 of the model
-    for two fits of 100 modelled seconds: factor 1.0; with a third at 0.8: 0.8)."""
+    every other fit the model's time times its study's measured fits' median ratio, or all studies'
+    where its own has none (here 0.5 and 1.5 of the model for two fits of 100 modelled seconds: 1.0; with a
+    third at 0.8: 0.8)."""
     from icprl import estimate
     from icprl.config import ModelConfig, TrainConfig
 
@@ -203,7 +204,7 @@ def test_a_stores_records_price_their_own_fits_and_pace_the_others():
     costs = [estimate.StudyCost(1.0, (), 0, trials), estimate.StudyCost(1.0, (), 0, trials[:1])]
     measured = {(0, "dpt", 0): 0.5 * model, (0, "dpt", 1): 1.5 * model}
     priced, cal = estimate.calibrate(costs, measured, {(1, "dpt", 0): 3.0})
-    assert cal == estimate.Calibration(measured=2, reused=1, factor=1.0, scaled=2)
+    assert cal == estimate.Calibration(measured=2, reused=1, factor=1.0, scaled=2, paces={"": 1.0})
     assert [t.seconds for t in priced[0].trials] == pytest.approx([0.5 * model, 1.5 * model, model, model])
     assert priced[1].trials[0].seconds == 3.0  # reused: its evaluation only
     measured[(0, "icpo", 0)] = 0.8 * model
@@ -211,4 +212,10 @@ def test_a_stores_records_price_their_own_fits_and_pace_the_others():
     assert cal.factor == pytest.approx(0.8) and (cal.measured, cal.reused, cal.scaled) == (3, 0, 2)
     assert priced[0].trials[3].seconds == pytest.approx(0.8 * model)
     assert priced[1].trials[0].seconds == pytest.approx(0.8 * model)  # a record is its study run's own
-    assert estimate.calibrate(costs, {}, {})[1] == estimate.Calibration(scaled=5)  # the model alone
+    measured[(1, "dpt", 0)] = 2.0 * model  # study b's own pace: its fits no longer take study a's
+    costs.append(estimate.StudyCost(1.0, (), 0, trials[:1]))
+    priced, cal = estimate.calibrate(costs, measured, {}, ["a", "b", "c"])
+    assert cal.paces == pytest.approx({"a": 0.8, "c": 1.15})  # c has no record: every study's median
+    assert [t.seconds for t in priced[0].trials] == pytest.approx([0.5 * model, 1.5 * model, 0.8 * model, 0.8 * model])
+    assert priced[2].trials[0].seconds == pytest.approx(1.15 * model)
+    assert estimate.calibrate(costs[:2], {}, {})[1] == estimate.Calibration(scaled=5, paces={"": 1.0})  # the model

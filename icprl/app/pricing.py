@@ -3,7 +3,7 @@
 A fit this store ran before has a trial record (``runtime.trial_records``) with its measured time; a
 sweep that runs the same fit again takes about as long on the same machine, and under ``--resume`` one
 in storage costs its evaluation alone. The model's other fits are scaled by how the measured ones
-compare with it (:func:`icprl.estimate.calibrate`). The run names come from each study's
+compare with it, study by study (:func:`icprl.estimate.calibrate`). The run names come from each study's
 ``fit_names`` (the names its fits will have, where known before its data stage)."""
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def from_store(
                 measured[key] = timing.fit_seconds + timing.eval_seconds
             if resume and (rec is not None or finished_checkpoint(store, name) is not None):
                 reused[key] = timing.eval_seconds if timing is not None and timing.eval_seconds else t.eval_seconds
-    priced, cal = estimate.calibrate(costs, measured, reused)
+    priced, cal = estimate.calibrate(costs, measured, reused, [study for study, _ in variants])
     by_name = {
         named[(i, t.algo, t.seed)]: t.seconds
         for i, c in enumerate(priced)
@@ -76,5 +76,6 @@ def describe(cal: estimate.Calibration) -> str:
     if cal.reused:
         parts.append(f"{cal.reused} reused by --resume, their evaluation only")
     if cal.measured + cal.reused and cal.scaled:
-        parts.append(f"the other {cal.scaled} at the model's time x {cal.factor:.2f} (this store's pace)")
+        paces = ", ".join(f"{study} x {pace:.2f}" for study, pace in cal.paces.items())
+        parts.append(f"the other {cal.scaled} at the model's time x this store's pace ({paces})")
     return ", ".join(parts)
